@@ -1,0 +1,274 @@
+"""Finite-element needle in tissue: the plant's needle (spec §3).
+
+An Euler–Bernoulli beam of Hermite cubic elements, clamped at the guide (z = 0), on a Winkler
+foundation of tissue springs k(z) from z = l0 to the tip. This is deliberately a different
+discretisation from the controller's Ritz model (``hilctl.core.needle``): nodal unknowns
+(w, θ) on a mesh instead of global eigenmodes, a banded solve instead of a dense one, and a
+tissue stiffness that may vary along z (layers, heterogeneity) where the model knows only K.
+
+The insertion rule is the same physical rule: the tissue cut path is where the tip was when it
+passed z; on the newest increment it runs straight from the previous tip to the current one,
+folded into the matrix so that each step is self-consistent in one solve.
+
+Units: mm, N, N/mm² (stiffness per unit length), N·mm² (EI).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import solve_banded
+
+FloatArray = NDArray[np.float64]
+StiffnessField = Callable[[FloatArray], FloatArray]
+
+#: Gauss points per element: exact for the Hermite mass term (degree 6) with linear k and u_t.
+_GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(4)
+_GAUSS_S = 0.5 * (_GAUSS_X + 1.0)
+_GAUSS_WS = 0.5 * _GAUSS_W
+
+
+def _hermite(s: FloatArray, h: float | FloatArray) -> FloatArray:
+    """Hermite cubic shape functions at local s ∈ [0, 1]: columns (w₁, θ₁, w₂, θ₂)."""
+    s = np.asarray(s)
+    h = np.asarray(h)
+    n1 = 1 - 3 * s**2 + 2 * s**3
+    n2 = h * (s - 2 * s**2 + s**3)
+    n3 = 3 * s**2 - 2 * s**3
+    n4 = h * (-(s**2) + s**3)
+    return np.stack(np.broadcast_arrays(n1, n2, n3, n4), axis=-1)
+
+
+def _hermite_dd(s: FloatArray, h: float | FloatArray) -> FloatArray:
+    """Second z-derivatives of the Hermite shape functions (1/mm²), same layout."""
+    s = np.asarray(s)
+    h = np.asarray(h)
+    d1 = (-6 + 12 * s) / h**2
+    d2 = (-4 + 6 * s) / h
+    d3 = (6 - 12 * s) / h**2
+    d4 = (-2 + 6 * s) / h
+    return np.stack(np.broadcast_arrays(d1, d2, d3, d4), axis=-1)
+
+
+@dataclass(frozen=True)
+class LayeredTissue:
+    """Tissue stiffness k(z) in N/mm², layered from the tissue surface inward.
+
+    ``layers`` are (thickness_mm, stiffness_n_per_mm2) from the surface; the last layer extends
+    to the end. ``heterogeneity`` is the relative amplitude of a smooth seeded variation along
+    depth (sum of three sines of 6–25 mm wavelength), 0 for a homogeneous layer.
+    """
+
+    surface_z_mm: float
+    layers: tuple[tuple[float, float], ...]
+    heterogeneity: float = 0.0
+    seed: int = 0
+    _phases: tuple[float, ...] = field(default=(), repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not self.layers:
+            raise ValueError("at least one tissue layer is needed")
+        rng = np.random.default_rng(self.seed)
+        object.__setattr__(self, "_phases", tuple(rng.uniform(0, 2 * math.pi, 3)))
+
+    @classmethod
+    def homogeneous(cls, surface_z_mm: float, stiffness_n_per_mm2: float) -> LayeredTissue:
+        return cls(surface_z_mm, ((math.inf, stiffness_n_per_mm2),))
+
+    def boundaries_mm(self) -> list[float]:
+        """z of the interfaces between layers (mesh nodes are put there)."""
+        out, z = [], self.surface_z_mm
+        for thickness, _ in self.layers[:-1]:
+            z += thickness
+            out.append(z)
+        return out
+
+    def __call__(self, z_mm: FloatArray) -> FloatArray:
+        z = np.asarray(z_mm, dtype=np.float64)
+        k = np.full(z.shape, self.layers[-1][1])
+        top = self.surface_z_mm
+        edge = top
+        assigned = np.zeros(z.shape, dtype=bool)
+        for thickness, stiffness in self.layers[:-1]:
+            inside = (~assigned) & (z < edge + thickness)
+            k[inside] = stiffness
+            assigned |= inside
+            edge += thickness
+        if self.heterogeneity:
+            depth = z - top
+            wave = sum(
+                math.sqrt(1 / 3) * np.sin(2 * math.pi * depth / lam + ph)
+                for lam, ph in zip((25.0, 11.0, 6.0), self._phases, strict=True)
+            )
+            k = k * (1.0 + self.heterogeneity * wave)
+        return np.where(z < top, 0.0, k)
+
+
+@dataclass
+class FESolution:
+    """Nodal solution of one step: node z (mm), deflection w (mm), slope θ (rad)."""
+
+    z_mm: FloatArray
+    w_mm: FloatArray
+    theta: FloatArray
+
+    @property
+    def tip_mm(self) -> float:
+        return float(self.w_mm[-1])
+
+    def deflection(self, z_mm: FloatArray | float) -> FloatArray:
+        """w(z) by the element's own cubic; zero behind the guide."""
+        z, e, s, h = self._locate(z_mm)
+        n = _hermite(s, h)
+        dofs = np.stack([self.w_mm[e], self.theta[e], self.w_mm[e + 1], self.theta[e + 1]], -1)
+        return np.where(z < 0.0, 0.0, np.sum(n * dofs, axis=-1))
+
+    def curvature(self, z_mm: FloatArray | float) -> FloatArray:
+        """w''(z) in 1/mm (linear within an element); zero behind the guide."""
+        z, e, s, h = self._locate(z_mm)
+        b = _hermite_dd(s, h)
+        dofs = np.stack([self.w_mm[e], self.theta[e], self.w_mm[e + 1], self.theta[e + 1]], -1)
+        return np.where(z < 0.0, 0.0, np.sum(b * dofs, axis=-1))
+
+    def _locate(
+        self, z_mm: FloatArray | float
+    ) -> tuple[FloatArray, NDArray[np.intp], FloatArray, FloatArray]:
+        z = np.asarray(z_mm, dtype=np.float64)
+        zc = np.clip(z, self.z_mm[0], self.z_mm[-1])
+        e = np.clip(np.searchsorted(self.z_mm, zc, side="right") - 1, 0, self.z_mm.size - 2)
+        h = self.z_mm[e + 1] - self.z_mm[e]
+        return z, e, (zc - self.z_mm[e]) / h, h
+
+
+class FENeedle:
+    """The needle in tissue as a finite-element beam with the cut-path memory.
+
+    Call :meth:`step` with each new free length (tip position) in increasing order; it solves
+    the static equilibrium with the loads of that step and appends the tip to the cut path.
+    """
+
+    def __init__(
+        self,
+        flexural_rigidity_n_mm2: float,
+        guide_to_tissue_mm: float,
+        guide_to_force_mm: float,
+        tissue: StiffnessField,
+        air_elements: int = 100,
+        tissue_element_mm: float = 0.5,
+        extra_nodes_mm: Sequence[float] = (),
+    ) -> None:
+        if not 0.0 < guide_to_force_mm < guide_to_tissue_mm:
+            raise ValueError("need 0 < c2 < l0")
+        self.EI = flexural_rigidity_n_mm2
+        self.l0 = guide_to_tissue_mm
+        self.c2 = guide_to_force_mm
+        self.tissue = tissue
+        self.tissue_element_mm = tissue_element_mm
+        n_a = max(2, round(air_elements * self.c2 / self.l0))
+        n_b = max(2, air_elements - n_a)
+        self._air_nodes = np.concatenate(
+            [np.linspace(0.0, self.c2, n_a + 1), np.linspace(self.c2, self.l0, n_b + 1)[1:]]
+        )
+        self._extra = np.asarray(sorted(extra_nodes_mm), dtype=np.float64)
+        self.cut_z = [self.l0]
+        self.cut_u = [0.0]
+        self.solution: FESolution | None = None
+
+    @property
+    def n_elements(self) -> int:
+        return 0 if self.solution is None else self.solution.z_mm.size - 1
+
+    def _mesh(self, l: float) -> FloatArray:
+        z_prev = min(max(self.cut_z[-1], self.l0), l)
+        parts = [self._air_nodes]
+        span = z_prev - self.l0
+        if span > 0:
+            n = max(1, math.ceil(span / self.tissue_element_mm - 1e-9))
+            parts.append(np.linspace(self.l0, z_prev, n + 1)[1:])
+        if l - z_prev > 1e-12:
+            n = max(1, math.ceil((l - z_prev) / self.tissue_element_mm - 1e-9))
+            parts.append(np.linspace(z_prev, l, n + 1)[1:])
+        inside = self._extra[(self._extra > self.l0) & (self._extra < z_prev)]
+        z = np.unique(np.concatenate([*parts, inside]))
+        keep = np.concatenate([[True], np.diff(z) > 1e-9])
+        return np.asarray(z[keep])
+
+    def solve(
+        self, free_length_mm: float, corrective_force_n: float, cutting_force_n: float
+    ) -> FESolution:
+        """Static solution at tip position ``free_length_mm`` without recording the tip."""
+        l = free_length_mm
+        if l < self.l0:
+            raise ValueError("free length below the tissue surface")
+        z = self._mesh(l)
+        ne = z.size - 1
+        h = np.diff(z)
+        ndof = 2 * (ne + 1)
+        z_prev = min(max(self.cut_z[-1], self.l0), l)
+        u_prev = self.cut_u[-1]
+        cz = np.asarray(self.cut_z)
+        cu = np.asarray(self.cut_u)
+
+        # Element matrices, all elements at once: (ne, 4, 4).
+        ke = np.empty((ne, 4, 4))
+        c = self.EI / h**3
+        base = np.array(
+            [[12, 6, -12, 6], [6, 4, -6, 2], [-12, -6, 12, -6], [6, 2, -6, 4]], dtype=float
+        )
+        hp = np.stack([np.ones_like(h), h, np.ones_like(h), h], -1)  # h-powers per dof
+        ke[:] = base[None] * c[:, None, None] * hp[:, :, None] * hp[:, None, :]
+
+        zg = z[:-1, None] + h[:, None] * _GAUSS_S[None, :]  # (ne, 4) Gauss points
+        wg = h[:, None] * _GAUSS_WS[None, :]
+        kg = self.tissue(zg) * (zg > self.l0)
+        ng = _hermite(_GAUSS_S[None, :], h[:, None])  # (ne, 4 gauss, 4 dof)
+        kw = kg * wg
+        ke += np.einsum("eg,ega,egb->eab", kw, ng, ng)
+
+        # Cut path at the Gauss points; on the newest increment it depends on the tip.
+        in_new = zg > z_prev + 1e-12
+        span_new = l - z_prev
+        s_new = np.where(in_new, (zg - z_prev) / (span_new if span_new > 0 else 1.0), 0.0)
+        ut_fixed = np.where(in_new, (1.0 - s_new) * u_prev, np.interp(zg, cz, cu))
+        fe = np.einsum("eg,ega->ea", kw * ut_fixed, ng)  # (ne, 4)
+        couple = np.einsum("eg,ega->ea", kw * s_new, ng)  # coefficient of w_tip
+
+        # Banded assembly of the global matrix (clamped dofs 0, 1 removed afterwards).
+        tip_dof = ndof - 2
+        first_new = int(np.argmax(np.any(in_new, axis=1))) if np.any(in_new) else ne
+        upper = max(3, tip_dof - 2 * first_new)
+        lower = 3
+        ab = np.zeros((lower + upper + 1, ndof))
+        rows = 2 * np.arange(ne)[:, None] + np.arange(4)[None, :]
+        for a in range(4):
+            for b in range(4):
+                ab[upper + a - b, rows[:, b]] += ke[:, a, b]
+        rhs = np.zeros(ndof)
+        np.add.at(rhs, rows, fe)
+        # −couple·w_tip moved to the left-hand side: column tip_dof.
+        crow = rows[first_new:].ravel()
+        cval = couple[first_new:].ravel()
+        np.subtract.at(ab, (upper + crow - tip_dof, np.full(crow.size, tip_dof)), cval)
+
+        i_c2 = int(np.argmin(np.abs(z - self.c2)))
+        rhs[2 * i_c2] += corrective_force_n
+        rhs[tip_dof] += cutting_force_n
+
+        x = solve_banded((lower, upper), ab[:, 2:], rhs[2:])
+        sol = np.concatenate([[0.0, 0.0], x])
+        return FESolution(z, sol[0::2].copy(), sol[1::2].copy())
+
+    def step(
+        self, free_length_mm: float, corrective_force_n: float, cutting_force_n: float
+    ) -> float:
+        """Solve at ``free_length_mm``, append the tip to the cut path; returns the tip (mm)."""
+        sol = self.solve(free_length_mm, corrective_force_n, cutting_force_n)
+        self.solution = sol
+        if free_length_mm > self.cut_z[-1] + 1e-12:
+            self.cut_z.append(free_length_mm)
+            self.cut_u.append(sol.tip_mm)
+        return sol.tip_mm

@@ -1,0 +1,5 @@
+import sys
+
+from hilctl.cli import main
+
+sys.exit(main())

@@ -1,0 +1,57 @@
+"""Benchmarks that print figures (DEVELOPERS.md: speed is measured, never asserted in tests)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from hilctl.config import HilctlConfig
+from hilctl.core.needle import ForceProfile, RitzModel, insert
+from hilctl.core.reverse import RemovalRules, ReverseModel
+
+#: Solves discarded before timing (JIT, caches, branch predictors).
+WARMUP_SOLVES = 2000
+
+
+def bench_model(cfg: HilctlConfig, solves: int = 20_000) -> dict[str, Any]:
+    """Reverse-solve latency (building Φ included) and the time of one full insertion.
+
+    The reverse solve is timed as the control loop calls it: the needle has been inserted to
+    the force stop depth and each solve asks for a different target at the next 5 µm of depth.
+    """
+    params = cfg.needle_params()
+    model = RitzModel(params)
+    depth = cfg.plan.force_stop_depth_mm
+    history = insert(model, depth, cfg.model.step_mm, ForceProfile())
+    reverse = ReverseModel(model, RemovalRules(cfg.plan.max_force_n, depth + 1.0))
+    targets = np.linspace(-1.0, 1.0, 97)
+    cut = history.cut_path
+    times = np.empty(solves)
+    for k in range(WARMUP_SOLVES):
+        reverse.reference(cut, depth + 0.005, float(targets[k % targets.size]))
+    for k in range(solves):
+        t0 = time.perf_counter_ns()
+        reverse.reference(cut, depth + 0.005, float(targets[k % targets.size]))
+        times[k] = time.perf_counter_ns() - t0
+    us = times / 1e3
+
+    profile = ForceProfile(-3.0, 10.0, cfg.plan.force_stop_depth_mm)
+    insert(model, cfg.insertion.depth_mm, cfg.model.step_mm, profile)  # warm-up
+    runs = []
+    for _ in range(20):
+        t0 = time.perf_counter_ns()
+        insert(model, cfg.insertion.depth_mm, cfg.model.step_mm, profile)
+        runs.append((time.perf_counter_ns() - t0) / 1e6)
+    return {
+        "n_modes": params.n_modes,
+        "solves": solves,
+        "reverse_solve_us_p50": float(np.percentile(us, 50)),
+        "reverse_solve_us_p99": float(np.percentile(us, 99)),
+        "reverse_solve_us_max": float(us.max()),
+        "insertion_depth_mm": cfg.insertion.depth_mm,
+        "insertion_step_mm": cfg.model.step_mm,
+        "insertion_ms_median": float(np.median(runs)),
+        "insertion_ms_max": float(np.max(runs)),
+    }

@@ -1,0 +1,196 @@
+"""The ``hilctl`` command line (spec §7).
+
+Every command that takes ``--json`` prints one JSON object on stdout with units in the key
+names; without it, a table for people. A user's mistake (a bad config, a missing file) is one
+line on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from hilctl import __version__
+from hilctl.errors import HilctlError
+
+EXIT_USAGE = 2
+
+
+def _print_json(obj: dict[str, Any]) -> None:
+    sys.stdout.write(json.dumps(obj, allow_nan=False) + "\n")
+
+
+def _table(title: str, columns: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    for c in columns:
+        table.add_column(c, justify="right")
+    for r in rows:
+        table.add_row(*(f"{v:.3f}" if isinstance(v, float) else str(v) for v in r))
+    Console().print(table)
+
+
+def _every(depths: Sequence[float], spacing_mm: float = 10.0) -> list[int]:
+    """Indices of the depths closest to multiples of ``spacing_mm`` (for readable tables)."""
+    picks: list[int] = []
+    target = spacing_mm
+    for i, d in enumerate(depths):
+        if d + 1e-9 >= target:
+            picks.append(i)
+            target += spacing_mm
+    if depths and (not picks or picks[-1] != len(depths) - 1):
+        picks.append(len(depths) - 1)
+    return picks
+
+
+# ------------------------------------------------------------------------------- commands
+def cmd_plan(args: argparse.Namespace) -> int:
+    from hilctl.config import load_config
+    from hilctl.core.needle import ForceProfile, RitzModel, insert
+    from hilctl.core.planner import make_plan
+
+    cfg = load_config(args.config)
+    model = RitzModel(cfg.needle_params())
+    plan = make_plan(
+        model,
+        cfg.insertion.depth_mm,
+        cfg.model.step_mm,
+        cfg.plan.max_force_n,
+        cfg.plan.force_stop_depth_mm,
+        cfg.plan.desired_offset_mm,
+    )
+    free = insert(model, cfg.insertion.depth_mm, cfg.model.step_mm, ForceProfile())
+    out = {
+        "force_n": plan.force_n,
+        "start_depth_mm": plan.start_depth_mm,
+        "stop_depth_mm": plan.stop_depth_mm,
+        "cost_mm3": plan.cost_mm3,
+        "depth_mm": plan.depth_mm.tolist(),
+        "tip_deflection_mm": plan.tip_deflection_mm.tolist(),
+        "tip_deflection_final_mm": float(plan.tip_deflection_mm[-1]),
+        "uncorrected_tip_deflection_final_mm": float(free.tip_deflection_mm[-1]),
+        "evaluations": plan.evaluations,
+    }
+    if args.json:
+        _print_json(out)
+        return 0
+    print(
+        f"plan for {args.config}: F_lc = {plan.force_n:+.3f} N from d_l1 = "
+        f"{plan.start_depth_mm:.2f} mm to d_l2 = {plan.stop_depth_mm:.2f} mm, "
+        f"R = {plan.cost_mm3:.3f} mm³ ({plan.evaluations} model insertions)"
+    )
+    print(
+        f"tip at {cfg.insertion.depth_mm:g} mm: {plan.tip_deflection_mm[-1]:+.3f} mm planned, "
+        f"{free.tip_deflection_mm[-1]:+.3f} mm without correction"
+    )
+    idx = _every(plan.depth_mm.tolist())
+    _table(
+        "planned tip trajectory",
+        ["depth (mm)", "tip (mm)", "uncorrected tip (mm)"],
+        [
+            (
+                float(plan.depth_mm[i]),
+                float(plan.tip_deflection_mm[i]),
+                float(free.tip_deflection_mm[i]),
+            )
+            for i in idx
+        ],
+    )
+    return 0
+
+
+def cmd_model_insert(args: argparse.Namespace) -> int:
+    from hilctl.config import load_config
+    from hilctl.core.needle import RitzModel, insert
+
+    cfg = load_config(args.config)
+    model = RitzModel(cfg.needle_params())
+    ins = insert(model, cfg.insertion.depth_mm, cfg.model.step_mm, cfg.force_profile_value())
+    out = {
+        "depth_mm": ins.depth_mm.tolist(),
+        "tip_deflection_mm": ins.tip_deflection_mm.tolist(),
+        "force_n": ins.force_n.tolist(),
+    }
+    if args.json:
+        _print_json(out)
+        return 0
+    idx = _every(ins.depth_mm.tolist())
+    _table(
+        f"Ritz insertion, n = {cfg.model.n_modes}, step {cfg.model.step_mm:g} mm",
+        ["depth (mm)", "tip deflection (mm)", "corrective force (N)"],
+        [
+            (float(ins.depth_mm[i]), float(ins.tip_deflection_mm[i]), float(ins.force_n[i]))
+            for i in idx
+        ],
+    )
+    return 0
+
+
+def cmd_bench_model(args: argparse.Namespace) -> int:
+    from hilctl.bench import bench_model
+    from hilctl.config import HilctlConfig, load_config
+
+    cfg = load_config(args.config) if args.config else HilctlConfig()
+    out = bench_model(cfg, solves=args.solves)
+    if args.json:
+        _print_json(out)
+        return 0
+    _table("bench model", ["figure", "value"], [(k, v) for k, v in out.items()])
+    return 0
+
+
+# ------------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hilctl",
+        description="Hardware-in-the-loop control of corrective-force needle "
+        "steering (FBG tip sensing, reverse needle model, RL-APID).",
+    )
+    parser.add_argument("--version", action="version", version=f"hilctl {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("plan", help="preoperative plan (F_lc, d_l1, d_l2, R, planned path)")
+    p.add_argument("config", metavar="CONFIG")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("model", help="the Ritz needle model")
+    msub = p.add_subparsers(dest="model_command", required=True, metavar="ACTION")
+    q = msub.add_parser("insert", help="quasi-static insertion with [force_profile]")
+    q.add_argument("config", metavar="CONFIG")
+    q.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    q.set_defaults(func=cmd_model_insert)
+
+    p = sub.add_parser("bench", help="benchmarks that print figures")
+    bsub = p.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
+    q = bsub.add_parser("model", help="reverse-solve latency and insertion time")
+    q.add_argument("--config", metavar="CONFIG", help="config file (default: nominal values)")
+    q.add_argument("--solves", type=int, default=20_000, help="timed solves (default 20000)")
+    q.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    q.set_defaults(func=cmd_bench_model)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except HilctlError as err:
+        print(f"hilctl: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("hilctl: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

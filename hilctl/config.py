@@ -1,0 +1,257 @@
+"""Configuration: TOML files validated by pydantic (spec §7, style.md §7).
+
+Every section is a model with ``extra="forbid"`` so that a typo is an error, units are in the
+key names, and every key has the documented nominal default of spec §2 (an empty file is the
+nominal scenario). :func:`load_config` is the one place that reads TOML; it turns every
+problem into a :class:`~hilctl.errors.ConfigError` whose message is one line,
+``FILE: section.key: what is wrong``.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from hilctl.core.needle import ForceProfile, NeedleParams, flexural_rigidity_n_mm2
+from hilctl.errors import ConfigError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class NeedleConfig(_Section):
+    """[needle]: 18G stainless seed-implant needle by default."""
+
+    youngs_modulus_mpa: float = Field(200_000.0, gt=0)
+    outer_diameter_mm: float = Field(1.27, gt=0)
+    inner_diameter_mm: float = Field(0.84, ge=0)
+    length_mm: float = Field(200.0, gt=0)
+
+    @property
+    def flexural_rigidity_n_mm2(self) -> float:
+        return flexural_rigidity_n_mm2(
+            self.youngs_modulus_mpa, self.outer_diameter_mm, self.inner_diameter_mm
+        )
+
+
+class GeometryConfig(_Section):
+    """[geometry]: guide at z = 0; l0 = guide to tissue surface, c2 = guide to force point."""
+
+    guide_to_tissue_mm: float = Field(40.0, gt=0)
+    guide_to_force_mm: float = Field(20.0, gt=0)
+
+
+class TissueConfig(_Section):
+    """[tissue]: what the controller's model assumes (nominal)."""
+
+    stiffness_n_per_mm2: float = Field(0.05, gt=0)
+    cutting_force_n: float = 0.3
+
+
+class ModelConfig(_Section):
+    """[model]: Ritz discretisation."""
+
+    n_modes: int = Field(8, ge=1, le=30)
+    step_mm: float = Field(0.5, gt=0)
+
+
+class InsertionConfig(_Section):
+    """[insertion]: final depth and insertion speed."""
+
+    depth_mm: float = Field(80.0, gt=0)
+    speed_mm_s: float = Field(5.0, gt=0)
+
+
+class PlanConfig(_Section):
+    """[plan]: preoperative planning (Eq 16–17); τ(z) = desired_offset_mm (straight)."""
+
+    force_stop_depth_mm: float = Field(60.0, gt=0)
+    max_force_n: float = Field(4.0, gt=0)
+    desired_offset_mm: float = 0.0
+
+
+class ForceProfileConfig(_Section):
+    """[force_profile]: the step profile ``hilctl model insert`` applies."""
+
+    force_n: float = 0.0
+    start_depth_mm: float = Field(0.0, ge=0)
+    stop_depth_mm: float = Field(60.0, ge=0)
+
+
+class LayerConfig(_Section):
+    thickness_mm: float = Field(gt=0)
+    stiffness_n_per_mm2: float = Field(gt=0)
+
+
+class PlantConfig(_Section):
+    """[plant]: the simulator's true tissue (may differ from [tissue])."""
+
+    stiffness_n_per_mm2: float = Field(0.05, gt=0)
+    cutting_force_n: float = 0.3
+    layers: list[LayerConfig] = Field(default_factory=list)
+    heterogeneity: float = Field(0.0, ge=0, lt=1)
+
+
+class SeedsConfig(_Section):
+    """[seeds]: planned seed positions along the insertion."""
+
+    depths_mm: list[float] = Field(default_factory=lambda: [16.0, 32.0, 48.0, 64.0, 80.0])
+    lateral_mm: float = 0.0
+
+
+class HilctlConfig(_Section):
+    """The whole file. Sections may be left out; each defaults to the nominal values."""
+
+    needle: NeedleConfig = NeedleConfig()
+    geometry: GeometryConfig = GeometryConfig()
+    tissue: TissueConfig = TissueConfig()
+    model: ModelConfig = ModelConfig()
+    insertion: InsertionConfig = InsertionConfig()
+    plan: PlanConfig = PlanConfig()
+    force_profile: ForceProfileConfig = ForceProfileConfig()
+    plant: PlantConfig = PlantConfig()
+    seeds: SeedsConfig = SeedsConfig()
+
+    def needle_params(self) -> NeedleParams:
+        """The controller's model parameters (nominal tissue, not the plant's)."""
+        return NeedleParams(
+            flexural_rigidity_n_mm2=self.needle.flexural_rigidity_n_mm2,
+            guide_to_tissue_mm=self.geometry.guide_to_tissue_mm,
+            guide_to_force_mm=self.geometry.guide_to_force_mm,
+            stiffness_n_per_mm2=self.tissue.stiffness_n_per_mm2,
+            cutting_force_n=self.tissue.cutting_force_n,
+            n_modes=self.model.n_modes,
+        )
+
+    def force_profile_value(self) -> ForceProfile:
+        f = self.force_profile
+        return ForceProfile(f.force_n, f.start_depth_mm, f.stop_depth_mm)
+
+
+def _cross_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
+    """Rules that span keys; each problem names the key a user should change."""
+    out: list[tuple[str, str]] = []
+    n, g, ins = cfg.needle, cfg.geometry, cfg.insertion
+    if n.inner_diameter_mm >= n.outer_diameter_mm:
+        out.append(
+            (
+                "needle.inner_diameter_mm",
+                f"{n.inner_diameter_mm} must be below outer_diameter_mm ({n.outer_diameter_mm})",
+            )
+        )
+    if g.guide_to_force_mm >= g.guide_to_tissue_mm:
+        out.append(
+            (
+                "geometry.guide_to_force_mm",
+                f"{g.guide_to_force_mm} mm must be below guide_to_tissue_mm "
+                f"({g.guide_to_tissue_mm} mm): the force acts between guide and tissue",
+            )
+        )
+    if g.guide_to_tissue_mm + ins.depth_mm > n.length_mm:
+        out.append(
+            (
+                "insertion.depth_mm",
+                f"{ins.depth_mm} mm is beyond the needle: guide_to_tissue_mm + depth_mm = "
+                f"{g.guide_to_tissue_mm + ins.depth_mm} mm > needle.length_mm = "
+                f"{n.length_mm} mm",
+            )
+        )
+    if cfg.model.step_mm > ins.depth_mm:
+        out.append(("model.step_mm", f"{cfg.model.step_mm} mm is larger than insertion.depth_mm"))
+    if cfg.plan.force_stop_depth_mm > ins.depth_mm:
+        out.append(
+            (
+                "plan.force_stop_depth_mm",
+                f"{cfg.plan.force_stop_depth_mm} mm is beyond insertion.depth_mm "
+                f"({ins.depth_mm} mm)",
+            )
+        )
+    fp = cfg.force_profile
+    if fp.start_depth_mm > fp.stop_depth_mm:
+        out.append(
+            (
+                "force_profile.start_depth_mm",
+                f"{fp.start_depth_mm} mm is after stop_depth_mm ({fp.stop_depth_mm} mm)",
+            )
+        )
+    for i, d in enumerate(cfg.seeds.depths_mm):
+        if not 0.0 < d <= ins.depth_mm:
+            out.append(
+                (f"seeds.depths_mm[{i}]", f"{d} mm is outside the insertion (0, {ins.depth_mm}] mm")
+            )
+    if any(b <= a for a, b in zip(cfg.seeds.depths_mm, cfg.seeds.depths_mm[1:], strict=False)):
+        out.append(("seeds.depths_mm", "depths must increase"))
+    return out
+
+
+def _describe(err: Mapping[str, Any], model: type[BaseModel]) -> tuple[str, str]:
+    loc = err.get("loc", ())
+    path = ""
+    for part in loc:
+        path += f"[{part}]" if isinstance(part, int) else (f".{part}" if path else str(part))
+    msg = str(err.get("msg", "invalid"))
+    if err.get("type") == "extra_forbidden":
+        known = _known_keys(model, [p for p in loc[:-1] if isinstance(p, str)])
+        close = difflib.get_close_matches(str(loc[-1]), known, n=1)
+        msg = "unknown key" + (f" (did you mean '{close[0]}'?)" if close else "")
+        if known:
+            msg += f"; known here: {', '.join(sorted(known))}"
+    elif "input" in err and err.get("type") not in ("missing",):
+        msg += f" (got {err['input']!r})"
+    return path or "(top level)", msg
+
+
+def _known_keys(model: type[BaseModel], path: list[str]) -> list[str]:
+    current: Any = model
+    for name in path:
+        field = current.model_fields.get(name) if hasattr(current, "model_fields") else None
+        if field is None:
+            return []
+        ann = field.annotation
+        args = getattr(ann, "__args__", ())
+        current = next((a for a in (ann, *args) if hasattr(a, "model_fields")), None)
+        if current is None:
+            return []
+    return list(current.model_fields) if hasattr(current, "model_fields") else []
+
+
+def parse_config(data: dict[str, Any], source: str = "<config>") -> HilctlConfig:
+    """Validate a decoded TOML document; raises :class:`ConfigError` (one line)."""
+    try:
+        cfg = HilctlConfig.model_validate(data)
+    except ValidationError as err:
+        path, msg = _describe(err.errors()[0], HilctlConfig)
+        more = len(err.errors()) - 1
+        extra = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
+        raise ConfigError(f"{source}: {path}: {msg}{extra}") from None
+    problems = _cross_checks(cfg)
+    if problems:
+        path, msg = problems[0]
+        raise ConfigError(f"{source}: {path}: {msg}")
+    for name in ("youngs_modulus_mpa", "outer_diameter_mm"):
+        if not math.isfinite(getattr(cfg.needle, name)):
+            raise ConfigError(f"{source}: needle.{name}: must be finite")
+    return cfg
+
+
+def load_config(path: str | Path) -> HilctlConfig:
+    """Read and validate a TOML config file; raises :class:`ConfigError` (one line)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{p}: cannot read: {err}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{p}: TOML syntax: {err}") from None
+    return parse_config(data, str(p))

@@ -1,0 +1,123 @@
+"""Config validation and the CLI contract (spec §7)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hilctl.cli import main
+
+NOMINAL = Path(__file__).resolve().parents[1] / "config" / "nominal.toml"
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "bad.toml"
+    p.write_text(text, encoding="utf-8")
+    return p
+
+
+BAD = [
+    (
+        "[tissue]\nstifness_n_per_mm2 = 0.05\n",
+        "tissue.stifness_n_per_mm2: unknown key (did you mean 'stiffness_n_per_mm2'?)",
+    ),
+    ("[model]\nn_modes = 'eight'\n", "model.n_modes: Input should be a valid integer"),
+    (
+        "[tissue]\nstiffness_n_per_mm2 = -0.05\n",
+        "tissue.stiffness_n_per_mm2: Input should be greater than 0",
+    ),
+    ("[insertion]\ndepth_mm = 170.0\n", "insertion.depth_mm: 170.0 mm is beyond the needle"),
+    (
+        "[geometry]\nguide_to_force_mm = 40.0\n",
+        "geometry.guide_to_force_mm: 40.0 mm must be below guide_to_tissue_mm",
+    ),
+    (
+        "[geometry]\nguide_to_force_mm = 55.0\nguide_to_tissue_mm = 40.0\n",
+        "geometry.guide_to_force_mm",
+    ),
+    ("[tisue]\n", "tisue: unknown key (did you mean 'tissue'?)"),
+    ("[model\nn_modes = 8\n", "TOML syntax"),
+    ("[model]\nn_modes = 31\n", "model.n_modes: Input should be less than or equal to 30"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD)
+def test_bad_config_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, message: str
+) -> None:
+    path = _write(tmp_path, text)
+    assert main(["plan", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert err.startswith(f"hilctl: error: {path}: ")
+    assert message in err
+
+
+def test_missing_file(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["model", "insert", "/nonexistent/x.toml"]) == 2
+    assert capsys.readouterr().err == "hilctl: error: /nonexistent/x.toml: no such file\n"
+
+
+def test_entry_point_prints_no_traceback(tmp_path: Path) -> None:
+    path = _write(tmp_path, "[needle]\nlength_mm = -1\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "hilctl", "plan", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert "needle.length_mm: Input should be greater than 0" in proc.stderr
+
+
+def test_plan_json_keys(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["plan", str(NOMINAL), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in (
+        "force_n",
+        "start_depth_mm",
+        "stop_depth_mm",
+        "cost_mm3",
+        "depth_mm",
+        "tip_deflection_mm",
+    ):
+        assert key in out
+    assert len(out["depth_mm"]) == len(out["tip_deflection_mm"]) == 160
+    assert out["force_n"] < 0 < out["cost_mm3"]
+
+
+def test_model_insert_json_keys(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["model", "insert", str(NOMINAL), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["depth_mm"]) == len(out["tip_deflection_mm"]) == 160
+    assert out["depth_mm"][-1] == pytest.approx(80.0)
+
+
+def test_human_readable_output(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["model", "insert", str(NOMINAL)]) == 0
+    assert "tip deflection (mm)" in capsys.readouterr().out
+
+
+def test_bench_model_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "model", "--solves", "500", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (
+        out["reverse_solve_us_p50"] > 0
+        and out["reverse_solve_us_p99"] >= out["reverse_solve_us_p50"]
+    )
+    assert out["insertion_ms_median"] > 0
+
+
+def test_empty_config_is_the_nominal_scenario(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = _write(tmp_path, "")
+    assert main(["model", "insert", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["tip_deflection_mm"][-1] == pytest.approx(
+        3.6035, abs=1e-3
+    )
