@@ -55,3 +55,35 @@ def bench_model(cfg: HilctlConfig, solves: int = 20_000) -> dict[str, Any]:
         "insertion_ms_median": float(np.median(runs)),
         "insertion_ms_max": float(np.max(runs)),
     }
+
+
+def bench_controller(cfg: HilctlConfig, cycles: int = 100_000) -> dict[str, Any]:
+    """Per-cycle update cost of each feedback controller, closed on the nominal drive.
+
+    Only ``update()`` is timed; the drive plant ticks between updates, so that the
+    controllers see realistic, noisy measurements.
+    """
+    from firmware_sim.drive import DriveParams, LinearDrive
+    from hilctl.controllers import make_controller, needle_compliance_at_c2_mm_per_n
+
+    compliance = needle_compliance_at_c2_mm_per_n(cfg)
+    out: dict[str, Any] = {"cycles": cycles}
+    for name in ("pid", "rl-apid"):
+        ctl = make_controller(cfg, name)
+        drive = LinearDrive(DriveParams(**cfg.drive.model_dump()), seed=0)
+        y = 0.0
+        times = np.empty(cycles)
+        for k in range(WARMUP_SOLVES + cycles):
+            ref = -3.0 if (k // 3000) % 2 else -1.0
+            t0 = time.perf_counter_ns()
+            u = ctl.update(ref, y)
+            dt = time.perf_counter_ns() - t0
+            if k >= WARMUP_SOLVES:
+                times[k - WARMUP_SOLVES] = dt
+            y = drive.tick(u, needle_compliance_mm_per_n=compliance)
+        key = name.replace("-", "_")
+        us = times / 1e3
+        out[f"{key}_update_us_p50"] = float(np.percentile(us, 50))
+        out[f"{key}_update_us_p99"] = float(np.percentile(us, 99))
+        out[f"{key}_update_us_max"] = float(us.max())
+    return out

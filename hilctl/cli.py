@@ -31,7 +31,7 @@ def _table(title: str, columns: Sequence[str], rows: Sequence[Sequence[object]])
     for c in columns:
         table.add_column(c, justify="right")
     for r in rows:
-        table.add_row(*(f"{v:.3f}" if isinstance(v, float) else str(v) for v in r))
+        table.add_row(*(f"{v + 0.0:.3f}" if isinstance(v, float) else str(v) for v in r))
     Console().print(table)
 
 
@@ -144,6 +144,19 @@ def cmd_bench_model(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_controller(args: argparse.Namespace) -> int:
+    from hilctl.bench import bench_controller
+    from hilctl.config import HilctlConfig, load_config
+
+    cfg = load_config(args.config) if args.config else HilctlConfig()
+    out = bench_controller(cfg, cycles=args.cycles)
+    if args.json:
+        _print_json(out)
+        return 0
+    _table("bench controller", ["figure", "value"], [(k, v) for k, v in out.items()])
+    return 0
+
+
 # ------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -173,6 +186,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--solves", type=int, default=20_000, help="timed solves (default 20000)")
     q.add_argument("--json", action="store_true", help="one JSON object on stdout")
     q.set_defaults(func=cmd_bench_model)
+    q = bsub.add_parser("controller", help="per-cycle update cost of PID and RL-APID")
+    q.add_argument("--config", metavar="CONFIG", help="config file (default: nominal values)")
+    q.add_argument("--cycles", type=int, default=100_000, help="timed cycles (default 100000)")
+    q.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    q.set_defaults(func=cmd_bench_controller)
     return parser
 
 

@@ -14,7 +14,7 @@ import math
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -106,6 +106,48 @@ class SeedsConfig(_Section):
     lateral_mm: float = 0.0
 
 
+class DriveConfig(_Section):
+    """[drive]: the corrective-force linear drive (position mode, firmware_sim/drive.py)."""
+
+    time_constant_ms: float = Field(20.0, gt=0)
+    dead_time_ms: float = Field(2.0, ge=0)
+    max_speed_mm_s: float = Field(20.0, gt=0)
+    travel_mm: float = Field(10.0, gt=0)
+    contact_stiffness_n_per_mm: float = Field(5.0, gt=0)
+    load_cell_noise_n: float = Field(0.02, ge=0)
+    load_cell_offset_n: float = 0.05
+    tick_hz: float = Field(1000.0, gt=0)
+
+
+class ControllerConfig(_Section):
+    """[controller]: which force controller and its command limits."""
+
+    name: Literal["none", "feedforward", "pid", "pid-positional", "rl-apid"] = "rl-apid"
+    command_limit_mm: float = Field(10.0, gt=0)
+    command_rate_mm_s: float = Field(50.0, gt=0)
+    simc_tau_c_ms: float | None = Field(None, gt=0)
+
+
+class RlApidConfig(_Section):
+    """[rl_apid]: RL-APID settings (hilctl/core/rl_apid.py)."""
+
+    nodes: int = Field(5, ge=1, le=64)
+    alpha_w: float = Field(0.13, ge=0)
+    alpha_v: float = Field(0.35, ge=0)
+    alpha_mu: float = Field(0.027, ge=0)
+    alpha_sigma: float = Field(0.015, ge=0)
+    gamma: float = Field(0.90, ge=0, le=1)
+    jacobian_sign: Literal[-1, 1] = 1
+    sigma_min: float = Field(0.2, gt=0)
+    sigma_max: float = Field(5.0, gt=0)
+    sigma_init: float = Field(1.0, gt=0)
+    error_scale_n: float = Field(1.0, gt=0)
+    rate_scale_n: float = Field(0.05, gt=0)
+    accel_scale_n: float = Field(0.05, gt=0)
+    gain_max_factor: float = Field(2.0, ge=1)
+    gain_min_factor: float = Field(0.25, ge=0, le=1)
+
+
 class HilctlConfig(_Section):
     """The whole file. Sections may be left out; each defaults to the nominal values."""
 
@@ -118,6 +160,9 @@ class HilctlConfig(_Section):
     force_profile: ForceProfileConfig = ForceProfileConfig()
     plant: PlantConfig = PlantConfig()
     seeds: SeedsConfig = SeedsConfig()
+    drive: DriveConfig = DriveConfig()
+    controller: ControllerConfig = ControllerConfig()
+    rl_apid: RlApidConfig = RlApidConfig()
 
     def needle_params(self) -> NeedleParams:
         """The controller's model parameters (nominal tissue, not the plant's)."""
@@ -186,6 +231,8 @@ def _cross_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
             out.append(
                 (f"seeds.depths_mm[{i}]", f"{d} mm is outside the insertion (0, {ins.depth_mm}] mm")
             )
+    if cfg.rl_apid.sigma_min > cfg.rl_apid.sigma_max:
+        out.append(("rl_apid.sigma_min", "must not exceed sigma_max"))
     if any(b <= a for a, b in zip(cfg.seeds.depths_mm, cfg.seeds.depths_mm[1:], strict=False)):
         out.append(("seeds.depths_mm", "depths must increase"))
     return out

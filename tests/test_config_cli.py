@@ -121,3 +121,18 @@ def test_empty_config_is_the_nominal_scenario(
     assert json.loads(capsys.readouterr().out)["tip_deflection_mm"][-1] == pytest.approx(
         3.6035, abs=1e-3
     )
+
+
+def test_bench_controller_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "controller", "--cycles", "2000", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["rl_apid_update_us_p99"] >= out["rl_apid_update_us_p50"] > 0
+    assert out["pid_update_us_p50"] > 0
+
+
+def test_unknown_controller_name_in_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = _write(tmp_path, '[controller]\nname = "rl_apid"\n')
+    assert main(["plan", str(path)]) == 2
+    assert "controller.name: Input should be 'none', 'feedforward'" in capsys.readouterr().err

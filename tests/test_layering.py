@@ -26,6 +26,7 @@ FORBIDDEN = {
 CORE_FILES = [
     *sorted((ROOT / "hilctl" / "core").glob("*.py")),
     ROOT / "firmware_sim" / "needle_fe.py",
+    ROOT / "firmware_sim" / "drive.py",
 ]
 
 

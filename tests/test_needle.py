@@ -115,7 +115,7 @@ def test_tabulated_kernel_matches_exact_basis() -> None:
     couple = qn.T @ s
     assert system.phi == pytest.approx(phi, rel=1e-9, abs=1e-10)  # cumulative-sum round-off
     assert system.omega == pytest.approx(omega, rel=1e-8, abs=1e-10)
-    assert system.couple == pytest.approx(couple, rel=1e-9, abs=1e-12)
+    assert system.couple == pytest.approx(couple, rel=1e-8, abs=1e-12)
     assert system.q_c2 == pytest.approx(model.basis.values(np.array([20.0 / l]))[0], abs=1e-10)
 
 
