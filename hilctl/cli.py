@@ -131,29 +131,19 @@ def cmd_model_insert(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_bench_model(args: argparse.Namespace) -> int:
-    from hilctl.bench import bench_model
+def cmd_bench(args: argparse.Namespace) -> int:
+    from hilctl import bench
     from hilctl.config import HilctlConfig, load_config
 
     cfg = load_config(args.config) if args.config else HilctlConfig()
-    out = bench_model(cfg, solves=args.solves)
+    if args.bench_command == "model":
+        out = bench.bench_model(cfg, solves=args.solves)
+    else:
+        out = bench.bench_controller(cfg, cycles=args.cycles)
     if args.json:
         _print_json(out)
         return 0
-    _table("bench model", ["figure", "value"], [(k, v) for k, v in out.items()])
-    return 0
-
-
-def cmd_bench_controller(args: argparse.Namespace) -> int:
-    from hilctl.bench import bench_controller
-    from hilctl.config import HilctlConfig, load_config
-
-    cfg = load_config(args.config) if args.config else HilctlConfig()
-    out = bench_controller(cfg, cycles=args.cycles)
-    if args.json:
-        _print_json(out)
-        return 0
-    _table("bench controller", ["figure", "value"], [(k, v) for k, v in out.items()])
+    _table(f"bench {args.bench_command}", ["figure", "value"], list(out.items()))
     return 0
 
 
@@ -185,12 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--config", metavar="CONFIG", help="config file (default: nominal values)")
     q.add_argument("--solves", type=int, default=20_000, help="timed solves (default 20000)")
     q.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    q.set_defaults(func=cmd_bench_model)
+    q.set_defaults(func=cmd_bench)
     q = bsub.add_parser("controller", help="per-cycle update cost of PID and RL-APID")
     q.add_argument("--config", metavar="CONFIG", help="config file (default: nominal values)")
     q.add_argument("--cycles", type=int, default=100_000, help="timed cycles (default 100000)")
     q.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    q.set_defaults(func=cmd_bench_controller)
+    q.set_defaults(func=cmd_bench)
     return parser
 
 

@@ -101,15 +101,22 @@ class Feedforward:
         return self.u
 
 
-class VelocityPid:
-    """``pid``: the paper's velocity (I-PD) form with fixed gains (Eq 22)."""
-
-    name = "pid"
+class _FixedGainPid:
+    """Shared construction of the fixed-gain PIDs."""
 
     def __init__(self, gains: PidGains, limits: CommandLimits) -> None:
         self.gains = gains
         self.limits = limits
         self.reset()
+
+    def reset(self) -> None:
+        raise NotImplementedError
+
+
+class VelocityPid(_FixedGainPid):
+    """``pid``: the paper's velocity (I-PD) form with fixed gains (Eq 22)."""
+
+    name = "pid"
 
     def reset(self) -> None:
         self.u = 0.0
@@ -127,16 +134,11 @@ class VelocityPid:
         return self.u
 
 
-class PositionalPid:
+class PositionalPid(_FixedGainPid):
     """``pid-positional``: u = K_c e + I − K_c T_d dy/dt, derivative on measurement, with
     conditional-integration anti-windup (the integral is frozen while u is limited)."""
 
     name = "pid-positional"
-
-    def __init__(self, gains: PidGains, limits: CommandLimits) -> None:
-        self.gains = gains
-        self.limits = limits
-        self.reset()
 
     def reset(self) -> None:
         self.u = 0.0
