@@ -87,3 +87,39 @@ def bench_controller(cfg: HilctlConfig, cycles: int = 100_000) -> dict[str, Any]
         out[f"{key}_update_us_p99"] = float(np.percentile(us, 99))
         out[f"{key}_update_us_max"] = float(us.max())
     return out
+
+
+def bench_fbg(cfg: HilctlConfig, frames: int = 20_000) -> dict[str, Any]:
+    """Throughput of ``hilctl fbg decode``: frames on disk → tip deflections, end to end."""
+    import tempfile
+    from pathlib import Path
+
+    from hilctl.core.fbg import wavelengths_nm
+    from hilctl.core.frames import WavelengthFrame, encode_serial
+    from hilctl.fbg_tools import decode_file
+
+    layout = cfg.fbg.layout()
+    rng = np.random.default_rng(0)
+    g = layout.shape[1]
+    blob = b"".join(
+        encode_serial(
+            WavelengthFrame(
+                k,
+                k * 1_000_000,
+                wavelengths_nm(layout, rng.normal(0, 3e-4, g), rng.normal(0, 3e-5, g), 0.0, 15.0),
+            )
+        )
+        for k in range(frames)
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "frames.bin"
+        path.write_bytes(blob)
+        decode_file(cfg, path, cfg.insertion.depth_mm)  # warm-up
+        t0 = time.perf_counter()
+        result = decode_file(cfg, path, cfg.insertion.depth_mm)
+        wall = time.perf_counter() - t0
+    return {
+        "frames": result["good_frames"],
+        "seconds": wall,
+        "decode_frames_per_s": result["good_frames"] / wall,
+    }

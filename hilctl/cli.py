@@ -13,6 +13,8 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
+
 from hilctl import __version__
 from hilctl.errors import HilctlError
 
@@ -138,12 +140,61 @@ def cmd_bench(args: argparse.Namespace) -> int:
     cfg = load_config(args.config) if args.config else HilctlConfig()
     if args.bench_command == "model":
         out = bench.bench_model(cfg, solves=args.solves)
+    elif args.bench_command == "fbg":
+        out = bench.bench_fbg(cfg, frames=args.frames)
     else:
         out = bench.bench_controller(cfg, cycles=args.cycles)
     if args.json:
         _print_json(out)
         return 0
     _table(f"bench {args.bench_command}", ["figure", "value"], list(out.items()))
+    return 0
+
+
+def cmd_fbg(args: argparse.Namespace) -> int:
+    from hilctl import fbg_tools
+    from hilctl.config import load_config
+
+    cfg = load_config(args.config)
+    if args.fbg_command == "decode":
+        out = fbg_tools.decode_file(cfg, args.frames, args.depth_mm, args.force_n)
+    elif args.fbg_command == "record":
+        out = fbg_tools.record(cfg, args.seconds, args.out)
+    else:
+        curved = [(p, float(kx), float(ky)) for p, kx, ky in (args.curved or [])]
+        out = fbg_tools.calibrate(cfg, args.frames, curved)
+    if args.json:
+        _print_json(out)
+        return 0
+    if args.fbg_command == "decode":
+        tips = out["tip_deflection_mm"]
+        print(
+            f"{out['frames']} frames, {out['good_frames']} good, {out['bad_frames']} bad "
+            f"(CRC {out['bad_crc']}, length {out['bad_length']}, flagged "
+            f"{sum(out['flagged'].values())}), {out['lost_sync']} resynchronisations"
+        )
+        if tips:
+            a = np.asarray(tips)
+            b = np.asarray(out["tip_out_of_plane_mm"])
+            print(
+                f"tip deflection at {args.depth_mm:g} mm: mean {a.mean():+.3f} mm "
+                f"(s.d. {a.std():.3f}), out of plane {b.mean():+.3f} mm"
+            )
+    elif args.fbg_command == "record":
+        print(
+            f"recorded {out['frames']} frames to {out['out']} ({out['timeouts']} timeouts"
+            + (f"; stopped: {out['device_lost']}" if out["device_lost"] else "")
+            + ")"
+        )
+        if out["device_lost"]:
+            return 1
+    else:
+        print("[fbg]\ncenter_wavelengths_nm = [")
+        for row in out["center_wavelengths_nm"]:
+            print("  [" + ", ".join(f"{v:.6f}" for v in row) + "],")
+        print("]")
+        if "calibration_per_mm" in out:
+            print(f"calibration_per_mm = {json.dumps(out['calibration_per_mm'])}")
     return 0
 
 
@@ -176,11 +227,44 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--solves", type=int, default=20_000, help="timed solves (default 20000)")
     q.add_argument("--json", action="store_true", help="one JSON object on stdout")
     q.set_defaults(func=cmd_bench)
+    q = bsub.add_parser("fbg", help="throughput of fbg decode (frames/s)")
+    q.add_argument("--config", metavar="CONFIG", help="config file (default: nominal values)")
+    q.add_argument("--frames", type=int, default=20_000, help="frames decoded (default 20000)")
+    q.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    q.set_defaults(func=cmd_bench)
     q = bsub.add_parser("controller", help="per-cycle update cost of PID and RL-APID")
     q.add_argument("--config", metavar="CONFIG", help="config file (default: nominal values)")
     q.add_argument("--cycles", type=int, default=100_000, help="timed cycles (default 100000)")
     q.add_argument("--json", action="store_true", help="one JSON object on stdout")
     q.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("fbg", help="FBG frames: decode, record, calibrate")
+    fsub = p.add_subparsers(dest="fbg_command", required=True, metavar="ACTION")
+    q = fsub.add_parser("decode", help="tip deflection of recorded frames at one depth")
+    q.add_argument("frames", metavar="FRAMES", help="recorded serial frames")
+    q.add_argument("--config", required=True, metavar="CONFIG")
+    q.add_argument("--depth-mm", type=float, required=True, help="insertion depth (mm)")
+    q.add_argument("--force-n", type=float, default=0.0, help="corrective force (N)")
+    q.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    q.set_defaults(func=cmd_fbg)
+    q = fsub.add_parser("record", help="record frames from the configured demodulator")
+    q.add_argument("out", metavar="OUT")
+    q.add_argument("--config", required=True, metavar="CONFIG")
+    q.add_argument("--seconds", type=float, required=True)
+    q.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    q.set_defaults(func=cmd_fbg)
+    q = fsub.add_parser("calibrate", help="λ0 from frames at rest (+ a matrix from curved sets)")
+    q.add_argument("frames", metavar="REST_FRAMES")
+    q.add_argument("--config", required=True, metavar="CONFIG")
+    q.add_argument(
+        "--curved",
+        nargs=3,
+        action="append",
+        metavar=("FRAMES", "KX", "KY"),
+        help="frames at a known curvature (1/mm), repeatable",
+    )
+    q.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    q.set_defaults(func=cmd_fbg)
     return parser
 
 

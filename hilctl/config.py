@@ -16,8 +16,10 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from hilctl.core.fbg import FbgLayout
 from hilctl.core.needle import ForceProfile, NeedleParams, flexural_rigidity_n_mm2
 from hilctl.errors import ConfigError
 
@@ -148,6 +150,48 @@ class RlApidConfig(_Section):
     gain_min_factor: float = Field(0.25, ge=0, le=1)
 
 
+class FbgConfig(_Section):
+    """[fbg]: the sensor needle's gratings (spec §4). Same λ₀ in every fibre at a position
+    makes the temperature common mode cancel exactly."""
+
+    fibre_radius_mm: float = Field(0.25, gt=0)
+    fibre_angles_deg: list[float] = Field(default_factory=lambda: [0.0, 120.0, 240.0])
+    grating_positions_from_tip_mm: list[float] = Field(
+        default_factory=lambda: [10.0, 30.0, 50.0, 70.0, 90.0, 110.0]
+    )
+    center_wavelengths_nm: list[list[float]] = Field(
+        default_factory=lambda: [[1530.0, 1535.0, 1540.0, 1545.0, 1550.0, 1555.0]] * 3
+    )
+    photoelastic_coefficient: float = Field(0.22, ge=0, lt=1)
+    temperature_sensitivity_pm_per_k: float = 10.0
+    band_nm: float = Field(2.5, gt=0)
+    calibration_per_mm: list[list[list[float]]] | None = None
+
+    def layout(self) -> FbgLayout:
+        return FbgLayout(
+            self.fibre_radius_mm,
+            tuple(self.fibre_angles_deg),
+            tuple(self.grating_positions_from_tip_mm),
+            np.asarray(self.center_wavelengths_nm, dtype=np.float64),
+            self.photoelastic_coefficient,
+            self.temperature_sensitivity_pm_per_k,
+        )
+
+
+class DemodulatorConfig(_Section):
+    """[demodulator]: which interrogator adapter and how to reach it."""
+
+    kind: Literal["serial", "hyperion", "replay"] = "serial"
+    port: str = "/dev/ttyUSB0"
+    baud: int = Field(921_600, gt=0)
+    host: str = "127.0.0.1"
+    tcp_port: int = Field(51972, ge=1, le=65535)
+    hyperion_channels: int = Field(4, ge=1, le=64)
+    replay_path: str = ""
+    replay_rate_hz: float = Field(0.0, ge=0)  # 0: at the recorded timestamps
+    timeout_ms: float = Field(100.0, gt=0)
+
+
 class HilctlConfig(_Section):
     """The whole file. Sections may be left out; each defaults to the nominal values."""
 
@@ -163,6 +207,8 @@ class HilctlConfig(_Section):
     drive: DriveConfig = DriveConfig()
     controller: ControllerConfig = ControllerConfig()
     rl_apid: RlApidConfig = RlApidConfig()
+    fbg: FbgConfig = FbgConfig()
+    demodulator: DemodulatorConfig = DemodulatorConfig()
 
     def needle_params(self) -> NeedleParams:
         """The controller's model parameters (nominal tissue, not the plant's)."""
@@ -231,6 +277,24 @@ def _cross_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
             out.append(
                 (f"seeds.depths_mm[{i}]", f"{d} mm is outside the insertion (0, {ins.depth_mm}] mm")
             )
+    f = cfg.fbg
+    n_fib, n_gr = len(f.fibre_angles_deg), len(f.grating_positions_from_tip_mm)
+    if n_fib < 3:
+        msg = f"{n_fib} fibres: at least 3 are needed to separate bending from the common mode"
+        out.append(("fbg.fibre_angles_deg", msg))
+    if len(f.center_wavelengths_nm) != n_fib or any(
+        len(row) != n_gr for row in f.center_wavelengths_nm
+    ):
+        msg = f"needs {n_fib} lists (one per fibre) of {n_gr} values (one per grating)"
+        out.append(("fbg.center_wavelengths_nm", msg))
+    elif f.calibration_per_mm is not None and np.asarray(f.calibration_per_mm).shape != (
+        n_gr,
+        2,
+        n_fib,
+    ):
+        out.append(("fbg.calibration_per_mm", f"needs shape {n_gr} × 2 × {n_fib}"))
+    if cfg.demodulator.kind == "replay" and not cfg.demodulator.replay_path:
+        out.append(("demodulator.replay_path", 'is needed when kind = "replay"'))
     if cfg.rl_apid.sigma_min > cfg.rl_apid.sigma_max:
         out.append(("rl_apid.sigma_min", "must not exceed sigma_max"))
     if any(b <= a for a, b in zip(cfg.seeds.depths_mm, cfg.seeds.depths_mm[1:], strict=False)):

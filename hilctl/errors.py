@@ -36,3 +36,7 @@ class SafetyStop(HilctlError):
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
         self.reason = reason
+
+
+class DeviceLostError(HilctlError):
+    """A device vanished (port closed, peer gone, end of a recording). Reconnect explicitly."""

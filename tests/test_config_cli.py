@@ -136,3 +136,33 @@ def test_unknown_controller_name_in_config(
     path = _write(tmp_path, '[controller]\nname = "rl_apid"\n')
     assert main(["plan", str(path)]) == 2
     assert "controller.name: Input should be 'none', 'feedforward'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (
+            "[fbg]\nfibre_angles_deg = [0.0, 180.0]\ncenter_wavelengths_nm = [[1530.0]] \n"
+            "grating_positions_from_tip_mm = [10.0]\n",
+            "fbg.fibre_angles_deg: 2 fibres",
+        ),
+        (
+            "[fbg]\ncenter_wavelengths_nm = [[1530.0, 1535.0]]\n",
+            "fbg.center_wavelengths_nm: needs 3 lists",
+        ),
+        ('[demodulator]\nkind = "replay"\n', "demodulator.replay_path: is needed"),
+        ('[demodulator]\nkind = "usb"\n', "demodulator.kind: Input should be 'serial'"),
+    ],
+)
+def test_bad_fbg_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, message: str
+) -> None:
+    path = _write(tmp_path, text)
+    assert main(["fbg", "decode", "x.bin", "--config", str(path), "--depth-mm", "10"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+
+
+def test_bench_fbg_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "fbg", "--frames", "500", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["decode_frames_per_s"] > 0

@@ -1,0 +1,219 @@
+"""The simulator's FBG demodulator (spec §3, §4).
+
+:class:`FbgEmulator` is the numerical part: from the true curvature at each grating it makes
+the wavelengths a real interrogator would report, with white noise (pm RMS), a common-mode
+temperature drift (default 15 K over the first minute: body against room temperature,
+~150 pm) and, when configured, dropped, late and corrupt frames.
+
+:class:`PtySerialServer` speaks the serial frame on a pseudo-terminal pair (the client opens
+``port_name`` with pyserial) and :class:`HyperionServer` the Hyperion peak stream on loopback
+TCP. Both send frames from a source callable at a fixed rate in a thread; ``close()`` makes
+the device vanish for the client (EIO on the pty, connection closed on TCP).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import threading
+import time
+import tty
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from hilctl.core.fbg import FbgLayout, wavelengths_nm
+from hilctl.core.frames import PeakMessage, WavelengthFrame, encode_hyperion, encode_serial
+
+
+@dataclass(frozen=True)
+class EmulatorParams:
+    """How the emulated interrogator misbehaves (all off except noise and drift)."""
+
+    noise_pm: float = 1.0
+    drift_k: float = 15.0
+    drift_duration_s: float = 60.0  # linear ramp to drift_k; 0 = a step at t = 0
+    axial_strain: float = 0.0
+    drop_rate: float = 0.0
+    late_rate: float = 0.0
+    late_frames: int = 3  # a late frame arrives this many frames later
+    corrupt_rate: float = 0.0
+    nan_rate: float = 0.0
+
+
+class FbgEmulator:
+    """Wavelength frames from true curvatures. Deterministic for a seed."""
+
+    def __init__(self, layout: FbgLayout, params: EmulatorParams, seed: int = 0) -> None:
+        self.layout = layout
+        self.params = params
+        self.rng = np.random.default_rng(seed)
+        self.sequence = 0
+        self._late: list[tuple[int, WavelengthFrame]] = []
+
+    def temperature_k(self, t_s: float) -> float:
+        p = self.params
+        if p.drift_duration_s <= 0:
+            return p.drift_k
+        return p.drift_k * min(max(t_s / p.drift_duration_s, 0.0), 1.0)
+
+    def frames(self, t_s: float, kappa_x: np.ndarray, kappa_y: np.ndarray) -> list[WavelengthFrame]:
+        """The frames the interrogator emits at ``t_s``: usually one, none when this one is
+        dropped or held back, two when a late one is released with it."""
+        p = self.params
+        self.sequence += 1
+        wl = wavelengths_nm(self.layout, kappa_x, kappa_y, p.axial_strain, self.temperature_k(t_s))
+        if p.noise_pm:
+            wl = wl + self.rng.normal(0.0, p.noise_pm * 1e-3, wl.shape)
+        if p.nan_rate and self.rng.random() < p.nan_rate:
+            wl = wl.copy()
+            wl[self.rng.integers(wl.shape[0]), self.rng.integers(wl.shape[1])] = np.nan
+        frame = WavelengthFrame(self.sequence, round(t_s * 1e9), wl)
+        out = [f for due, f in self._late if due <= self.sequence]
+        self._late = [(due, f) for due, f in self._late if due > self.sequence]
+        u = self.rng.random()
+        if u < p.drop_rate:
+            return out
+        if u < p.drop_rate + p.late_rate:
+            self._late.append((self.sequence + p.late_frames, frame))
+            return out
+        return [*out, frame]
+
+    def encode(self, frame: WavelengthFrame) -> bytes:
+        """The serial bytes of ``frame``, with one byte flipped at ``corrupt_rate``."""
+        data = encode_serial(frame)
+        if self.params.corrupt_rate and self.rng.random() < self.params.corrupt_rate:
+            b = bytearray(data)
+            i = int(self.rng.integers(4, len(b)))
+            b[i] ^= 0xFF
+            data = bytes(b)
+        return data
+
+
+FrameSource = Callable[[], list[WavelengthFrame]]
+
+
+class _Streamer:
+    def __init__(self, rate_hz: float) -> None:
+        self.period_s = 1.0 / rate_hz
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _loop(self, send: Callable[[], bool]) -> None:
+        due = time.monotonic()
+        while not self._stop.is_set():
+            if not send():
+                return
+            due += self.period_s
+            delay = due - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+
+    def _start(self, send: Callable[[], bool]) -> None:
+        self._thread = threading.Thread(target=self._loop, args=(send,), daemon=True)
+        self._thread.start()
+
+    def _join(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+
+
+class PtySerialServer(_Streamer):
+    """The serial demodulator on a pty pair; the client opens :attr:`port_name`."""
+
+    def __init__(
+        self,
+        source: FrameSource,
+        rate_hz: float = 1000.0,
+        encode: Callable[[WavelengthFrame], bytes] = encode_serial,
+    ) -> None:
+        super().__init__(rate_hz)
+        self.master_fd, self._slave_fd = os.openpty()
+        tty.setraw(self._slave_fd)  # no line discipline: bytes pass unchanged
+        self.port_name = os.ttyname(self._slave_fd)
+        self.source, self.encode = source, encode
+        self._closed = False
+
+    def start(self) -> PtySerialServer:
+        self._start(self._send)
+        return self
+
+    def _send(self) -> bool:
+        try:
+            for frame in self.source():
+                os.write(self.master_fd, self.encode(frame))
+        except OSError:
+            return False
+        return True
+
+    def write(self, data: bytes) -> None:
+        os.write(self.master_fd, data)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._join()
+        for fd in (self.master_fd, self._slave_fd):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+class HyperionServer(_Streamer):
+    """A Hyperion-compatible peak stream on 127.0.0.1 (``port`` 0 picks a free one)."""
+
+    def __init__(
+        self,
+        source: FrameSource,
+        rate_hz: float = 1000.0,
+        port: int = 0,
+        channels: int = 4,
+        serial_number: int = 1234,
+    ) -> None:
+        super().__init__(rate_hz)
+        self.source, self.channels, self.serial_number = source, channels, serial_number
+        self._listener = socket.create_server(("127.0.0.1", port))
+        self.port = self._listener.getsockname()[1]
+        self._client: socket.socket | None = None
+        self._closed = False
+
+    def start(self) -> HyperionServer:
+        self._start(self._send)
+        return self
+
+    def _send(self) -> bool:
+        if self._client is None:
+            self._listener.settimeout(self.period_s)
+            try:
+                self._client, _ = self._listener.accept()
+            except TimeoutError:
+                return True
+            except OSError:
+                return False
+            self._client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        try:
+            for frame in self.source():
+                peaks = tuple(
+                    frame.wavelengths_nm[ch] if ch < frame.channels else np.empty(0)
+                    for ch in range(self.channels)
+                )
+                msg = PeakMessage(self.serial_number, frame.timestamp_ns, peaks)
+                self._client.sendall(encode_hyperion(msg))
+        except OSError:
+            self._client.close()
+            self._client = None
+        return True
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._join()
+        if self._client is not None:
+            with contextlib.suppress(OSError):
+                self._client.shutdown(socket.SHUT_RDWR)
+            self._client.close()
+        self._listener.close()
