@@ -55,11 +55,12 @@ class LinearDrive:
         setpoint_mm: float,
         needle_at_c2_mm: float | None = None,
         needle_compliance_mm_per_n: float = 0.0,
+        needle_offset_mm: float = 0.0,
     ) -> float:
         """Advance one tick; returns the load-cell reading in N.
 
-        Give ``needle_at_c2_mm`` (from the plant's needle) or, standing alone, the needle's
-        compliance at c2.
+        The needle at c2 is either given (``needle_at_c2_mm``) or affine in the force,
+        w = offset + compliance·F, solved together with the contact in closed form.
         """
         p = self.p
         sp = min(max(setpoint_mm, -p.travel_mm), p.travel_mm)
@@ -74,7 +75,9 @@ class LinearDrive:
         self.position_mm = min(max(self.position_mm + speed * dt, -p.travel_mm), p.travel_mm)
         kc = p.contact_stiffness_n_per_mm
         if needle_at_c2_mm is None:
-            self.force_n = kc * self.position_mm / (1.0 + kc * needle_compliance_mm_per_n)
+            self.force_n = (
+                kc * (self.position_mm - needle_offset_mm) / (1.0 + kc * needle_compliance_mm_per_n)
+            )
         else:
             self.force_n = kc * (self.position_mm - needle_at_c2_mm)
         noise = self.rng.normal(0.0, p.load_cell_noise_n) if p.load_cell_noise_n else 0.0

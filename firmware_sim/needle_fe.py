@@ -134,6 +134,14 @@ class FESolution:
         dofs = np.stack([self.w_mm[e], self.theta[e], self.w_mm[e + 1], self.theta[e + 1]], -1)
         return np.where(z < 0.0, 0.0, np.sum(b * dofs, axis=-1))
 
+    def curvature_ends(self) -> tuple[FloatArray, FloatArray]:
+        """w'' at the start and at the end of each element (it is linear in between)."""
+        h = np.diff(self.z_mm)
+        dofs = np.stack([self.w_mm[:-1], self.theta[:-1], self.w_mm[1:], self.theta[1:]], -1)
+        left = np.sum(_hermite_dd(np.zeros_like(h), h) * dofs, axis=-1)
+        right = np.sum(_hermite_dd(np.ones_like(h), h) * dofs, axis=-1)
+        return left, right
+
     def _locate(
         self, z_mm: FloatArray | float
     ) -> tuple[FloatArray, NDArray[np.intp], FloatArray, FloatArray]:

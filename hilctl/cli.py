@@ -198,6 +198,42 @@ def cmd_fbg(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from hilctl.config import load_config
+    from hilctl.simulate import simulate
+
+    cfg = load_config(args.config)
+    out = simulate(cfg, args.controller, args.seed)
+    if args.json:
+        _print_json(
+            {
+                k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+                for k, v in out.items()
+            }
+        )
+        return 0 if not out["faults"] else 1
+    seeds = ", ".join(f"{e:.2f}" for e in out["seed_errors_mm"])
+    print(
+        f"{out['controller']}, seed {out['seed']}: {out['cycles']} cycles, final depth "
+        f"{out['depth_final_mm']:.2f} mm, state {out['state']} ({out['wall_s']:.1f} s)"
+    )
+    print(
+        f"true tip at the end {out['tip_deflection_final_mm']:+.3f} mm; estimate RMS error "
+        f"{out['tip_estimate_rms_error_mm']:.3f} mm; tracking RMS against the plan "
+        f"{out['tip_tracking_rms_mm']:.3f} mm"
+    )
+    print(f"seed errors (mm): {seeds or 'none placed'}")
+    print(
+        f"force: overshoot {out['force_overshoot_pct']:.1f} %, tracking RMS "
+        f"{out['force_tracking_rms_n']:.3f} N, command total variation "
+        f"{out['command_total_variation']:.1f} mm"
+    )
+    if out["faults"]:
+        print("faults: " + "; ".join(out["faults"]))
+        return 1
+    return 0
+
+
 # ------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -237,6 +273,17 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--cycles", type=int, default=100_000, help="timed cycles (default 100000)")
     q.add_argument("--json", action="store_true", help="one JSON object on stdout")
     q.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("simulate", help="one closed-loop insertion against firmware_sim")
+    p.add_argument("config", metavar="CONFIG")
+    p.add_argument(
+        "--controller",
+        choices=["none", "feedforward", "pid", "pid-positional", "rl-apid"],
+        help="default: [controller] name",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("fbg", help="FBG frames: decode, record, calibrate")
     fsub = p.add_subparsers(dest="fbg_command", required=True, metavar="ACTION")

@@ -192,6 +192,46 @@ class DemodulatorConfig(_Section):
     timeout_ms: float = Field(100.0, gt=0)
 
 
+class CanConfig(_Section):
+    """[can]: the bus (spec §5). Empty channel: vcan0 / the ff11 group / "hilctl"."""
+
+    interface: Literal["socketcan", "udp_multicast", "virtual"] = "virtual"
+    channel: str = ""
+    bitrate: int = Field(1_000_000, gt=0)
+    udp_port: int = Field(43113, ge=1, le=65535)
+    status_timeout_ms: float = Field(20.0, gt=0)
+
+
+class LoopConfig(_Section):
+    """[loop]: the intraoperative loop and its supervisor (hilctl/loop.py)."""
+
+    lookahead_mm: float = Field(0.5, gt=0)
+    replan_mm: float = Field(1.0, gt=0)
+    replan_force_fraction: float = Field(0.95, gt=0, le=1)
+    replan_regularization_mm2_per_n2: float = Field(1e-3, ge=0)
+    final_tip_weight: float = Field(10.0, ge=0)
+    cut_path_spacing_mm: float = Field(0.25, gt=0)
+    fbg_silence_cycles: int = Field(10, ge=1)
+    fbg_bad_frames_to_stop: int = Field(1, ge=1)
+    force_margin_n: float = Field(1.0, ge=0)
+    depth_margin_mm: float = Field(1.0, ge=0)
+    watchdog_ms: float = Field(20.0, gt=0)  # firmware_sim's drive watchdog
+
+
+class ScenarioConfig(_Section):
+    """[scenario]: the simulated end effector's behaviour beyond [plant] (firmware_sim)."""
+
+    cutting_force_variation: float = Field(0.1, ge=0, lt=1)
+    cutting_force_noise_n: float = Field(0.01, ge=0)
+    fe_step_mm: float = Field(0.25, gt=0)
+    fbg_noise_pm: float = Field(1.0, ge=0)
+    fbg_drift_k: float = 15.0
+    fbg_drift_duration_s: float = Field(60.0, ge=0)
+    fbg_drop_rate: float = Field(0.0, ge=0, le=1)
+    fbg_late_rate: float = Field(0.0, ge=0, le=1)
+    fbg_nan_rate: float = Field(0.0, ge=0, le=1)
+
+
 class HilctlConfig(_Section):
     """The whole file. Sections may be left out; each defaults to the nominal values."""
 
@@ -209,6 +249,9 @@ class HilctlConfig(_Section):
     rl_apid: RlApidConfig = RlApidConfig()
     fbg: FbgConfig = FbgConfig()
     demodulator: DemodulatorConfig = DemodulatorConfig()
+    can: CanConfig = CanConfig()
+    loop: LoopConfig = LoopConfig()
+    scenario: ScenarioConfig = ScenarioConfig()
 
     def needle_params(self) -> NeedleParams:
         """The controller's model parameters (nominal tissue, not the plant's)."""

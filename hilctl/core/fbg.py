@@ -30,6 +30,8 @@ FloatArray = NDArray[np.float64]
 
 #: Highest power of (z − l0) in the tissue part of the curvature model.
 TISSUE_ORDER = 4
+#: Free-length resolution of the cached tip weights (mm).
+WEIGHT_QUANTUM_MM = 0.05
 #: Weight of the κ(l) = 0 row against a grating row.
 _TIP_ROW_WEIGHT = 1e3
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(64)
@@ -108,6 +110,8 @@ def frame_fault(wavelengths_nm: FloatArray, layout: FbgLayout, band_nm: float) -
     wl = np.asarray(wavelengths_nm)
     if wl.shape != layout.shape:
         return f"shape {wl.shape} is not the layout's {layout.shape}"
+    if float(np.max(np.abs(wl - layout.center_wavelengths_nm))) <= band_nm:
+        return ""  # the common case in one pass (NaN compares False and falls through)
     if not np.all(np.isfinite(wl)):
         return "non-finite wavelength"
     if np.any(wl <= 0.0):
@@ -169,11 +173,14 @@ class TipEstimator:
     def weights(self, free_length_mm: float) -> tuple[NDArray[np.bool_], FloatArray, float]:
         """(mask of gratings in front of the guide, tip weight per grating κ, tip per N of
         corrective force) at free length l: tip = w·κ[mask] + f·F."""
-        key = round(free_length_mm, 9)
+        # Quantised to 50 µm (tip effect ≤ 1 µm): the weights change smoothly with l, and a
+        # control loop asks
+        # for a new l every cycle.
+        key = round(free_length_mm / WEIGHT_QUANTUM_MM)
         hit = self._cache.get(key)
         if hit is not None:
             return hit
-        l = free_length_mm
+        l = key * WEIGHT_QUANTUM_MM
         z = l - self.positions
         mask = z > 0.0
         zs = z[mask]

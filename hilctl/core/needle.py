@@ -383,6 +383,37 @@ def depth_grid(depth_mm: float, step_mm: float) -> FloatArray:
     return np.asarray(np.linspace(0.0, depth_mm, n + 1)[1:])
 
 
+def insert_from(
+    model: RitzModel,
+    cut_path: CutPath,
+    from_depth_mm: float,
+    to_depth_mm: float,
+    step_mm: float,
+    profile: ForceProfile,
+    at_depths_mm: FloatArray,
+) -> FloatArray:
+    """Continue an insertion from a measured state: the cut path so far (not modified) and
+    the depth reached; returns the tip deflection at ``at_depths_mm`` (interpolated between
+    steps; depths before ``from_depth_mm`` give the cut path's last tip)."""
+    l0 = model.params.guide_to_tissue_mm
+    cut = cut_path.copy()
+    span = to_depth_mm - from_depth_mm
+    n = max(1, math.ceil(span / step_mm - 1e-9)) if span > 0 else 0
+    depths = [from_depth_mm]
+    tips = [cut.last[1]]
+    prev = from_depth_mm
+    for k in range(1, n + 1):
+        d = from_depth_mm + span * k / n
+        system = model.system(l0 + d, cut)
+        tip = float(model.solve_forward(system, profile.mean_over(prev, d)).sum())
+        if l0 + d > cut.last[0]:
+            cut.append(l0 + d, tip)
+        depths.append(d)
+        tips.append(tip)
+        prev = d
+    return np.asarray(np.interp(at_depths_mm, depths, tips))
+
+
 def insert(
     model: RitzModel,
     depth_mm: float,

@@ -1,0 +1,201 @@
+"""The firmware_sim CAN node: the end effector behind the protocol of the DBC (spec §3, §5).
+
+It consumes DriveCommand, StageCommand, EmergencyStop and (lockstep) Sync; it produces
+DriveStatus and StageStatus every tick, its heartbeat every ``HEARTBEAT_TICKS`` ticks, and
+FBG frames through ``fbg_sink`` (an in-memory queue, a pty or a TCP server).
+
+Its own safety, independent of hilctl's: no valid DriveCommand for ``watchdog_ms`` → the
+drive ramps its setpoint to zero at ``RAMP_MM_S``, latches COMM_TIMEOUT and stays disabled
+until a command with Enable = 0 clears it. An EmergencyStop disables the drive (ramp to zero)
+and stops the stage; it latches ESTOP the same way.
+
+Clock: ``lockstep`` advances one 1 ms tick per Sync frame (a whole session runs faster than
+real time and reproducibly from its seed); otherwise :meth:`run_realtime` ticks at 1 kHz.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+
+from firmware_sim.plant import EndEffectorPlant
+from hilctl.can_protocol import Codec, DriveFault, DriveState
+from hilctl.core.frames import WavelengthFrame
+
+HEARTBEAT_TICKS = 100
+#: Speed at which the setpoint returns to zero on a watchdog or e-stop (mm/s).
+RAMP_MM_S = 20.0
+_CONSUMED = frozenset({"DriveCommand", "StageCommand", "EmergencyStop", "Sync"})
+
+
+@dataclass
+class NodeStats:
+    ticks: int = 0
+    commands: int = 0
+    watchdog_trips: int = 0
+    estops: int = 0
+    first_zero_after_fault_tick: int | None = None  # when the ramp reached zero
+
+
+class SimNode:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        plant: EndEffectorPlant,
+        fbg_sink: Callable[[WavelengthFrame], None],
+        watchdog_ms: float = 20.0,
+        lockstep: bool = True,
+        codec: Codec | None = None,
+    ) -> None:
+        self.bus = bus
+        self.plant = plant
+        self.fbg_sink = fbg_sink
+        self.lockstep = lockstep
+        self.codec = codec or Codec.load()
+        self.watchdog_ticks = max(1, round(watchdog_ms / (plant.p.tick_s * 1000.0)))
+        self.stats = NodeStats()
+        self.enabled = False
+        self.faults = DriveFault(0)
+        self.commanded_mm = 0.0
+        self._since_command = 0
+        self._closed = False
+
+    # ------------------------------------------------------------------ receive
+    def poll(self, timeout_s: float = 0.0) -> int:
+        """Handle every frame waiting (up to ``timeout_s`` for the first); returns the number
+        of ticks done (lockstep: one per Sync)."""
+        ticks = 0
+        frame = self.bus.recv(timeout_s)
+        while frame is not None:
+            ticks += self._handle(frame)
+            frame = self.bus.recv(0.0)
+        return ticks
+
+    def _handle(self, frame: can.Message) -> int:
+        try:
+            name = self.codec.db.get_message_by_frame_id(frame.arbitration_id).name
+        except KeyError:
+            name = ""
+        if name and name not in _CONSUMED:
+            return 0  # someone else's frame (or our own, looped back)
+        decoded = self.codec.receive(frame)
+        if decoded is None:
+            return 0
+        name, s = decoded
+        if name == "DriveCommand":
+            self.stats.commands += 1
+            self._since_command = 0
+            if not s["Enable"]:
+                self.enabled = False
+                self.faults = DriveFault(0)  # an explicit disable clears latched faults
+                self.commanded_mm = 0.0
+            elif not self.faults:
+                self.enabled = True
+                self.commanded_mm = float(s["SetpointMm"])
+        elif name == "StageCommand":
+            p = self.plant
+            p.stage_enabled = bool(s["Enable"]) and not (self.faults & DriveFault.ESTOP)
+            p.speed_mm_s = float(s["SpeedMmS"])
+            p.target_depth_mm = float(s["TargetDepthMm"])
+        elif name == "EmergencyStop":
+            self.stats.estops += 1
+            self._fault(DriveFault.ESTOP)
+            self.plant.stage_enabled = False
+        elif name == "Sync" and self.lockstep:
+            self.tick()
+            return 1
+        return 0
+
+    def _fault(self, fault: DriveFault) -> None:
+        if not self.faults:
+            self.stats.first_zero_after_fault_tick = None
+        self.faults |= fault
+        self.enabled = False
+
+    # ------------------------------------------------------------------ tick
+    def tick(self) -> None:
+        p = self.plant
+        self.stats.ticks += 1
+        self._since_command += 1
+        if self.enabled and self._since_command > self.watchdog_ticks:
+            self.stats.watchdog_trips += 1
+            self._fault(DriveFault.COMM_TIMEOUT)
+        if self.enabled:
+            p.drive_setpoint_mm = self.commanded_mm
+        else:  # ramp to zero force
+            step = RAMP_MM_S * p.p.tick_s
+            sp = p.drive_setpoint_mm
+            p.drive_setpoint_mm = 0.0 if abs(sp) <= step else sp - step * (1 if sp > 0 else -1)
+            if (
+                p.drive_setpoint_mm == 0.0
+                and self.faults
+                and self.stats.first_zero_after_fault_tick is None
+            ):
+                self.stats.first_zero_after_fault_tick = self.stats.ticks
+        for frame in p.tick():
+            self.fbg_sink(frame)
+        state = (
+            DriveState.FAULT
+            if self.faults
+            else DriveState.ENABLED
+            if self.enabled
+            else DriveState.RAMPING
+            if p.drive_setpoint_mm
+            else DriveState.DISABLED
+        )
+        self._send(
+            "DriveStatus",
+            {
+                "State": int(state),
+                "Faults": int(self.faults),
+                "ForceN": _clip(p.load_cell_n, 32.0),
+                "PositionMm": _clip(p.drive.position_mm, 80.0),
+            },
+        )
+        stage_state = (
+            3
+            if self.faults & DriveFault.ESTOP
+            else 2
+            if p.depth_mm >= p.target_depth_mm > 0
+            else 1
+            if p.stage_enabled
+            else 0
+        )
+        self._send(
+            "StageStatus",
+            {
+                "State": stage_state,
+                "DepthMm": _clip(p.depth_mm, 160.0),
+                "SpeedMmS": p.speed_mm_s if p.stage_enabled else 0.0,
+            },
+        )
+        if self.stats.ticks % HEARTBEAT_TICKS == 0:
+            self._send("HeartbeatFwsim", {"State": int(state)})
+
+    def _send(self, name: str, signals: dict[str, float]) -> None:
+        # A failed send is not retried: the controller's status watchdog sees the silence.
+        with contextlib.suppress(can.CanError):
+            self.bus.send(self.codec.encode(name, signals))
+
+    def run_realtime(self, stop: Callable[[], bool], tick_hz: float = 1000.0) -> None:
+        """Tick at ``tick_hz`` on the monotonic clock, handling frames in between."""
+        period = 1.0 / tick_hz
+        due = time.monotonic()
+        while not stop():
+            self.poll(max(0.0, due - time.monotonic()))
+            if time.monotonic() >= due:
+                self.tick()
+                due += period
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self.bus.shutdown()
+
+
+def _clip(v: float, limit: float) -> float:
+    return min(max(v, -limit + 1e-3), limit - 1e-3)

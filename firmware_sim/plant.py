@@ -1,0 +1,143 @@
+"""The end effector as one numerical plant (spec §3): insertion stage, corrective-force drive,
+the FE needle in the scenario's true tissue, and the FBG demodulator emulator. No I/O.
+
+One :meth:`EndEffectorPlant.tick` is 1 ms. The FE needle is re-solved each ``fe_step_mm`` of
+depth with the mean corrective force of the ticks in that step (which is what cut the path);
+between steps the needle is linear in the corrective force, so each step solves for F = 0
+and F = 1 and every tick superposes them, including the drive's contact at c2.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_sim.demodulator import EmulatorParams, FbgEmulator
+from firmware_sim.drive import DriveParams, LinearDrive
+from firmware_sim.needle_fe import FENeedle, FESolution, LayeredTissue
+from hilctl.core.fbg import FbgLayout
+from hilctl.core.frames import WavelengthFrame
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """The scenario's truth (``[plant]`` and friends)."""
+
+    flexural_rigidity_n_mm2: float
+    guide_to_tissue_mm: float
+    guide_to_force_mm: float
+    tissue: LayeredTissue
+    cutting_force_n: float
+    cutting_force_variation: float = 0.1  # relative amplitude along depth
+    cutting_force_noise_n: float = 0.01  # per FE step
+    max_depth_mm: float = 160.0
+    fe_step_mm: float = 0.25
+    tick_s: float = 0.001
+    drive: DriveParams = field(default_factory=DriveParams)
+    fbg: EmulatorParams = field(default_factory=EmulatorParams)
+
+
+class EndEffectorPlant:
+    def __init__(self, params: PlantParams, layout: FbgLayout, seed: int = 0) -> None:
+        self.p = params
+        self.rng = np.random.default_rng(seed)
+        self.layout = layout
+        self.drive = LinearDrive(params.drive, seed=seed + 1)
+        self.fbg = FbgEmulator(layout, params.fbg, seed=seed + 2)
+        self.needle = FENeedle(
+            params.flexural_rigidity_n_mm2,
+            params.guide_to_tissue_mm,
+            params.guide_to_force_mm,
+            params.tissue,
+            extra_nodes_mm=params.tissue.boundaries_mm(),
+        )
+        self._positions = np.asarray(layout.grating_positions_from_tip_mm)
+        self.time_s = 0.0
+        self.depth_mm = 0.0
+        self.speed_mm_s = 0.0
+        self.target_depth_mm = 0.0
+        self.stage_enabled = False
+        self.drive_setpoint_mm = 0.0
+        self.force_n = 0.0
+        self.load_cell_n = 0.0
+        self._force_sum = 0.0
+        self._force_ticks = 0
+        self._next_step_mm = params.fe_step_mm
+        self._phase = self.rng.uniform(0, 2 * math.pi)
+        self._base: FESolution
+        self._unit: FESolution
+        self._solve_pair()
+
+    # ------------------------------------------------------------------ needle
+    def cutting_force_n(self, depth_mm: float) -> float:
+        p = self.p
+        wave = 1.0 + p.cutting_force_variation * math.sin(
+            2 * math.pi * depth_mm / 23.0 + self._phase
+        )
+        return p.cutting_force_n * wave + float(self.rng.normal(0.0, p.cutting_force_noise_n))
+
+    def _solve_pair(self) -> None:
+        l = self.p.guide_to_tissue_mm + self._next_step_mm
+        fc = self.cutting_force_n(self._next_step_mm)
+        self._fc = fc
+        self._base = self.needle.solve(l, 0.0, fc)
+        one = self.needle.solve(l, 1.0, fc)
+        self._unit = FESolution(one.z_mm, one.w_mm - self._base.w_mm, one.theta - self._base.theta)
+        c2 = np.array([self.p.guide_to_force_mm])
+        self._c2_base = float(self._base.deflection(c2)[0])
+        self._c2_unit = float(self._unit.deflection(c2)[0])
+        # Curvature is linear within an element: tabulate both ends for base and unit once.
+        bl, br = self._base.curvature_ends()
+        ul, ur = self._unit.curvature_ends()
+        self._kz = self._base.z_mm
+        self._k_left = np.stack([bl, ul])
+        self._k_slope = np.stack([br - bl, ur - ul])
+        self._tip_base, self._tip_unit = self._base.tip_mm, self._unit.tip_mm
+
+    def _advance_needle(self) -> None:
+        while self.depth_mm >= self._next_step_mm - 1e-12:
+            mean_force = self._force_sum / max(self._force_ticks, 1)
+            l = self.p.guide_to_tissue_mm + self._next_step_mm
+            self.needle.step(l, mean_force, self._fc)
+            self._force_sum, self._force_ticks = 0.0, 0
+            self._next_step_mm += self.p.fe_step_mm
+            self._solve_pair()
+
+    @property
+    def free_length_mm(self) -> float:
+        return self.p.guide_to_tissue_mm + self.depth_mm
+
+    def true_tip_mm(self) -> float:
+        """The needle tip now (base + force · unit at the current step's end)."""
+        return self._tip_base + self.force_n * self._tip_unit
+
+    def true_curvature(self, z_mm: np.ndarray) -> np.ndarray:
+        """κ(z) now; zero behind the guide."""
+        zc = np.clip(z_mm, 0.0, self._kz[-1])
+        e = np.clip(np.searchsorted(self._kz, zc, side="right") - 1, 0, self._kz.size - 2)
+        s = (zc - self._kz[e]) / (self._kz[e + 1] - self._kz[e])
+        k = self._k_left[:, e] + s * self._k_slope[:, e]
+        return np.where(z_mm > 0.0, k[0] + self.force_n * k[1], 0.0)
+
+    # ------------------------------------------------------------------ tick
+    def tick(self) -> list[WavelengthFrame]:
+        """Advance 1 ms; returns the FBG frames the interrogator emits in this tick."""
+        p = self.p
+        if self.stage_enabled and self.depth_mm < self.target_depth_mm:
+            step = min(self.speed_mm_s * p.tick_s, self.target_depth_mm - self.depth_mm)
+            self.depth_mm = min(self.depth_mm + step, p.max_depth_mm)
+        self.load_cell_n = self.drive.tick(
+            self.drive_setpoint_mm,
+            needle_compliance_mm_per_n=self._c2_unit,
+            needle_offset_mm=self._c2_base,
+        )
+        self.force_n = self.drive.force_n
+        self._force_sum += self.force_n
+        self._force_ticks += 1
+        self._advance_needle()
+        self.time_s += p.tick_s
+        z = self.free_length_mm - self._positions
+        kx = self.true_curvature(z)
+        return self.fbg.frames(self.time_s, kx, np.zeros_like(kx))

@@ -1,0 +1,350 @@
+"""The intraoperative control loop (spec §1 steps 1–6, §6): one cycle per FBG frame.
+
+Lifecycle (style.md §4): :meth:`ControlLoop.configure` → :meth:`activate` → cycles
+(:meth:`on_bus` for CAN frames, :meth:`on_fbg` for each FBG frame, :meth:`on_tick` for time)
+→ :meth:`deactivate`. Inside the loop a failure becomes a state (SAFE_STOP with a reason),
+never an exception; a safe stop is never left by itself.
+
+A cycle: validate the frame → curvatures → tip estimate (with the measured corrective force)
+→ the measured cut path → the reverse model's F* toward δ_e, the replanned tip one look-ahead
+ahead → the removal rules → the force controller → DriveCommand. Every ``replan_mm`` of depth
+the rest of the insertion is replanned from the measured state: the model is linear in the
+force, so two forward runs give the constant force until d_l2 that minimises the squared tip
+error at the remaining seeds and the final depth; this anticipates the bevel's drift after
+d_l2 (spec §8).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from hilctl.can_protocol import Codec, DriveFault, DriveState
+from hilctl.config import HilctlConfig
+from hilctl.core.fbg import CurvatureDecoder, TipEstimator, frame_fault
+from hilctl.core.frames import WavelengthFrame
+from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from
+from hilctl.core.pid import ForceController
+from hilctl.core.planner import Plan
+from hilctl.core.reverse import RemovalRules, ReverseModel
+from hilctl.core.rl_apid import RlApid
+
+_CONSUMED = frozenset({"DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop"})
+
+
+class LoopState(enum.StrEnum):
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+    SAFE_STOP = "safe_stop"
+    DONE = "done"
+
+
+COLUMNS = (
+    "time_s",
+    "depth_mm",
+    "tip_estimate_mm",
+    "tip_true_mm",
+    "tip_planned_mm",
+    "f_star_n",
+    "force_reference_n",
+    "force_measured_n",
+    "command_mm",
+    "k_i",
+    "k_p",
+    "k_d",
+)
+
+
+@dataclass
+class Recorder:
+    """Per-cycle data in preallocated arrays (grown by doubling if ever needed)."""
+
+    capacity: int
+    data: np.ndarray = field(init=False)
+    n: int = 0
+
+    def __post_init__(self) -> None:
+        self.data = np.full((self.capacity, len(COLUMNS)), np.nan)
+
+    def add(self, row: tuple[float, ...]) -> None:
+        if self.n == self.data.shape[0]:
+            self.data = np.vstack([self.data, np.full_like(self.data, np.nan)])
+        self.data[self.n] = row
+        self.n += 1
+
+    def column(self, name: str) -> np.ndarray:
+        return self.data[: self.n, COLUMNS.index(name)]
+
+
+class ControlLoop:
+    def __init__(
+        self,
+        cfg: HilctlConfig,
+        bus: can.BusABC,
+        controller: ForceController,
+        plan: Plan,
+        codec: Codec | None = None,
+        truth: Callable[[], float] | None = None,
+        on_event: Callable[[str, dict[str, object]], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.controller = controller
+        self.plan = plan
+        self.codec = codec or Codec.load(on_fault=self._bus_fault)
+        self.truth = truth
+        self.on_event = on_event
+        self.state = LoopState.UNCONFIGURED
+        self.stop_reason = ""
+        self.faults: list[str] = []
+        self.seed_errors_mm: list[float] = []
+        self.seed_estimate_errors_mm: list[float] = []
+
+    # ------------------------------------------------------------------ lifecycle
+    def configure(self) -> None:
+        cfg = self.cfg
+        self.model = RitzModel(cfg.needle_params())
+        self.reverse = ReverseModel(
+            self.model, RemovalRules(cfg.plan.max_force_n, cfg.plan.force_stop_depth_mm)
+        )
+        layout = cfg.fbg.layout()
+        cal = cfg.fbg.calibration_per_mm
+        self.decoder = CurvatureDecoder(layout, None if cal is None else np.asarray(cal))
+        self.estimator = TipEstimator(
+            layout,
+            cfg.needle.flexural_rigidity_n_mm2,
+            cfg.geometry.guide_to_tissue_mm,
+            cfg.geometry.guide_to_force_mm,
+        )
+        self.layout = layout
+        self.l0 = cfg.geometry.guide_to_tissue_mm
+        self.cut = CutPath(self.l0, 0.0, capacity=4096)
+        rate = cfg.drive.tick_hz
+        cycles = int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * rate * 1.5) + 1000
+        self.recorder = Recorder(cycles)
+        self.depth_mm = 0.0
+        self.force_n = 0.0
+        self.drive_state = DriveState.DISABLED
+        self.drive_faults = 0
+        self.ticks = 0
+        self._last_status_tick = 0
+        self._last_frame_tick = 0
+        self._bad_frames_in_row = 0
+        self._seeds = list(cfg.seeds.depths_mm)
+        self._replan_at = 0.0
+        self._replan_depths = np.empty(0)
+        self._replan_tips = np.empty(0)
+        self.counters = {"fbg_frames": 0, "fbg_bad": 0, "replans": 0, "removed": 0}
+        self.controller.reset()
+        self.state = LoopState.INACTIVE
+
+    def activate(self) -> None:
+        if self.state != LoopState.INACTIVE:
+            raise RuntimeError(f"activate() in state {self.state}")
+        ins = self.cfg.insertion
+        self._send("DriveCommand", {"Enable": 1, "SetpointMm": 0.0})
+        self._send(
+            "StageCommand", {"Enable": 1, "SpeedMmS": ins.speed_mm_s, "TargetDepthMm": ins.depth_mm}
+        )
+        self.state = LoopState.ACTIVE
+        self._event("activated", {})
+
+    def deactivate(self) -> None:
+        """Zero force, drive disabled, stage stopped. Idempotent."""
+        self._send("DriveCommand", {"Enable": 0, "SetpointMm": 0.0})
+        self._send("StageCommand", {"Enable": 0, "SpeedMmS": 0.0, "TargetDepthMm": self.depth_mm})
+        if self.state == LoopState.ACTIVE:
+            self.state = LoopState.DONE
+            self._event("done", {"depth_mm": self.depth_mm})
+
+    def safe_stop(self, reason: str) -> None:
+        """Zero force, drive disabled, stage stopped, e-stop raised; latched."""
+        if self.state == LoopState.SAFE_STOP:
+            return
+        self.stop_reason = reason
+        self.faults.append(reason)
+        self._send("DriveCommand", {"Enable": 0, "SetpointMm": 0.0})
+        self._send(
+            "StageCommand",
+            {"Enable": 0, "SpeedMmS": 0.0, "TargetDepthMm": min(self.depth_mm, 160.0)},
+        )
+        self._send("EmergencyStop", {"Source": 1, "Reason": 2})
+        self.state = LoopState.SAFE_STOP
+        self._event("safe_stop", {"reason": reason, "depth_mm": self.depth_mm})
+
+    # ------------------------------------------------------------------ inputs
+    def on_bus(self) -> None:
+        """Drain the bus: statuses update the state, bad frames are counted."""
+        while True:
+            try:
+                frame = self.bus.recv(0.0)
+            except (can.CanError, OSError) as err:
+                self._guard(f"bus error: {err}")
+                return
+            if frame is None:
+                return
+            if frame.is_error_frame:
+                self.codec.receive(frame)  # counted
+                self._guard("bus error frame")
+                continue
+            try:
+                name = self.codec.db.get_message_by_frame_id(frame.arbitration_id).name
+            except KeyError:
+                name = ""
+            if name and name not in _CONSUMED:
+                continue
+            decoded = self.codec.receive(frame)
+            if decoded is None:
+                continue
+            name, s = decoded
+            if name == "DriveStatus":
+                self._last_status_tick = self.ticks
+                self.force_n = float(s["ForceN"])
+                self.drive_state = DriveState(int(s["State"]))
+                self.drive_faults = int(s["Faults"])
+            elif name == "StageStatus":
+                self.depth_mm = float(s["DepthMm"])
+            elif name == "EmergencyStop" and int(s["Source"]) != 1:
+                self._guard("emergency stop from the end effector")
+
+    def on_tick(self) -> None:
+        """Time has advanced one tick (lockstep: one Sync sent; real time: 1 ms)."""
+        self.ticks += 1
+        if self.state != LoopState.ACTIVE:
+            return
+        timeout_ticks = self.cfg.can.status_timeout_ms * self.cfg.drive.tick_hz / 1000.0
+        if self.ticks - self._last_status_tick > timeout_ticks:
+            self.safe_stop(f"no drive status for {self.cfg.can.status_timeout_ms:g} ms")
+        elif self.ticks - self._last_frame_tick > self.cfg.loop.fbg_silence_cycles:
+            self.safe_stop(f"no FBG frame for {self.cfg.loop.fbg_silence_cycles} cycles")
+        elif self.drive_state == DriveState.FAULT:
+            self.safe_stop(f"drive fault {DriveFault(self.drive_faults)!r}")
+
+    def on_fbg(self, frame: WavelengthFrame) -> None:
+        """One control cycle."""
+        if self.state != LoopState.ACTIVE:
+            return
+        self._last_frame_tick = self.ticks
+        self.counters["fbg_frames"] += 1
+        why = frame_fault(frame.wavelengths_nm, self.layout, self.cfg.fbg.band_nm)
+        if why:
+            self.counters["fbg_bad"] += 1
+            self._bad_frames_in_row += 1
+            if self._bad_frames_in_row >= self.cfg.loop.fbg_bad_frames_to_stop:
+                self.safe_stop(f"FBG frame {frame.sequence}: {why}")
+            return
+        self._bad_frames_in_row = 0
+        cfg = self.cfg
+        d = self.depth_mm
+        if d > cfg.insertion.depth_mm + cfg.loop.depth_margin_mm:
+            self.safe_stop(f"depth {d:.2f} mm beyond the limit")
+            return
+        if abs(self.force_n) > cfg.plan.max_force_n + cfg.loop.force_margin_n:
+            self.safe_stop(f"measured force {self.force_n:+.2f} N beyond the limit")
+            return
+        kx, ky, _ = self.decoder.curvatures(frame.wavelengths_nm)
+        tip = self.estimator.estimate(self.l0 + d, kx, ky, self.force_n).tip_x_mm
+        if self.l0 + d >= self.cut.last[0] + cfg.loop.cut_path_spacing_mm:
+            self.cut.append(self.l0 + d, tip)
+        if d >= self._replan_at:
+            self._replan(d)
+        ahead = d + cfg.loop.lookahead_mm
+        target = float(np.interp(ahead, self._replan_depths, self._replan_tips))
+        ref = self.reverse.reference(self.cut, ahead, target)
+        if ref.removal and ref.removal != "past_stop_depth":
+            self.counters["removed"] += 1
+        u = self.controller.update(ref.force_n, self.force_n)
+        self._send("DriveCommand", {"Enable": 1, "SetpointMm": u})
+        gains = (
+            self.controller.gains
+            if isinstance(self.controller, RlApid)
+            else (math.nan, math.nan, math.nan)
+        )
+        true_tip = self.truth() if self.truth is not None else math.nan
+        self.recorder.add(
+            (
+                self.ticks / cfg.drive.tick_hz,
+                d,
+                tip,
+                true_tip,
+                self.plan.tip_at(d),
+                ref.raw_force_n,
+                ref.force_n,
+                self.force_n,
+                u,
+                float(gains[0]),
+                float(gains[1]),
+                float(gains[2]),
+            )
+        )
+        while self._seeds and d >= self._seeds[0] - 1e-9:
+            self._seeds.pop(0)
+            lateral = cfg.seeds.lateral_mm
+            self.seed_estimate_errors_mm.append(abs(tip - lateral))
+            if self.truth is not None:
+                self.seed_errors_mm.append(abs(true_tip - lateral))
+        if d >= cfg.insertion.depth_mm - 1e-9:
+            self.deactivate()
+
+    # ------------------------------------------------------------------ internals
+    def _replan(self, d: float) -> None:
+        """Constant force from here to d_l2 minimising the tip error at the remaining seeds
+        and the final depth, plus λF² (two forward runs: the model is linear in the force)."""
+        cfg = self.cfg
+        self.counters["replans"] += 1
+        self._replan_at = d + cfg.loop.replan_mm
+        stop = cfg.plan.force_stop_depth_mm
+        final = cfg.insertion.depth_mm
+        seeds = [s for s in cfg.seeds.depths_mm if s > d]
+        goals = np.asarray(sorted({*seeds, final}))
+        grid = np.arange(d, final + cfg.model.step_mm, cfg.model.step_mm)
+        at = np.concatenate([goals, grid])
+        step = cfg.model.step_mm
+        base = insert_from(self.model, self.cut, d, final, step, ForceProfile(0.0, d, stop), at)
+        unit = insert_from(self.model, self.cut, d, final, step, ForceProfile(1.0, d, stop), at)
+        slope = unit - base
+        g = goals.size
+        lateral = cfg.seeds.lateral_mm
+        weight = np.where(goals >= final - 1e-9, np.sqrt(cfg.loop.final_tip_weight), 1.0)
+        base, slope = base.copy(), slope.copy()
+        base[:g] = lateral + weight * (base[:g] - lateral)
+        slope[:g] = weight * slope[:g]
+        if d < stop:
+            # Tikhonov: late in the insertion a force before d_l2 hardly moves the final tip
+            # (the slope goes to 0 and changes sign near 48 mm nominally); unregularised, the
+            # least squares then flips between ±limit from one replan to the next.
+            lam = cfg.loop.replan_regularization_mm2_per_n2
+            force = -float(
+                np.dot(slope[:g], base[:g] - lateral) / (np.dot(slope[:g], slope[:g]) + lam)
+            )
+            limit = cfg.loop.replan_force_fraction * cfg.plan.max_force_n
+            force = min(max(force, -limit), limit)
+        else:
+            force = 0.0
+        self._replan_depths = grid
+        self._replan_tips = base[g:] + force * slope[g:]  # the grid part is unweighted
+
+    def _send(self, name: str, signals: dict[str, float]) -> None:
+        try:
+            self.bus.send(self.codec.encode(name, signals))
+        except (can.CanError, OSError) as err:
+            self._guard(f"bus error on send: {err}")
+
+    def _guard(self, reason: str) -> None:
+        if self.state == LoopState.ACTIVE:
+            self.safe_stop(reason)
+        elif reason not in self.faults:
+            self.faults.append(reason)
+
+    def _bus_fault(self, kind: str, text: str) -> None:
+        self._event("can_fault", {"kind": kind, "detail": text})
+
+    def _event(self, name: str, fields: dict[str, object]) -> None:
+        if self.on_event is not None:
+            self.on_event(name, fields)

@@ -1,0 +1,189 @@
+"""``hilctl simulate``: one closed-loop insertion against firmware_sim in lockstep (spec §7).
+
+The plant node and the control loop share a lockstep CAN bus pair in this process
+(:mod:`hilctl.lockstep_bus`) and take turns in one thread: the loop sends Sync, the node
+ticks once and answers with its status frames, the loop runs its cycle on the FBG frame of
+that tick and sends its DriveCommand. Every frame goes through cantools, E2E protection and
+counter checks both ways: the real CAN code path, bit-for-bit reproducible from the seed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from firmware_sim.demodulator import EmulatorParams
+from firmware_sim.drive import DriveParams
+from firmware_sim.needle_fe import LayeredTissue
+from firmware_sim.node import SimNode
+from firmware_sim.plant import EndEffectorPlant, PlantParams
+from hilctl.config import HilctlConfig
+from hilctl.controllers import make_controller
+from hilctl.core.frames import WavelengthFrame
+from hilctl.core.metrics import run_metrics
+from hilctl.core.needle import RitzModel
+from hilctl.core.planner import Plan, make_plan
+from hilctl.lockstep_bus import lockstep_pair
+from hilctl.loop import ControlLoop, LoopState
+
+#: Ticks the simulation goes on after a stop, so that the drive's ramp to zero is seen.
+AFTER_STOP_TICKS = 200
+
+
+def plant_params(cfg: HilctlConfig) -> PlantParams:
+    p, sc = cfg.plant, cfg.scenario
+    l0 = cfg.geometry.guide_to_tissue_mm
+    if p.layers:
+        layers = tuple((x.thickness_mm, x.stiffness_n_per_mm2) for x in p.layers)
+        layers = (*layers[:-1], (math.inf, layers[-1][1]))
+    else:
+        layers = ((math.inf, p.stiffness_n_per_mm2),)
+    tissue = LayeredTissue(l0, layers, heterogeneity=p.heterogeneity)
+    fbg = EmulatorParams(
+        noise_pm=sc.fbg_noise_pm,
+        drift_k=sc.fbg_drift_k,
+        drift_duration_s=sc.fbg_drift_duration_s,
+        drop_rate=sc.fbg_drop_rate,
+        late_rate=sc.fbg_late_rate,
+        nan_rate=sc.fbg_nan_rate,
+    )
+    return PlantParams(
+        flexural_rigidity_n_mm2=cfg.needle.flexural_rigidity_n_mm2,
+        guide_to_tissue_mm=l0,
+        guide_to_force_mm=cfg.geometry.guide_to_force_mm,
+        tissue=tissue,
+        cutting_force_n=p.cutting_force_n,
+        cutting_force_variation=sc.cutting_force_variation,
+        cutting_force_noise_n=sc.cutting_force_noise_n,
+        max_depth_mm=cfg.needle.length_mm - l0,
+        fe_step_mm=sc.fe_step_mm,
+        tick_s=1.0 / cfg.drive.tick_hz,
+        drive=DriveParams(**cfg.drive.model_dump()),
+        fbg=fbg,
+    )
+
+
+def nominal_plan(cfg: HilctlConfig) -> Plan:
+    return make_plan(
+        RitzModel(cfg.needle_params()),
+        cfg.insertion.depth_mm,
+        cfg.model.step_mm,
+        cfg.plan.max_force_n,
+        cfg.plan.force_stop_depth_mm,
+        cfg.plan.desired_offset_mm,
+    )
+
+
+def simulate(
+    cfg: HilctlConfig, controller: str | None = None, seed: int = 0, plan: Plan | None = None
+) -> dict[str, Any]:
+    """One lockstep insertion; the spec §7 keys plus a few more (see the README)."""
+    name = controller or cfg.controller.name
+    plan = plan or nominal_plan(cfg)
+    ctl_bus, sim_bus = lockstep_pair()
+    frames: deque[WavelengthFrame] = deque()
+    plant = EndEffectorPlant(plant_params(cfg), cfg.fbg.layout(), seed=seed)
+    node = SimNode(sim_bus, plant, frames.append, watchdog_ms=cfg.loop.watchdog_ms, lockstep=True)
+    loop = ControlLoop(cfg, ctl_bus, make_controller(cfg, name), plan, truth=plant.true_tip_mm)
+    t0 = time.perf_counter()
+    try:
+        loop.configure()
+        loop.activate()
+        max_ticks = (
+            int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * cfg.drive.tick_hz * 1.2) + 1000
+        )
+        after = 0
+        for tick in range(max_ticks):
+            ctl_bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
+            node.poll()
+            loop.on_bus()
+            loop.on_tick()
+            while frames:
+                loop.on_fbg(frames.popleft())
+            if loop.state != LoopState.ACTIVE:
+                after += 1
+                if after > AFTER_STOP_TICKS:
+                    break
+        if loop.state == LoopState.ACTIVE:
+            loop.safe_stop("insertion did not finish in time")
+        final_true_tip = plant.true_tip_mm()
+    finally:
+        ctl_bus.shutdown()
+        node.close()
+    wall = time.perf_counter() - t0
+    return _summary(cfg, name, seed, loop, node, plan, final_true_tip, wall)
+
+
+def _summary(
+    cfg: HilctlConfig,
+    name: str,
+    seed: int,
+    loop: ControlLoop,
+    node: SimNode,
+    plan: Plan,
+    final_true_tip: float,
+    wall_s: float,
+) -> dict[str, Any]:
+    rec = loop.recorder
+    t = rec.column("time_s")
+    est, true, planned = (
+        rec.column(c) for c in ("tip_estimate_mm", "tip_true_mm", "tip_planned_mm")
+    )
+    f_ref, f_meas, cmd = (
+        rec.column(c) for c in ("force_reference_n", "force_measured_n", "command_mm")
+    )
+    m = run_metrics(t, f_ref, f_meas, cmd) if t.size > 2 else None
+    counters = loop.codec.counters
+    return {
+        "controller": name,
+        "seed": seed,
+        "tip_deflection_final_mm": float(final_true_tip),
+        "tip_estimate_rms_error_mm": float(np.sqrt(np.nanmean((est - true) ** 2))),
+        "tip_tracking_rms_mm": float(np.sqrt(np.nanmean((true - planned) ** 2))),
+        "force_overshoot_pct": _peak_overshoot_pct(f_ref, f_meas),
+        "force_tracking_rms_n": m.tracking_rms_n if m else math.nan,
+        "command_total_variation": m.total_variation if m else math.nan,
+        "seed_errors_mm": loop.seed_errors_mm,
+        "seed_error_mean_mm": float(np.mean(loop.seed_errors_mm))
+        if loop.seed_errors_mm
+        else math.nan,
+        "cycles": rec.n,
+        "faults": loop.faults,
+        "state": str(loop.state),
+        "depth_final_mm": loop.depth_mm,
+        "plan_force_n": plan.force_n,
+        "plan_start_depth_mm": plan.start_depth_mm,
+        "can_rejected_frames": counters.rejected(),
+        "fbg_bad_frames": loop.counters["fbg_bad"],
+        "replans": loop.counters["replans"],
+        "sim_watchdog_trips": node.stats.watchdog_trips,
+        "wall_s": wall_s,
+    }
+
+
+def _peak_overshoot_pct(reference: np.ndarray, measured: np.ndarray) -> float:
+    """How far the measured force's peak exceeds the reference's, in % of the reference's
+    peak. (Per-step overshoot means little when the reverse model moves the reference every
+    cycle.)"""
+    if reference.size == 0 or not np.any(reference):
+        return math.nan
+    peak_ref = float(np.max(np.abs(reference)))
+    return max(0.0, float(np.max(np.abs(measured))) - peak_ref) / peak_ref * 100.0
+
+
+def with_overrides(cfg: HilctlConfig, **sections: dict[str, Any]) -> HilctlConfig:
+    """A copy of ``cfg`` with some keys of some sections replaced (for tests and sessions)."""
+    updates = {k: replace_model(getattr(cfg, k), v) for k, v in sections.items()}
+    return cfg.model_copy(update=updates)
+
+
+def replace_model(model: Any, values: dict[str, Any]) -> Any:
+    return model.model_copy(update=values) if values else model
+
+
+__all__ = ["nominal_plan", "plant_params", "replace", "simulate", "with_overrides"]
