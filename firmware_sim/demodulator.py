@@ -207,6 +207,30 @@ class HyperionServer(_Streamer):
             self._client = None
         return True
 
+    def push(self, frame: WavelengthFrame) -> None:
+        """Send one frame now, from the caller's thread (lockstep); accepts a waiting client
+        first. Frames pushed while no client is connected are dropped, as a real
+        interrogator's would be."""
+        if self._client is None:
+            self._listener.setblocking(False)
+            try:
+                self._client, _ = self._listener.accept()
+            except (BlockingIOError, OSError):
+                return
+            self._client.setblocking(True)
+            self._client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        peaks = tuple(
+            frame.wavelengths_nm[ch] if ch < frame.channels else np.empty(0)
+            for ch in range(self.channels)
+        )
+        try:
+            self._client.sendall(
+                encode_hyperion(PeakMessage(self.serial_number, frame.timestamp_ns, peaks))
+            )
+        except OSError:
+            self._client.close()
+            self._client = None
+
     def close(self) -> None:
         if self._closed:
             return

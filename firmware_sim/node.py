@@ -50,6 +50,7 @@ class SimNode:
         watchdog_ms: float = 20.0,
         lockstep: bool = True,
         codec: Codec | None = None,
+        seed_depths_mm: tuple[float, ...] = (),
     ) -> None:
         self.bus = bus
         self.plant = plant
@@ -63,6 +64,9 @@ class SimNode:
         self.commanded_mm = 0.0
         self._since_command = 0
         self._closed = False
+        self._seed_depths = list(seed_depths_mm)
+        #: The true tip when the depth reached each seed depth (mm): the ground truth.
+        self.seed_tips_mm: list[float] = []
 
     # ------------------------------------------------------------------ receive
     def poll(self, timeout_s: float = 0.0) -> int:
@@ -138,6 +142,9 @@ class SimNode:
                 self.stats.first_zero_after_fault_tick = self.stats.ticks
         for frame in p.tick():
             self.fbg_sink(frame)
+        while self._seed_depths and p.depth_mm >= self._seed_depths[0] - 1e-9:
+            self._seed_depths.pop(0)
+            self.seed_tips_mm.append(p.true_tip_mm())
         state = (
             DriveState.FAULT
             if self.faults

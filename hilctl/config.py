@@ -10,6 +10,7 @@ problem into a :class:`~hilctl.errors.ConfigError` whose message is one line,
 from __future__ import annotations
 
 import difflib
+import json
 import math
 import tomllib
 from collections.abc import Mapping
@@ -404,6 +405,12 @@ def load_config(path: str | Path) -> HilctlConfig:
         raise ConfigError(f"{p}: no such file") from None
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"{p}: cannot read: {err}") from None
+    if p.suffix == ".json":  # what hilctl hands a process it starts (the resolved config)
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ConfigError(f"{p}: JSON syntax: {err}") from None
+        return parse_config(data, str(p))
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:

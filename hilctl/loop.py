@@ -133,6 +133,8 @@ class ControlLoop:
         self.drive_state = DriveState.DISABLED
         self.drive_faults = 0
         self.ticks = 0
+        self.status_count = 0
+        self.stage_count = 0
         self._last_status_tick = 0
         self._last_frame_tick = 0
         self._bad_frames_in_row = 0
@@ -189,29 +191,35 @@ class ControlLoop:
                 return
             if frame is None:
                 return
-            if frame.is_error_frame:
-                self.codec.receive(frame)  # counted
-                self._guard("bus error frame")
-                continue
-            try:
-                name = self.codec.db.get_message_by_frame_id(frame.arbitration_id).name
-            except KeyError:
-                name = ""
-            if name and name not in _CONSUMED:
-                continue
-            decoded = self.codec.receive(frame)
-            if decoded is None:
-                continue
-            name, s = decoded
-            if name == "DriveStatus":
-                self._last_status_tick = self.ticks
-                self.force_n = float(s["ForceN"])
-                self.drive_state = DriveState(int(s["State"]))
-                self.drive_faults = int(s["Faults"])
-            elif name == "StageStatus":
-                self.depth_mm = float(s["DepthMm"])
-            elif name == "EmergencyStop" and int(s["Source"]) != 1:
-                self._guard("emergency stop from the end effector")
+            self.handle_frame(frame)
+
+    def handle_frame(self, frame: can.Message) -> None:
+        """One received CAN frame."""
+        if frame.is_error_frame:
+            self.codec.receive(frame)  # counted
+            self._guard("bus error frame")
+            return
+        try:
+            name = self.codec.db.get_message_by_frame_id(frame.arbitration_id).name
+        except KeyError:
+            name = ""
+        if name and name not in _CONSUMED:
+            return
+        decoded = self.codec.receive(frame)
+        if decoded is None:
+            return
+        name, s = decoded
+        if name == "DriveStatus":
+            self._last_status_tick = self.ticks
+            self.status_count += 1
+            self.force_n = float(s["ForceN"])
+            self.drive_state = DriveState(int(s["State"]))
+            self.drive_faults = int(s["Faults"])
+        elif name == "StageStatus":
+            self.stage_count += 1
+            self.depth_mm = float(s["DepthMm"])
+        elif name == "EmergencyStop" and int(s["Source"]) != 1:
+            self._guard("emergency stop from the end effector")
 
     def on_tick(self) -> None:
         """Time has advanced one tick (lockstep: one Sync sent; real time: 1 ms)."""

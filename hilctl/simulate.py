@@ -82,13 +82,27 @@ def nominal_plan(cfg: HilctlConfig) -> Plan:
 def simulate(
     cfg: HilctlConfig, controller: str | None = None, seed: int = 0, plan: Plan | None = None
 ) -> dict[str, Any]:
-    """One lockstep insertion; the spec §7 keys plus a few more (see the README)."""
+    """One lockstep insertion; the spec §7 keys plus a few more (see the README).
+
+    ``[can] interface = "udp_multicast"``: firmware_sim runs as its own process
+    (``python -m firmware_sim``), FBG frames come over its Hyperion stream on loopback TCP.
+    Otherwise the node runs in this process on a lockstep bus pair.
+    """
     name = controller or cfg.controller.name
     plan = plan or nominal_plan(cfg)
+    if cfg.can.interface == "udp_multicast":
+        return _simulate_process(cfg, name, seed, plan)
     ctl_bus, sim_bus = lockstep_pair()
     frames: deque[WavelengthFrame] = deque()
     plant = EndEffectorPlant(plant_params(cfg), cfg.fbg.layout(), seed=seed)
-    node = SimNode(sim_bus, plant, frames.append, watchdog_ms=cfg.loop.watchdog_ms, lockstep=True)
+    node = SimNode(
+        sim_bus,
+        plant,
+        frames.append,
+        watchdog_ms=cfg.loop.watchdog_ms,
+        lockstep=True,
+        seed_depths_mm=tuple(cfg.seeds.depths_mm),
+    )
     loop = ControlLoop(cfg, ctl_bus, make_controller(cfg, name), plan, truth=plant.true_tip_mm)
     t0 = time.perf_counter()
     try:
@@ -119,12 +133,134 @@ def simulate(
     return _summary(cfg, name, seed, loop, node, plan, final_true_tip, wall)
 
 
+#: How long firmware_sim may take to start, and to answer one Sync (s).
+PROCESS_START_S = 60.0
+SYNC_ANSWER_S = 2.0
+
+
+def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> dict[str, Any]:
+    """firmware_sim as a subprocess over udp_multicast, FBG over its Hyperion stream."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    from hilctl.bus import make_bus
+    from hilctl.demodulators import HyperionDemodulator
+    from hilctl.errors import DeviceLostError, LinkTimeoutError
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg_path = Path(tmp) / "resolved.json"
+        cfg_path.write_text(cfg.model_dump_json(), encoding="utf-8")
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "firmware_sim",
+                "--config",
+                str(cfg_path),
+                "--seed",
+                str(seed),
+                "--clock",
+                "lockstep",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            wait_ready(proc, PROCESS_START_S)
+            bus = make_bus(cfg.can)
+            centers = np.asarray(cfg.fbg.center_wavelengths_nm, dtype=np.float64)
+            demod = HyperionDemodulator(
+                "127.0.0.1",
+                cfg.demodulator.tcp_port,
+                cfg.demodulator.hyperion_channels,
+                centers,
+                cfg.fbg.band_nm,
+                SYNC_ANSWER_S,
+            )
+            loop = ControlLoop(cfg, bus, make_controller(cfg, name), plan)
+            t0 = time.perf_counter()
+            try:
+                demod.open()
+                loop.configure()
+                loop.activate()
+                max_ticks = (
+                    int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * cfg.drive.tick_hz * 1.2)
+                    + 1000
+                )
+                after = 0
+                for tick in range(max_ticks):
+                    bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
+                    try:
+                        frame = demod.read_frame(SYNC_ANSWER_S)
+                    except (LinkTimeoutError, DeviceLostError) as err:
+                        loop.safe_stop(f"firmware_sim: {err}")
+                        break
+                    deadline = time.monotonic() + SYNC_ANSWER_S
+                    while (
+                        loop.status_count <= tick or loop.stage_count <= tick
+                    ) and time.monotonic() < deadline:
+                        msg = bus.recv(0.05)
+                        if msg is not None:
+                            loop.handle_frame(msg)
+                    loop.on_bus()
+                    loop.on_tick()
+                    loop.on_fbg(frame)
+                    if loop.state != LoopState.ACTIVE:
+                        after += 1
+                        if after > AFTER_STOP_TICKS:
+                            break
+                if loop.state == LoopState.ACTIVE:
+                    loop.safe_stop("insertion did not finish in time")
+            finally:
+                wall = time.perf_counter() - t0
+                demod.close()
+                bus.shutdown()
+        finally:
+            proc.terminate()
+            try:
+                out, _ = proc.communicate(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, _ = proc.communicate()
+    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+    report = json.loads(lines[-1]) if lines else {}
+    lateral = cfg.seeds.lateral_mm
+    loop.seed_errors_mm = [abs(t - lateral) for t in report.get("seed_tips_mm", [])]
+    summary = _summary(cfg, name, seed, loop, None, plan, report.get("tip_mm", math.nan), wall)
+    summary["firmware_sim"] = report
+    return summary
+
+
+def wait_ready(proc: Any, timeout_s: float) -> None:
+    """Wait for firmware_sim's "ready" line on stderr; RuntimeError if it dies or is late."""
+    import selectors
+
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stderr, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                raise RuntimeError(f"firmware_sim exited: {proc.stderr.read().strip()}")
+            if sel.select(timeout=0.2):
+                line = proc.stderr.readline()
+                if "firmware_sim ready" in line:
+                    return
+        raise RuntimeError("firmware_sim did not start in time")
+    finally:
+        sel.close()
+
+
 def _summary(
     cfg: HilctlConfig,
     name: str,
     seed: int,
     loop: ControlLoop,
-    node: SimNode,
+    node: SimNode | None,
     plan: Plan,
     final_true_tip: float,
     wall_s: float,
@@ -143,8 +279,8 @@ def _summary(
         "controller": name,
         "seed": seed,
         "tip_deflection_final_mm": float(final_true_tip),
-        "tip_estimate_rms_error_mm": float(np.sqrt(np.nanmean((est - true) ** 2))),
-        "tip_tracking_rms_mm": float(np.sqrt(np.nanmean((true - planned) ** 2))),
+        "tip_estimate_rms_error_mm": _rms(est - true),
+        "tip_tracking_rms_mm": _rms(true - planned),
         "force_overshoot_pct": _peak_overshoot_pct(f_ref, f_meas),
         "force_tracking_rms_n": m.tracking_rms_n if m else math.nan,
         "command_total_variation": m.total_variation if m else math.nan,
@@ -161,9 +297,15 @@ def _summary(
         "can_rejected_frames": counters.rejected(),
         "fbg_bad_frames": loop.counters["fbg_bad"],
         "replans": loop.counters["replans"],
-        "sim_watchdog_trips": node.stats.watchdog_trips,
+        "sim_watchdog_trips": node.stats.watchdog_trips if node is not None else None,
         "wall_s": wall_s,
     }
+
+
+def _rms(x: np.ndarray) -> float:
+    """RMS of the finite values; NaN where there are none (no truth in process mode)."""
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
 
 
 def _peak_overshoot_pct(reference: np.ndarray, measured: np.ndarray) -> float:

@@ -1,0 +1,89 @@
+"""``python -m firmware_sim --config C``: the end effector as its own process.
+
+CAN on the configured bus (``udp_multicast`` on one machine, ``socketcan`` with vcan or a
+real interface), FBG frames as a Hyperion peak stream on 127.0.0.1:``[demodulator]
+tcp_port``. Clock: ``--clock lockstep`` (one tick per Sync) or ``realtime`` (1 kHz).
+SIGTERM or SIGINT: a clean exit that prints one JSON line of counters on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from dataclasses import asdict
+
+from firmware_sim.demodulator import HyperionServer
+from firmware_sim.node import SimNode
+from firmware_sim.plant import EndEffectorPlant
+from hilctl.bus import make_bus
+from hilctl.config import load_config
+from hilctl.errors import HilctlError
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="firmware_sim", description=__doc__.splitlines()[0])
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load_config(args.config)
+        from hilctl.simulate import plant_params
+
+        server = HyperionServer(
+            lambda: [], port=cfg.demodulator.tcp_port, channels=cfg.demodulator.hyperion_channels
+        )
+        bus = make_bus(cfg.can)
+    except (HilctlError, OSError) as err:
+        print(f"firmware_sim: error: {err}", file=sys.stderr)
+        return 2
+    stop = {"now": False}
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop["now"] = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    plant = EndEffectorPlant(plant_params(cfg), cfg.fbg.layout(), seed=args.seed)
+    node = SimNode(
+        bus,
+        plant,
+        server.push,
+        watchdog_ms=cfg.loop.watchdog_ms,
+        lockstep=args.clock == "lockstep",
+        seed_depths_mm=tuple(cfg.seeds.depths_mm),
+    )
+    print(
+        f"firmware_sim ready: {cfg.can.interface} {cfg.can.channel or '(default)'}, "
+        f"hyperion 127.0.0.1:{server.port}, {args.clock}",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        if args.clock == "lockstep":
+            while not stop["now"]:
+                node.poll(0.05)
+        else:
+            node.run_realtime(lambda: stop["now"], cfg.drive.tick_hz)
+    finally:
+        node.close()
+        server.close()
+        report = {
+            "ticks": node.stats.ticks,
+            "commands": node.stats.commands,
+            "watchdog_trips": node.stats.watchdog_trips,
+            "estops": node.stats.estops,
+            "faults": int(node.faults),
+            "rx": asdict(node.codec.counters),
+            "depth_mm": plant.depth_mm,
+            "tip_mm": plant.true_tip_mm(),
+            "seed_tips_mm": node.seed_tips_mm,
+        }
+        print(json.dumps(report), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
