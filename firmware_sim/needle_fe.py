@@ -209,6 +209,12 @@ class FENeedle:
         self, free_length_mm: float, corrective_force_n: float, cutting_force_n: float
     ) -> FESolution:
         """Static solution at tip position ``free_length_mm`` without recording the tip."""
+        return self.solve_cases(free_length_mm, [(corrective_force_n, cutting_force_n)])[0]
+
+    def solve_cases(
+        self, free_length_mm: float, loads: list[tuple[float, float]]
+    ) -> list[FESolution]:
+        """One factorisation, one solution per (corrective force, cutting force) pair."""
         l = free_length_mm
         if l < self.l0:
             raise ValueError("free length below the tissue surface")
@@ -263,12 +269,22 @@ class FENeedle:
         np.subtract.at(ab, (upper + crow - tip_dof, np.full(crow.size, tip_dof)), cval)
 
         i_c2 = int(np.argmin(np.abs(z - self.c2)))
-        rhs[2 * i_c2] += corrective_force_n
-        rhs[tip_dof] += cutting_force_n
+        rhs_all = np.repeat(rhs[:, None], len(loads), axis=1)
+        for k, (force, cutting) in enumerate(loads):
+            rhs_all[2 * i_c2, k] += force
+            rhs_all[tip_dof, k] += cutting
+        x = solve_banded((lower, upper), ab[:, 2:], rhs_all[2:])
+        out = []
+        for k in range(len(loads)):
+            sol = np.concatenate([[0.0, 0.0], x[:, k]])
+            out.append(FESolution(z, sol[0::2].copy(), sol[1::2].copy()))
+        return out
 
-        x = solve_banded((lower, upper), ab[:, 2:], rhs[2:])
-        sol = np.concatenate([[0.0, 0.0], x])
-        return FESolution(z, sol[0::2].copy(), sol[1::2].copy())
+    def record_tip(self, free_length_mm: float, tip_mm: float) -> None:
+        """Append a tip to the cut path (when the caller has the solution already)."""
+        if free_length_mm > self.cut_z[-1] + 1e-12:
+            self.cut_z.append(free_length_mm)
+            self.cut_u.append(tip_mm)
 
     def step(
         self, free_length_mm: float, corrective_force_n: float, cutting_force_n: float

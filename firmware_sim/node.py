@@ -56,7 +56,7 @@ class SimNode:
         self.plant = plant
         self.fbg_sink = fbg_sink
         self.lockstep = lockstep
-        self.codec = codec or Codec.load()
+        self.codec = codec or Codec.load(strict=False)  # statuses clipped to the DBC
         self.watchdog_ticks = max(1, round(watchdog_ms / (plant.p.tick_s * 1000.0)))
         self.stats = NodeStats()
         self.enabled = False

@@ -82,25 +82,24 @@ class EndEffectorPlant:
         l = self.p.guide_to_tissue_mm + self._next_step_mm
         fc = self.cutting_force_n(self._next_step_mm)
         self._fc = fc
-        self._base = self.needle.solve(l, 0.0, fc)
-        one = self.needle.solve(l, 1.0, fc)
+        self._base, one = self.needle.solve_cases(l, [(0.0, fc), (1.0, fc)])
         self._unit = FESolution(one.z_mm, one.w_mm - self._base.w_mm, one.theta - self._base.theta)
         c2 = np.array([self.p.guide_to_force_mm])
         self._c2_base = float(self._base.deflection(c2)[0])
         self._c2_unit = float(self._unit.deflection(c2)[0])
-        # Curvature is linear within an element: tabulate both ends for base and unit once.
-        bl, br = self._base.curvature_ends()
-        ul, ur = self._unit.curvature_ends()
+        # Nodal curvature (the mean of the two elements' ends at each node), interpolated
+        # linearly between nodes at every tick.
         self._kz = self._base.z_mm
-        self._k_left = np.stack([bl, ul])
-        self._k_slope = np.stack([br - bl, ur - ul])
+        self._k_base = _nodal(*self._base.curvature_ends())
+        self._k_unit = _nodal(*self._unit.curvature_ends())
         self._tip_base, self._tip_unit = self._base.tip_mm, self._unit.tip_mm
 
     def _advance_needle(self) -> None:
         while self.depth_mm >= self._next_step_mm - 1e-12:
             mean_force = self._force_sum / max(self._force_ticks, 1)
             l = self.p.guide_to_tissue_mm + self._next_step_mm
-            self.needle.step(l, mean_force, self._fc)
+            # The step's solution is linear in the force: no third solve.
+            self.needle.record_tip(l, self._tip_base + mean_force * self._tip_unit)
             self._force_sum, self._force_ticks = 0.0, 0
             self._next_step_mm += self.p.fe_step_mm
             self._solve_pair()
@@ -115,11 +114,10 @@ class EndEffectorPlant:
 
     def true_curvature(self, z_mm: np.ndarray) -> np.ndarray:
         """κ(z) now; zero behind the guide."""
-        zc = np.clip(z_mm, 0.0, self._kz[-1])
-        e = np.clip(np.searchsorted(self._kz, zc, side="right") - 1, 0, self._kz.size - 2)
-        s = (zc - self._kz[e]) / (self._kz[e + 1] - self._kz[e])
-        k = self._k_left[:, e] + s * self._k_slope[:, e]
-        return np.where(z_mm > 0.0, k[0] + self.force_n * k[1], 0.0)
+        k = np.interp(z_mm, self._kz, self._k_base) + self.force_n * np.interp(
+            z_mm, self._kz, self._k_unit
+        )
+        return np.where(z_mm > 0.0, k, 0.0)
 
     # ------------------------------------------------------------------ tick
     def tick(self) -> list[WavelengthFrame]:
@@ -141,3 +139,11 @@ class EndEffectorPlant:
         z = self.free_length_mm - self._positions
         kx = self.true_curvature(z)
         return self.fbg.frames(self.time_s, kx, np.zeros_like(kx))
+
+
+def _nodal(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Per-node curvature from per-element end values: the mean where two elements meet."""
+    out = np.empty(left.size + 1)
+    out[0], out[-1] = left[0], right[-1]
+    out[1:-1] = 0.5 * (right[:-1] + left[1:])
+    return out

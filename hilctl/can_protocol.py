@@ -112,6 +112,10 @@ class Codec:
 
     db: Database
     on_fault: Callable[[str, str], None] | None = None
+    #: True: out-of-range values raise (hilctl's commands). False: values are clipped to the
+    #: DBC's range first (firmware_sim's status frames, which report physics), then encoded
+    #: without cantools' per-call check, which is the costliest part of an encode.
+    strict: bool = True
     counters: RxCounters = field(default_factory=RxCounters)
     _tx_counter: dict[str, int] = field(default_factory=dict)
     _rx_counter: dict[str, int] = field(default_factory=dict)
@@ -119,14 +123,17 @@ class Codec:
 
     @classmethod
     def load(
-        cls, path: str | Path = DBC_PATH, on_fault: Callable[[str, str], None] | None = None
+        cls,
+        path: str | Path = DBC_PATH,
+        on_fault: Callable[[str, str], None] | None = None,
+        strict: bool = True,
     ) -> Codec:
         try:
             db = cantools.database.load_file(str(path))
         except (OSError, cantools.database.UnsupportedDatabaseFormatError) as err:
             raise ConfigError(f"{path}: cannot load the DBC: {err}") from None
         assert isinstance(db, Database)
-        return cls(db, on_fault)
+        return cls(db, on_fault, strict=strict)
 
     def message(self, name: str) -> Message:
         return self.db.get_message_by_name(name)
@@ -138,7 +145,14 @@ class Codec:
         msg = self.db.get_message_by_name(name)
         counter = (self._tx_counter.get(name, -1) + 1) & 0xF
         self._tx_counter[name] = counter
-        data = bytearray(msg.encode({**signals, "Crc": 0, "Counter": counter}, strict=True))
+        values = {**signals, "Crc": 0, "Counter": counter}
+        if not self.strict:
+            for sig in msg.signals:
+                v = values[sig.name]
+                lo = sig.minimum if sig.minimum is not None else v
+                hi = sig.maximum if sig.maximum is not None else v
+                values[sig.name] = min(max(v, lo), hi)
+        data = bytearray(msg.encode(values, strict=self.strict))
         data[0] = profile2_crc(data, DATA_IDS[name])
         return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False)
 

@@ -208,6 +208,7 @@ class LoopConfig(_Section):
 
     lookahead_mm: float = Field(0.5, gt=0)
     replan_mm: float = Field(1.0, gt=0)
+    replan_step_mm: float = Field(1.0, gt=0)
     replan_force_fraction: float = Field(0.95, gt=0, le=1)
     replan_regularization_mm2_per_n2: float = Field(1e-3, ge=0)
     final_tip_weight: float = Field(10.0, ge=0)

@@ -311,9 +311,9 @@ class ControlLoop:
         final = cfg.insertion.depth_mm
         seeds = [s for s in cfg.seeds.depths_mm if s > d]
         goals = np.asarray(sorted({*seeds, final}))
-        grid = np.arange(d, final + cfg.model.step_mm, cfg.model.step_mm)
+        step = cfg.loop.replan_step_mm
+        grid = np.arange(d, final + step, step)
         at = np.concatenate([goals, grid])
-        step = cfg.model.step_mm
         base = insert_from(self.model, self.cut, d, final, step, ForceProfile(0.0, d, stop), at)
         unit = insert_from(self.model, self.cut, d, final, step, ForceProfile(1.0, d, stop), at)
         slope = unit - base
