@@ -6,8 +6,9 @@ Lifecycle (style.md §4): :meth:`ControlLoop.configure` → :meth:`activate` →
 never an exception; a safe stop is never left by itself.
 
 A cycle: validate the frame → curvatures → tip estimate (with the measured corrective force)
-→ the measured cut path → the reverse model's F* toward δ_e, the replanned tip one look-ahead
-ahead → the removal rules → the force controller → DriveCommand. Every ``replan_mm`` of depth
+→ the measured cut path → the reverse model's F* toward δ_e → the removal rules → the force
+controller → DriveCommand. δ_e is the model's prediction, from the measured state, of the
+tip one look-ahead on under the replanned force. Every ``replan_mm`` of depth
 the rest of the insertion is replanned from the measured state: the model is linear in the
 force, so two forward runs give the constant force until d_l2 that minimises the squared tip
 error at the remaining seeds and the final depth; this anticipates the bevel's drift after
@@ -142,6 +143,7 @@ class ControlLoop:
         self._replan_at = 0.0
         self._replan_depths = np.empty(0)
         self._replan_tips = np.empty(0)
+        self._replan_force = 0.0
         self.counters = {"fbg_frames": 0, "fbg_bad": 0, "replans": 0, "removed": 0}
         self.controller.reset()
         self.state = LoopState.INACTIVE
@@ -263,7 +265,13 @@ class ControlLoop:
         if d >= self._replan_at:
             self._replan(d)
         ahead = d + cfg.loop.lookahead_mm
-        target = float(np.interp(ahead, self._replan_depths, self._replan_tips))
+        # δ_e: what the model predicts, from the measured state now, for the tip one
+        # look-ahead on under the replanned force. Late in the insertion the tissue holds
+        # the needle and the tip hardly answers a force at c2; a δ_e taken from a path
+        # planned a millimetre ago then asks the reverse model for tens of newtons.
+        system = self.model.system(self.l0 + ahead, self.cut)
+        profile = ForceProfile(self._replan_force, 0.0, cfg.plan.force_stop_depth_mm)
+        target = float(self.model.solve_forward(system, profile.at(ahead)).sum())
         ref = self.reverse.reference(self.cut, ahead, target)
         if ref.removal and ref.removal != "past_stop_depth":
             self.counters["removed"] += 1
@@ -337,6 +345,7 @@ class ControlLoop:
             force = 0.0
         self._replan_depths = grid
         self._replan_tips = base[g:] + force * slope[g:]  # the grid part is unweighted
+        self._replan_force = force
 
     def _send(self, name: str, signals: dict[str, float]) -> None:
         try:
