@@ -31,7 +31,7 @@ FloatArray = NDArray[np.float64]
 #: Highest power of (z − l0) in the tissue part of the curvature model.
 TISSUE_ORDER = 4
 #: Free-length resolution of the cached tip weights (mm).
-WEIGHT_QUANTUM_MM = 0.05
+WEIGHT_QUANTUM_MM = 0.2
 #: Weight of the κ(l) = 0 row against a grating row.
 _TIP_ROW_WEIGHT = 1e3
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(64)
@@ -173,9 +173,8 @@ class TipEstimator:
     def weights(self, free_length_mm: float) -> tuple[NDArray[np.bool_], FloatArray, float]:
         """(mask of gratings in front of the guide, tip weight per grating κ, tip per N of
         corrective force) at free length l: tip = w·κ[mask] + f·F."""
-        # Quantised to 50 µm (tip effect ≤ 1 µm): the weights change smoothly with l, and a
-        # control loop asks
-        # for a new l every cycle.
+        # Quantised to 0.2 mm (tip effect ≤ ~6 µm: slope 0.05 × 0.1 mm): the weights change
+        # smoothly with l, and a control loop asks for a new l every cycle.
         key = round(free_length_mm / WEIGHT_QUANTUM_MM)
         hit = self._cache.get(key)
         if hit is not None:
