@@ -234,6 +234,43 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_session_run(args: argparse.Namespace) -> int:
+    from hilctl.session import run_session
+
+    if sys.stderr.isatty():
+        from rich.progress import Progress
+
+        with Progress(transient=True) as bar:
+            task = bar.add_task("session", total=None)
+
+            def progress(label: str, done: int, total: int) -> None:
+                bar.update(task, description=label, completed=done, total=total)
+
+            root = run_session(args.session, args.out, progress)
+    else:
+
+        def progress(label: str, done: int, total: int) -> None:
+            print(f"[{done}/{total}] {label}", file=sys.stderr, flush=True)
+
+        root = run_session(args.session, args.out, progress)
+    print(f"session written to {root}; report: {root / 'report.md'}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hilctl.report import write_report
+
+    path = Path(args.dir)
+    if not path.is_dir():
+        from hilctl.errors import HilctlError
+
+        raise HilctlError(f"{path}: not a directory")
+    print(f"report: {write_report(path)}")
+    return 0
+
+
 # ------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -284,6 +321,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("session", help="experiment sessions")
+    ssub = p.add_subparsers(dest="session_command", required=True, metavar="ACTION")
+    q = ssub.add_parser("run", help="run a session file (groups × repetitions), then report")
+    q.add_argument("session", metavar="SESSION.toml")
+    q.add_argument("--out", default="runs", help="output directory (default: runs)")
+    q.set_defaults(func=cmd_session_run)
+
+    p = sub.add_parser("report", help="report.md, plots and summary.json for a session")
+    p.add_argument("dir", metavar="RUN_DIR_OR_SESSION_DIR")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("fbg", help="FBG frames: decode, record, calibrate")
     fsub = p.add_subparsers(dest="fbg_command", required=True, metavar="ACTION")

@@ -347,6 +347,12 @@ def _cross_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
     return out
 
 
+def first_error(errors: list[Any]) -> Any:
+    """The error to report: an unknown key first (a typo also makes the intended key
+    "missing", and the unknown key with its suggestion is what the user needs to see)."""
+    return next((e for e in errors if e.get("type") == "extra_forbidden"), errors[0])
+
+
 def _describe(err: Mapping[str, Any], model: type[BaseModel]) -> tuple[str, str]:
     loc = err.get("loc", ())
     path = ""
@@ -383,7 +389,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> HilctlConfig
     try:
         cfg = HilctlConfig.model_validate(data)
     except ValidationError as err:
-        path, msg = _describe(err.errors()[0], HilctlConfig)
+        path, msg = _describe(first_error(err.errors()), HilctlConfig)
         more = len(err.errors()) - 1
         extra = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
         raise ConfigError(f"{source}: {path}: {msg}{extra}") from None

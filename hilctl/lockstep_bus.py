@@ -10,6 +10,7 @@ cantools, E2E protection, counters.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -22,10 +23,14 @@ class LockstepBus(can.BusABC):
         self._rx: deque[can.Message] = deque()
         self.peer: LockstepBus | None = None
         self._open = True
+        #: Called with every frame sent on this bus (a CAN trace), if set.
+        self.trace: Callable[[can.Message], None] | None = None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if not self._open or self.peer is None or not self.peer._open:
             raise can.CanOperationError("lockstep bus is closed")
+        if self.trace is not None:
+            self.trace(msg)
         self.peer._rx.append(msg)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:

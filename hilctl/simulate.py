@@ -80,13 +80,21 @@ def nominal_plan(cfg: HilctlConfig) -> Plan:
 
 
 def simulate(
-    cfg: HilctlConfig, controller: str | None = None, seed: int = 0, plan: Plan | None = None
+    cfg: HilctlConfig,
+    controller: str | None = None,
+    seed: int = 0,
+    plan: Plan | None = None,
+    can_trace: Any | None = None,
+    keep: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """One lockstep insertion; the spec §7 keys plus a few more (see the README).
 
     ``[can] interface = "udp_multicast"``: firmware_sim runs as its own process
     (``python -m firmware_sim``), FBG frames come over its Hyperion stream on loopback TCP.
-    Otherwise the node runs in this process on a lockstep bus pair.
+    Otherwise the node runs in this process on a lockstep bus pair; ``can_trace`` (a
+    python-can Listener, e.g. ``can.ASCWriter``) then receives every frame of both nodes, and
+    ``keep`` (a dict) receives the loop, so that a caller can save its cycle data. A
+    KeyboardInterrupt stops the run safely (zero force, drive disabled) and is re-raised.
     """
     name = controller or cfg.controller.name
     plan = plan or nominal_plan(cfg)
@@ -104,6 +112,16 @@ def simulate(
         seed_depths_mm=tuple(cfg.seeds.depths_mm),
     )
     loop = ControlLoop(cfg, ctl_bus, make_controller(cfg, name), plan, truth=plant.true_tip_mm)
+    if keep is not None:
+        keep["loop"] = loop
+    if can_trace is not None:
+
+        def trace(msg: Any) -> None:
+            msg.timestamp = loop.ticks / cfg.drive.tick_hz
+            can_trace.on_message_received(msg)
+
+        ctl_bus.trace = trace
+        sim_bus.trace = trace
     t0 = time.perf_counter()
     try:
         loop.configure()
@@ -126,6 +144,13 @@ def simulate(
         if loop.state == LoopState.ACTIVE:
             loop.safe_stop("insertion did not finish in time")
         final_true_tip = plant.true_tip_mm()
+    except KeyboardInterrupt:
+        loop.safe_stop("interrupted (SIGINT/SIGTERM)")
+        for _ in range(AFTER_STOP_TICKS):  # let the drive see the stop and ramp down
+            ctl_bus.send(loop.codec.encode("Sync", {"Tick": 0}))
+            node.poll()
+            frames.clear()
+        raise
     finally:
         ctl_bus.shutdown()
         node.close()

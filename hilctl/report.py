@@ -1,0 +1,306 @@
+"""``hilctl report DIR``: report.md, PNG plots and summary.json for a session (or one run).
+
+Plots in the style of the paper: Fig 14 (tip trajectories per group), Fig 15 (the reverse
+model's force against the applied force), Fig 16 (tip tracking error), Fig 17 (RL-APID's
+adaptive gains); and a Table-2 style seed table: the error of each seed (distance between
+the planned and the true seed position) per group, mean and standard error over the
+repetitions. Incomplete runs are listed and left out of the statistics.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hilctl.errors import HilctlError
+
+INCOMPLETE = "INCOMPLETE"
+
+
+def _runs(root: Path) -> list[dict[str, Any]]:
+    runs = []
+    dirs = (
+        [root]
+        if (root / "meta.json").exists()
+        else sorted(p for p in root.iterdir() if (p / "meta.json").exists())
+    )
+    for d in dirs:
+        meta = json.loads((d / "meta.json").read_text(encoding="utf-8"))
+        meta["dir"] = d
+        meta["complete"] = meta.get("complete", False) and not (d / INCOMPLETE).exists()
+        cyc = d / "cycles.csv"
+        meta["cycles"] = (
+            np.genfromtxt(cyc, delimiter=",", names=True)
+            if cyc.exists() and cyc.stat().st_size > 0
+            else None
+        )
+        runs.append(meta)
+    if not runs:
+        raise HilctlError(f"{root}: no runs (no meta.json) found")
+    return runs
+
+
+def _mean_se(values: list[float]) -> tuple[float, float]:
+    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if a.size == 0:
+        return math.nan, math.nan
+    return float(a.mean()), float(a.std(ddof=1) / math.sqrt(a.size)) if a.size > 1 else 0.0
+
+
+def write_report(root: str | Path) -> Path:
+    """Write report.md, summary.json and the PNGs into ``root``; returns report.md."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    root = Path(root)
+    runs = _runs(root)
+    groups = list(dict.fromkeys(r["group"] for r in runs))
+    done = [r for r in runs if r["complete"]]
+    seed_depths = _seed_depths(runs)
+    base = {
+        r["repetition"]: r["result"]["tip_deflection_final_mm"]
+        for r in done
+        if r["controller"] == "none"
+    }
+
+    summary: dict[str, Any] = {
+        "runs": len(runs),
+        "complete_runs": len(done),
+        "incomplete": [str(r["dir"].name) for r in runs if not r["complete"]],
+        "groups": {},
+    }
+    for g in groups:
+        rs = [r for r in done if r["group"] == g]
+        tips = [r["result"]["tip_deflection_final_mm"] for r in rs]
+        errs = [r["result"]["seed_errors_mm"] for r in rs]
+        per_seed = [_mean_se([e[k] for e in errs if len(e) > k]) for k in range(len(seed_depths))]
+        all_errs = [v for e in errs for v in e]
+        red = [
+            100 * (1 - abs(r["result"]["tip_deflection_final_mm"]) / abs(base[r["repetition"]]))
+            for r in rs
+            if r["repetition"] in base and base[r["repetition"]]
+        ]
+        summary["groups"][g] = {
+            "controller": rs[0]["controller"] if rs else None,
+            "runs": len(rs),
+            "tip_deflection_final_mm_mean": _mean_se(tips)[0],
+            "tip_deflection_final_mm_se": _mean_se(tips)[1],
+            "reduction_vs_none_pct_mean": _mean_se(red)[0] if red else None,
+            "seed_error_mm_mean": _mean_se(all_errs)[0],
+            "seed_error_mm_se": _mean_se(all_errs)[1],
+            "seed_error_mm_by_depth": [
+                {"depth_mm": d, "mean": m, "se": s}
+                for d, (m, s) in zip(seed_depths, per_seed, strict=True)
+            ],
+            "tip_estimate_rms_error_mm_mean": _mean_se(
+                [r["result"]["tip_estimate_rms_error_mm"] for r in rs]
+            )[0],
+            "force_overshoot_pct_mean": _mean_se([r["result"]["force_overshoot_pct"] for r in rs])[
+                0
+            ],
+            "command_total_variation_mean": _mean_se(
+                [r["result"]["command_total_variation"] for r in rs]
+            )[0],
+        }
+    (root / "summary.json").write_text(json.dumps(_clean(summary), indent=1), encoding="utf-8")
+
+    figs = []
+    # Fig 14: tip trajectories per group.
+    fig, axes = plt.subplots(
+        1, len(groups), figsize=(4.2 * len(groups), 3.8), sharey=True, squeeze=False
+    )
+    for ax, g in zip(axes[0], groups, strict=True):
+        for r in [r for r in runs if r["group"] == g and r["cycles"] is not None]:
+            c = r["cycles"]
+            ax.plot(c["depth_mm"], c["tip_true_mm"], lw=0.9, ls="-" if r["complete"] else ":")
+        planned = next((r["cycles"] for r in runs if r["cycles"] is not None), None)
+        if planned is not None:
+            ax.plot(
+                planned["depth_mm"],
+                planned["tip_planned_mm"],
+                "k--",
+                lw=1.2,
+                label="preoperative plan",
+            )
+            ax.legend(loc="upper left", fontsize=8)
+        ax.axhline(0.0, color="grey", lw=0.6)
+        ax.set(title=g, xlabel="insertion depth (mm)")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("true tip deflection (mm)")
+    fig.suptitle("Tip trajectories per group (cf. paper Fig 14)")
+    fig.tight_layout()
+    figs.append(_save(fig, root / "fig14_tip_trajectories.png", plt))
+
+    feedback = [
+        r
+        for r in runs
+        if r["controller"] in ("rl-apid", "pid", "pid-positional") and r["cycles"] is not None
+    ]
+    pick = next((r for r in feedback if r["controller"] == "rl-apid"), None) or (
+        feedback[0] if feedback else None
+    )
+    if pick is not None:
+        c = pick["cycles"]
+        fig, ax = plt.subplots(figsize=(9, 3.8))
+        ax.plot(
+            c["depth_mm"],
+            c["force_reference_n"],
+            "k",
+            lw=1.0,
+            label="reverse model F* (after the removal rules)",
+        )
+        ax.plot(c["depth_mm"], c["force_measured_n"], lw=0.7, label="applied (load cell)")
+        ax.set(
+            xlabel="insertion depth (mm)",
+            ylabel="corrective force (N)",
+            title=f"Predicted and applied force, {pick['group']} run "
+            f"{pick['repetition']} (cf. paper Fig 15)",
+        )
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        figs.append(_save(fig, root / "fig15_force.png", plt))
+
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    for g in groups:
+        rs = [r for r in runs if r["group"] == g and r["cycles"] is not None and r["complete"]]
+        if not rs:
+            continue
+        grid = np.linspace(0.0, max(float(r["cycles"]["depth_mm"].max()) for r in rs), 400)
+        track = np.stack(
+            [
+                np.interp(
+                    grid,
+                    r["cycles"]["depth_mm"],
+                    r["cycles"]["tip_true_mm"] - r["cycles"]["tip_planned_mm"],
+                )
+                for r in rs
+            ]
+        )
+        m = track.mean(axis=0)
+        ax.plot(grid, m, label=g)
+        if len(rs) > 1:
+            se = track.std(axis=0, ddof=1) / math.sqrt(len(rs))
+            ax.fill_between(grid, m - se, m + se, alpha=0.2)
+    ax.axhline(0.0, color="grey", lw=0.6)
+    ax.set(
+        xlabel="insertion depth (mm)",
+        ylabel="true tip − plan (mm)",
+        title="Tip tracking error, mean ± SE (cf. paper Fig 16)",
+    )
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    figs.append(_save(fig, root / "fig16_tracking_error.png", plt))
+
+    rl = next((r for r in runs if r["controller"] == "rl-apid" and r["cycles"] is not None), None)
+    if rl is not None:
+        c = rl["cycles"]
+        fig, axes2 = plt.subplots(3, 1, figsize=(9, 6), sharex=True)
+        for ax, key, label in zip(
+            axes2, ("k_i", "k_p", "k_d"), ("K_I", "K_P", "K_D (mm/N)"), strict=True
+        ):
+            ax.plot(c["depth_mm"], c[key], lw=0.8)
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+        axes2[0].set_title(f"RL-APID gains, run {rl['repetition']} (cf. paper Fig 17)")
+        axes2[-1].set_xlabel("insertion depth (mm)")
+        fig.tight_layout()
+        figs.append(_save(fig, root / "fig17_gains.png", plt))
+
+    report = root / "report.md"
+    report.write_text(_markdown(root, summary, groups, seed_depths, figs), encoding="utf-8")
+    return report
+
+
+def _seed_depths(runs: list[dict[str, Any]]) -> list[float]:
+    for r in runs:
+        cfg_path = r["dir"] / "config.json"
+        if cfg_path.exists():
+            return list(json.loads(cfg_path.read_text(encoding="utf-8"))["seeds"]["depths_mm"])
+    return []
+
+
+def _save(fig: Any, path: Path, plt: Any) -> str:
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
+
+
+def _fmt(m: float | None, s: float | None = None, digits: int = 2) -> str:
+    if m is None or not math.isfinite(m):
+        return "—"
+    return f"{m:.{digits}f}" + (f" ± {s:.{digits}f}" if s is not None and math.isfinite(s) else "")
+
+
+def _markdown(
+    root: Path,
+    summary: dict[str, Any],
+    groups: list[str],
+    seed_depths: list[float],
+    figs: list[str],
+) -> str:
+    lines = [
+        f"# Session report: {root.name}",
+        "",
+        f"{summary['complete_runs']} of {summary['runs']} runs complete.",
+    ]
+    if summary["incomplete"]:
+        lines.append(
+            "Incomplete (left out of the statistics): " + ", ".join(summary["incomplete"]) + "."
+        )
+    lines += [
+        "",
+        "## Final tip deflection and seed placement",
+        "",
+        "| group | controller | runs | final true tip (mm) | reduction vs none | "
+        "seed error (mm) | tip estimate RMS (mm) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for g in groups:
+        s = summary["groups"][g]
+        red = s["reduction_vs_none_pct_mean"]
+        lines.append(
+            f"| {g} | {s['controller']} | {s['runs']} | "
+            f"{_fmt(s['tip_deflection_final_mm_mean'], s['tip_deflection_final_mm_se'], 3)} | "
+            f"{_fmt(red, None, 1) + ' %' if red is not None else '—'} | "
+            f"{_fmt(s['seed_error_mm_mean'], s['seed_error_mm_se'])} | "
+            f"{_fmt(s['tip_estimate_rms_error_mm_mean'], None, 3)} |"
+        )
+    lines += [
+        "",
+        "Values are mean ± standard error over the repetitions.",
+        "",
+        "## Seed placement error by seed (cf. paper Table 2), mm, mean ± SE",
+        "",
+        "| group | " + " | ".join(f"seed at {d:g} mm" for d in seed_depths) + " |",
+        "|---|" + "---|" * len(seed_depths),
+    ]
+    for g in groups:
+        row = summary["groups"][g]["seed_error_mm_by_depth"]
+        lines.append(f"| {g} | " + " | ".join(_fmt(x["mean"], x["se"]) for x in row) + " |")
+    lines += ["", "## Plots", ""]
+    lines += [f"![{f}]({f})" for f in figs]
+    lines += [
+        "",
+        "Per-run data: `*/cycles.csv` (one row per cycle), `*/can.asc` (CAN trace), "
+        "`*/config.json`, `*/meta.json`; figures in `summary.json`.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _clean(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_clean(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v

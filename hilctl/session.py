@@ -1,0 +1,232 @@
+"""Experiment sessions (``hilctl session run``): groups × repetitions of closed-loop
+insertions in lockstep simulation, each recorded, then a summary and a report.
+
+A session file (TOML, validated like every config; keys in :class:`SessionFile`)::
+
+    [session]
+    name = "paper-2025"
+    config = "../nominal.toml"        # the scenario, relative to this file
+    repetitions = 5
+    seed = 1                          # repetition r runs with seed + r
+
+    [[groups]]
+    name = "RL-APID"
+    controller = "rl-apid"
+
+Each run writes, under ``OUT/<name>-<UTC timestamp>/<group>-<rep>/``: ``cycles.csv`` (one row
+per cycle, units in the column names: pandas ``read_csv`` and MATLAB ``readtable`` read it
+as it is), ``can.asc`` (the CAN trace through python-can's ASCWriter), ``config.json`` (the
+resolved config) and ``meta.json`` (package version, git revision, seed, controller, the
+run's figures and faults). A run that did not finish keeps an ``INCOMPLETE`` file with the
+reason; what was recorded up to the stop is on disk either way. SIGINT or SIGTERM stops the
+current run safely and ends the session (exit status 130).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import json
+import re
+import signal
+import subprocess
+import sys
+import tomllib
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, Literal
+
+import can
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from hilctl import __version__
+from hilctl.config import HilctlConfig, _describe, first_error, load_config
+from hilctl.errors import ConfigError
+from hilctl.loop import COLUMNS, ControlLoop
+from hilctl.simulate import nominal_plan, simulate
+
+INCOMPLETE = "INCOMPLETE"
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SessionSection(_Section):
+    name: str = Field(min_length=1)
+    config: str = "../nominal.toml"
+    repetitions: int = Field(5, ge=1, le=1000)
+    seed: int = 1
+    clock: Literal["lockstep"] = "lockstep"
+
+
+class GroupSection(_Section):
+    name: str = Field(min_length=1)
+    controller: Literal["none", "feedforward", "pid", "pid-positional", "rl-apid"]
+
+
+class SessionFile(_Section):
+    session: SessionSection
+    groups: list[GroupSection] = Field(min_length=1)
+
+
+def load_session(path: str | Path) -> tuple[SessionFile, HilctlConfig]:
+    """The session and its scenario config; ConfigError (one line) on any problem."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{p}: cannot read: {err}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{p}: TOML syntax: {err}") from None
+    try:
+        session = SessionFile.model_validate(data)
+    except ValidationError as err:
+        key, msg = _describe(first_error(err.errors()), SessionFile)
+        raise ConfigError(f"{p}: {key}: {msg}") from None
+    names = [g.name for g in session.groups]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{p}: groups: group names must be unique")
+    cfg = load_config((p.parent / session.session.config).resolve())
+    return session, cfg
+
+
+def _git_revision() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).resolve().parent,
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "-", text).strip("-").lower() or "group"
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def write_cycles(path: Path, loop: ControlLoop) -> int:
+    """The loop's cycle data as CSV; returns the number of rows."""
+    rec = loop.recorder
+    data = rec.data[: rec.n]
+    header = ",".join(COLUMNS)
+    np.savetxt(path, data, delimiter=",", header=header, comments="", fmt="%.9g")
+    return int(rec.n)
+
+
+def run_session(
+    path: str | Path,
+    out_dir: str | Path = "runs",
+    progress: Callable[[str, int, int], None] | None = None,
+) -> Path:
+    """Run every group × repetition; returns the session directory (report included)."""
+    session, cfg = load_session(path)
+    s = session.session
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    root = Path(out_dir) / f"{_slug(s.name)}-{stamp}"
+    root.mkdir(parents=True, exist_ok=False)
+    (root / "session.toml").write_text(Path(path).read_text(encoding="utf-8"), encoding="utf-8")
+    plan = nominal_plan(cfg)
+    revision = _git_revision()
+    total = len(session.groups) * s.repetitions
+    done = 0
+    interrupted = False
+    with _sigterm_as_interrupt():
+        for group in session.groups:
+            for rep in range(s.repetitions):
+                run_dir = root / f"{_slug(group.name)}-{rep + 1:02d}"
+                run_dir.mkdir()
+                if progress is not None:
+                    progress(f"{group.name} {rep + 1}/{s.repetitions}", done, total)
+                interrupted = _one_run(cfg, group, s.seed + rep, rep, plan, run_dir, revision)
+                done += 1
+                if interrupted:
+                    break
+            if interrupted:
+                break
+    if progress is not None:
+        progress("report", done, total)
+    from hilctl.report import write_report
+
+    write_report(root)
+    if interrupted:
+        raise KeyboardInterrupt
+    return root
+
+
+def _one_run(
+    cfg: HilctlConfig,
+    group: GroupSection,
+    seed: int,
+    rep: int,
+    plan: Any,
+    run_dir: Path,
+    revision: str,
+) -> bool:
+    (run_dir / INCOMPLETE).write_text("running\n", encoding="utf-8")
+    (run_dir / "config.json").write_text(cfg.model_dump_json(indent=1), encoding="utf-8")
+    keep: dict[str, Any] = {}
+    writer = can.ASCWriter(str(run_dir / "can.asc"))
+    result: dict[str, Any] = {}
+    interrupted = False
+    try:
+        result = simulate(cfg, group.controller, seed, plan, can_trace=writer, keep=keep)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        writer.stop()
+        loop = keep.get("loop")
+        rows = write_cycles(run_dir / "cycles.csv", loop) if loop is not None else 0
+    complete = bool(result) and result.get("state") == "done" and not interrupted
+    meta = {
+        "group": group.name,
+        "controller": group.controller,
+        "repetition": rep + 1,
+        "seed": seed,
+        "hilctl_version": __version__,
+        "git_revision": revision,
+        "python": sys.version.split()[0],
+        "rows": rows,
+        "complete": complete,
+        "faults": result.get("faults", ["interrupted (SIGINT/SIGTERM)"] if interrupted else []),
+        "result": result,
+    }
+    (run_dir / "meta.json").write_text(
+        json.dumps(_clean(meta), indent=1, default=str), encoding="utf-8"
+    )
+    if complete:
+        (run_dir / INCOMPLETE).unlink()
+    else:
+        reason = "; ".join(meta["faults"]) or "did not finish"
+        (run_dir / INCOMPLETE).write_text(reason + "\n", encoding="utf-8")
+    return interrupted
+
+
+def _clean(v: Any) -> Any:
+    """JSON-safe: NaN and infinities become null (strict JSON readers refuse NaN)."""
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, float | np.floating):
+        return float(v) if np.isfinite(v) else None
+    return v

@@ -1,0 +1,146 @@
+"""Experiment sessions: recording, report, bad session files, SIGTERM mid-run."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from hilctl.can_protocol import Codec
+from hilctl.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _scenario(tmp_path: Path, depth_mm: float) -> Path:
+    text = (ROOT / "config" / "nominal.toml").read_text(encoding="utf-8")
+    text = text.replace("depth_mm = 80.0", f"depth_mm = {depth_mm}")
+    seeds = [depth_mm / 2, depth_mm]
+    text = text.replace("depths_mm = [16.0, 32.0, 48.0, 64.0, 80.0]", f"depths_mm = {seeds}")
+    text = text.replace("force_stop_depth_mm = 60.0", f"force_stop_depth_mm = {depth_mm - 2}")
+    path = tmp_path / "scenario.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _session(tmp_path: Path, depth_mm: float = 10.0, reps: int = 2, extra: str = "") -> Path:
+    scenario = _scenario(tmp_path, depth_mm)
+    path = tmp_path / "session.toml"
+    path.write_text(
+        f'[session]\nname = "test run"\nconfig = "{scenario.name}"\nrepetitions = {reps}\n'
+        '[[groups]]\nname = "No correction"\ncontroller = "none"\n'
+        f'[[groups]]\nname = "RL-APID"\ncontroller = "rl-apid"\n{extra}',
+        encoding="utf-8",
+    )
+    return path
+
+
+def test_session_records_every_run_and_reports(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["session", "run", str(_session(tmp_path)), "--out", str(tmp_path / "out")]) == 0
+    (root,) = (tmp_path / "out").iterdir()
+    assert root.name.startswith("test-run-")
+    runs = sorted(p for p in root.iterdir() if p.is_dir())
+    assert [p.name for p in runs] == [
+        "no-correction-01",
+        "no-correction-02",
+        "rl-apid-01",
+        "rl-apid-02",
+    ]
+    for run in runs:
+        assert not (run / "INCOMPLETE").exists()
+        meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
+        assert meta["complete"] and meta["hilctl_version"] and meta["git_revision"]
+        data = np.genfromtxt(run / "cycles.csv", delimiter=",", names=True)
+        assert data.size == meta["rows"] == 2000
+        assert {
+            "time_s",
+            "depth_mm",
+            "tip_estimate_mm",
+            "tip_true_mm",
+            "f_star_n",
+            "force_measured_n",
+            "command_mm",
+            "k_i",
+        } <= set(data.dtype.names or ())
+        frames = list(can.ASCReader(str(run / "can.asc")))
+        assert len(frames) > 4 * 2000
+        cfg = json.loads((run / "config.json").read_text(encoding="utf-8"))
+        assert cfg["insertion"]["depth_mm"] == 10.0
+    summary = json.loads((root / "summary.json").read_text(encoding="utf-8"))
+    assert summary["complete_runs"] == 4
+    rl = summary["groups"]["RL-APID"]
+    assert len(rl["seed_error_mm_by_depth"]) == 2 and rl["reduction_vs_none_pct_mean"] > 50
+    report = (root / "report.md").read_text(encoding="utf-8")
+    assert "cf. paper Table 2" in report and "fig14_tip_trajectories.png" in report
+    for fig in (
+        "fig14_tip_trajectories.png",
+        "fig15_force.png",
+        "fig16_tracking_error.png",
+        "fig17_gains.png",
+    ):
+        assert (root / fig).stat().st_size > 10_000
+    assert main(["report", str(root)]) == 0  # the report can be made again from the data
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (
+            '[[groups]]\nname = "X"\ncontroler = "pid"\n',
+            "groups[2].controler: unknown key (did you mean 'controller'?)",
+        ),
+        ('[[groups]]\nname = "X"\ncontroller = "pdi"\n', "groups[2].controller: Input should be"),
+        ("[bogus]\n", "bogus: unknown key"),
+    ],
+)
+def test_bad_session_file_names_the_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: str, message: str
+) -> None:
+    path = _session(tmp_path, extra=extra)
+    assert main(["session", "run", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_sigterm_mid_run_leaves_a_marked_incomplete_recording_and_a_disabled_drive(
+    tmp_path: Path,
+) -> None:
+    path = _session(tmp_path, depth_mm=60.0, reps=1)
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hilctl", "session", "run", str(path), "--out", str(out)],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stderr is not None
+    line = proc.stderr.readline()  # "[0/2] No correction 1/1": the first run has started
+    assert line.startswith("[0/2]"), line
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    (root,) = out.iterdir()
+    run = root / "no-correction-01"
+    assert "interrupted" in (run / "INCOMPLETE").read_text(encoding="utf-8")
+    meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
+    assert not meta["complete"] and 500 < meta["rows"] < 12_000
+    data = np.genfromtxt(run / "cycles.csv", delimiter=",", names=True)
+    assert data.size == meta["rows"]  # everything recorded up to the stop is on disk
+    codec = Codec.load()
+    commands = [f for f in can.ASCReader(str(run / "can.asc")) if f.arbitration_id == 0x100]
+    last = codec.message("DriveCommand").decode(bytes(commands[-1].data))
+    assert last["Enable"] == 0 and last["SetpointMm"] == 0.0  # the drive was disabled
+    assert not (root / "rl-apid-01").exists()  # the session ended there
+    assert (root / "report.md").exists()
