@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from hilctl import __version__
+from hilctl.config import CONTROLLER_NAMES
 from hilctl.errors import HilctlError
 
 EXIT_USAGE = 2
@@ -315,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", metavar="CONFIG")
     p.add_argument(
         "--controller",
-        choices=["none", "feedforward", "pid", "pid-positional", "rl-apid"],
+        choices=CONTROLLER_NAMES,
         help="default: [controller] name",
     )
     p.add_argument("--seed", type=int, default=0)

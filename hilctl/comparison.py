@@ -17,12 +17,12 @@ from typing import Any
 import numpy as np
 
 from firmware_sim.drive import DriveParams, LinearDrive
-from hilctl.config import HilctlConfig
+from hilctl.config import CONTROLLER_NAMES, HilctlConfig
 from hilctl.controllers import make_controller, needle_compliance_at_c2_mm_per_n
 from hilctl.core.metrics import mean_sd, run_metrics
 from hilctl.core.rl_apid import RlApid
 
-COMPARED = ("none", "feedforward", "pid", "pid-positional", "rl-apid")
+COMPARED = CONTROLLER_NAMES
 VARIANTS: dict[str, dict[str, float]] = {
     "nominal": {},
     "tau x0.5": {"time_constant_ms": 0.5},

@@ -15,7 +15,7 @@ import math
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -23,6 +23,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from hilctl.core.fbg import FbgLayout
 from hilctl.core.needle import ForceProfile, NeedleParams, flexural_rigidity_n_mm2
 from hilctl.errors import ConfigError
+
+#: The force controllers, by the names configs, sessions and the CLI use.
+ControllerName = Literal["none", "feedforward", "pid", "pid-positional", "rl-apid"]
+CONTROLLER_NAMES: tuple[str, ...] = get_args(ControllerName)
 
 
 class _Section(BaseModel):
@@ -125,7 +129,7 @@ class DriveConfig(_Section):
 class ControllerConfig(_Section):
     """[controller]: which force controller and its command limits."""
 
-    name: Literal["none", "feedforward", "pid", "pid-positional", "rl-apid"] = "rl-apid"
+    name: ControllerName = "rl-apid"
     command_limit_mm: float = Field(10.0, gt=0)
     command_rate_mm_s: float = Field(50.0, gt=0)
     simc_tau_c_ms: float | None = Field(None, gt=0)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from hilctl.config import HilctlConfig
+from hilctl.config import CONTROLLER_NAMES, HilctlConfig
 from hilctl.core.pid import (
     CommandLimits,
     Feedforward,
@@ -23,8 +23,6 @@ from hilctl.core.pid import (
 )
 from hilctl.core.rl_apid import RlApid, RlApidParams
 from hilctl.errors import ConfigError
-
-CONTROLLER_NAMES = ("none", "feedforward", "pid", "pid-positional", "rl-apid")
 
 
 def needle_compliance_at_c2_mm_per_n(cfg: HilctlConfig) -> float:

@@ -41,7 +41,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from hilctl import __version__
-from hilctl.config import HilctlConfig, _describe, first_error, load_config
+from hilctl.config import ControllerName, HilctlConfig, _describe, first_error, load_config
 from hilctl.errors import ConfigError
 from hilctl.loop import COLUMNS, ControlLoop
 from hilctl.simulate import nominal_plan, simulate
@@ -63,7 +63,7 @@ class SessionSection(_Section):
 
 class GroupSection(_Section):
     name: str = Field(min_length=1)
-    controller: Literal["none", "feedforward", "pid", "pid-positional", "rl-apid"]
+    controller: ControllerName
 
 
 class SessionFile(_Section):

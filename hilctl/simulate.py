@@ -137,10 +137,9 @@ def simulate(
             loop.on_tick()
             while frames:
                 loop.on_fbg(frames.popleft())
-            if loop.state != LoopState.ACTIVE:
-                after += 1
-                if after > AFTER_STOP_TICKS:
-                    break
+            after = _countdown(loop, after)
+            if after > AFTER_STOP_TICKS:
+                break
         if loop.state == LoopState.ACTIVE:
             loop.safe_stop("insertion did not finish in time")
         final_true_tip = plant.true_tip_mm()
@@ -234,10 +233,9 @@ def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> di
                     loop.on_bus()
                     loop.on_tick()
                     loop.on_fbg(frame)
-                    if loop.state != LoopState.ACTIVE:
-                        after += 1
-                        if after > AFTER_STOP_TICKS:
-                            break
+                    after = _countdown(loop, after)
+                    if after > AFTER_STOP_TICKS:
+                        break
                 if loop.state == LoopState.ACTIVE:
                     loop.safe_stop("insertion did not finish in time")
             finally:
@@ -325,6 +323,12 @@ def _summary(
         "sim_watchdog_trips": node.stats.watchdog_trips if node is not None else None,
         "wall_s": wall_s,
     }
+
+
+def _countdown(loop: ControlLoop, after: int) -> int:
+    """Ticks since the loop left ACTIVE (0 while it is active): the simulation runs on for
+    AFTER_STOP_TICKS after a stop, so that the drive's ramp to zero is recorded."""
+    return after + 1 if loop.state != LoopState.ACTIVE else 0
 
 
 def _rms(x: np.ndarray) -> float:
