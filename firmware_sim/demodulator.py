@@ -1,10 +1,6 @@
-"""The simulator's FBG demodulator (spec §3, §4).
+"""The simulator's FBG demodulator on the wire (spec §3, §4).
 
-:class:`FbgEmulator` is the numerical part: from the true curvature at each grating it makes
-the wavelengths a real interrogator would report, with white noise (pm RMS), a common-mode
-temperature drift (default 15 K over the first minute: body against room temperature,
-~150 pm) and, when configured, dropped, late and corrupt frames.
-
+The frames themselves come from :mod:`firmware_sim.fbg_emulator` (numerical, no I/O).
 :class:`PtySerialServer` speaks the serial frame on a pseudo-terminal pair (the client opens
 ``port_name`` with pyserial) and :class:`HyperionServer` the Hyperion peak stream on loopback
 TCP. Both send frames from a source callable at a fixed rate in a thread; ``close()`` makes
@@ -20,76 +16,13 @@ import threading
 import time
 import tty
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
-from hilctl.core.fbg import FbgLayout, wavelengths_nm
+from firmware_sim.fbg_emulator import EmulatorParams, FbgEmulator
 from hilctl.core.frames import PeakMessage, WavelengthFrame, encode_hyperion, encode_serial
 
-
-@dataclass(frozen=True)
-class EmulatorParams:
-    """How the emulated interrogator misbehaves (all off except noise and drift)."""
-
-    noise_pm: float = 1.0
-    drift_k: float = 15.0
-    drift_duration_s: float = 60.0  # linear ramp to drift_k; 0 = a step at t = 0
-    axial_strain: float = 0.0
-    drop_rate: float = 0.0
-    late_rate: float = 0.0
-    late_frames: int = 3  # a late frame arrives this many frames later
-    corrupt_rate: float = 0.0
-    nan_rate: float = 0.0
-
-
-class FbgEmulator:
-    """Wavelength frames from true curvatures. Deterministic for a seed."""
-
-    def __init__(self, layout: FbgLayout, params: EmulatorParams, seed: int = 0) -> None:
-        self.layout = layout
-        self.params = params
-        self.rng = np.random.default_rng(seed)
-        self.sequence = 0
-        self._late: list[tuple[int, WavelengthFrame]] = []
-
-    def temperature_k(self, t_s: float) -> float:
-        p = self.params
-        if p.drift_duration_s <= 0:
-            return p.drift_k
-        return p.drift_k * min(max(t_s / p.drift_duration_s, 0.0), 1.0)
-
-    def frames(self, t_s: float, kappa_x: np.ndarray, kappa_y: np.ndarray) -> list[WavelengthFrame]:
-        """The frames the interrogator emits at ``t_s``: usually one, none when this one is
-        dropped or held back, two when a late one is released with it."""
-        p = self.params
-        self.sequence += 1
-        wl = wavelengths_nm(self.layout, kappa_x, kappa_y, p.axial_strain, self.temperature_k(t_s))
-        if p.noise_pm:
-            wl = wl + self.rng.normal(0.0, p.noise_pm * 1e-3, wl.shape)
-        if p.nan_rate and self.rng.random() < p.nan_rate:
-            wl = wl.copy()
-            wl[self.rng.integers(wl.shape[0]), self.rng.integers(wl.shape[1])] = np.nan
-        frame = WavelengthFrame(self.sequence, round(t_s * 1e9), wl)
-        out = [f for due, f in self._late if due <= self.sequence]
-        self._late = [(due, f) for due, f in self._late if due > self.sequence]
-        u = self.rng.random()
-        if u < p.drop_rate:
-            return out
-        if u < p.drop_rate + p.late_rate:
-            self._late.append((self.sequence + p.late_frames, frame))
-            return out
-        return [*out, frame]
-
-    def encode(self, frame: WavelengthFrame) -> bytes:
-        """The serial bytes of ``frame``, with one byte flipped at ``corrupt_rate``."""
-        data = encode_serial(frame)
-        if self.params.corrupt_rate and self.rng.random() < self.params.corrupt_rate:
-            b = bytearray(data)
-            i = int(self.rng.integers(4, len(b)))
-            b[i] ^= 0xFF
-            data = bytes(b)
-        return data
+__all__ = ["EmulatorParams", "FbgEmulator", "HyperionServer", "PtySerialServer"]
 
 
 FrameSource = Callable[[], list[WavelengthFrame]]

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_sim.demodulator import EmulatorParams, FbgEmulator
 from firmware_sim.drive import DriveParams, LinearDrive
+from firmware_sim.fbg_emulator import EmulatorParams, FbgEmulator
 from firmware_sim.needle_fe import FENeedle, FESolution, LayeredTissue
 from hilctl.core.fbg import FbgLayout
 from hilctl.core.frames import WavelengthFrame

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.demodulator import EmulatorParams
 from firmware_sim.drive import DriveParams
+from firmware_sim.fbg_emulator import EmulatorParams
 from firmware_sim.needle_fe import LayeredTissue
 from firmware_sim.node import SimNode
 from firmware_sim.plant import EndEffectorPlant, PlantParams

@@ -20,13 +20,20 @@ FORBIDDEN = {
     "rich",
     "pydantic",
     "subprocess",
+    "threading",
+    "tty",
+    "os",
     "hilctl.config",
     "hilctl.cli",
+    "firmware_sim.demodulator",
+    "firmware_sim.node",
 }
 CORE_FILES = [
     *sorted((ROOT / "hilctl" / "core").glob("*.py")),
     ROOT / "firmware_sim" / "needle_fe.py",
     ROOT / "firmware_sim" / "drive.py",
+    ROOT / "firmware_sim" / "fbg_emulator.py",
+    ROOT / "firmware_sim" / "plant.py",
 ]
 
 
