@@ -88,60 +88,61 @@ def _statuses(
     return out
 
 
-def test_frames_cross_processes_and_bad_ones_are_counted(
-    udp_config: Path, sim_process: subprocess.Popen[str]
-) -> None:
-    cfg = load_config(udp_config)
-    bus = make_bus(cfg.can)
-    tx, rx = Codec.load(), Codec.load()
+@pytest.fixture
+def link(udp_config: Path) -> Iterator[tuple[can.BusABC, Codec, Codec]]:
+    """The test's end of the bus, a sending and a receiving codec."""
+    bus = make_bus(load_config(udp_config).can)
     try:
-        bus.send(tx.encode("StageCommand", {"Enable": 1, "SpeedMmS": 5.0, "TargetDepthMm": 3.0}))
-        bus.send(tx.encode("HeartbeatHilctl", {"State": 1}))
-        got: list = []  # type: ignore[type-arg]
-        for tick in range(150):
-            bus.send(tx.encode("DriveCommand", {"Enable": 1, "SetpointMm": 0.2}))
-            bus.send(tx.encode("Sync", {"Tick": tick}))
-            time.sleep(0.001)
-            _drain(bus, rx, got)
-        good = tx.encode("DriveCommand", {"Enable": 1, "SetpointMm": 0.2})
-        bus.send(
-            can.Message(
-                arbitration_id=good.arbitration_id,
-                is_extended_id=False,
-                data=bytes([good.data[0] ^ 0xFF]) + bytes(good.data[1:]),
-            )
-        )
-        bus.send(can.Message(arbitration_id=0x321, is_extended_id=False, data=bytes(8)))
-        bus.send(good)
-        bus.send(good)  # the same counter twice: repeated
-        _statuses(bus, rx, 1.0, got)
+        yield bus, Codec.load(), Codec.load()
     finally:
         bus.shutdown()
+
+
+def test_frames_cross_processes_and_bad_ones_are_counted(
+    link: tuple[can.BusABC, Codec, Codec], sim_process: subprocess.Popen[str]
+) -> None:
+    bus, tx, rx = link
+    bus.send(tx.encode("StageCommand", {"Enable": 1, "SpeedMmS": 5.0, "TargetDepthMm": 3.0}))
+    bus.send(tx.encode("HeartbeatHilctl", {"State": 1}))
+    got: list = []  # type: ignore[type-arg]
+    for tick in range(150):
+        bus.send(tx.encode("DriveCommand", {"Enable": 1, "SetpointMm": 0.2}))
+        bus.send(tx.encode("Sync", {"Tick": tick}))
+        time.sleep(0.001)
+        _drain(bus, rx, got)
+    good = tx.encode("DriveCommand", {"Enable": 1, "SetpointMm": 0.2})
+    bus.send(
+        can.Message(
+            arbitration_id=good.arbitration_id,
+            is_extended_id=False,
+            data=bytes([good.data[0] ^ 0xFF]) + bytes(good.data[1:]),
+        )
+    )
+    bus.send(can.Message(arbitration_id=0x321, is_extended_id=False, data=bytes(8)))
+    bus.send(good)
+    bus.send(good)  # the same counter twice: repeated
+    _statuses(bus, rx, 1.0, got)
     names = {n for n, _ in got}
     assert {"DriveStatus", "StageStatus", "HeartbeatFwsim"} <= names
     report = _report(sim_process)
     assert report["ticks"] == 150 and report["commands"] >= 150
     assert report["rx"]["bad_crc"] == 1 and report["rx"]["repeated"] == 1
+    assert report["rx"]["unknown_id"] == 1
     assert report["depth_mm"] == pytest.approx(150 * 0.005, abs=1e-6)
 
 
 def test_drive_watchdog_fires_across_processes(
-    udp_config: Path, sim_process: subprocess.Popen[str]
+    link: tuple[can.BusABC, Codec, Codec], sim_process: subprocess.Popen[str]
 ) -> None:
-    cfg = load_config(udp_config)
-    bus = make_bus(cfg.can)
-    tx, rx = Codec.load(), Codec.load()
-    try:
-        got: list = []  # type: ignore[type-arg]
-        for tick in range(200):
-            if tick < 50:  # then the commands stop, the Syncs go on
-                bus.send(tx.encode("DriveCommand", {"Enable": 1, "SetpointMm": 0.5}))
-            bus.send(tx.encode("Sync", {"Tick": tick}))
-            time.sleep(0.001)
-            _drain(bus, rx, got)
-        _statuses(bus, rx, 1.0, got)
-    finally:
-        bus.shutdown()
+    bus, tx, rx = link
+    got: list = []  # type: ignore[type-arg]
+    for tick in range(200):
+        if tick < 50:  # then the commands stop, the Syncs go on
+            bus.send(tx.encode("DriveCommand", {"Enable": 1, "SetpointMm": 0.5}))
+        bus.send(tx.encode("Sync", {"Tick": tick}))
+        time.sleep(0.001)
+        _drain(bus, rx, got)
+    _statuses(bus, rx, 1.0, got)
     drive = [s for n, s in got if n == "DriveStatus"]
     assert drive and drive[-1]["Faults"] & int(DriveFault.COMM_TIMEOUT)
     assert _report(sim_process)["watchdog_trips"] == 1
