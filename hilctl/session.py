@@ -42,7 +42,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from hilctl import __version__
 from hilctl.config import ControllerName, HilctlConfig, _describe, first_error, load_config
-from hilctl.errors import ConfigError
+from hilctl.errors import ConfigError, HilctlError
 from hilctl.loop import COLUMNS, ControlLoop
 from hilctl.simulate import nominal_plan, simulate
 
@@ -143,7 +143,12 @@ def run_session(
     s = session.session
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     root = Path(out_dir) / f"{_slug(s.name)}-{stamp}"
-    root.mkdir(parents=True, exist_ok=False)
+    try:
+        root.mkdir(parents=True, exist_ok=False)
+    except OSError as err:
+        raise HilctlError(
+            f"{root}: cannot create the session directory: {err.strerror or err}"
+        ) from None
     (root / "session.toml").write_text(Path(path).read_text(encoding="utf-8"), encoding="utf-8")
     plan = nominal_plan(cfg)
     revision = _git_revision()

@@ -259,8 +259,11 @@ def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> di
 
 
 def wait_ready(proc: Any, timeout_s: float) -> None:
-    """Wait for firmware_sim's "ready" line on stderr; RuntimeError if it dies or is late."""
+    """Wait for firmware_sim's "ready" line on stderr; DeviceLostError (one line for the user)
+    if it exits or is late."""
     import selectors
+
+    from hilctl.errors import DeviceLostError
 
     sel = selectors.DefaultSelector()
     sel.register(proc.stderr, selectors.EVENT_READ)
@@ -268,12 +271,15 @@ def wait_ready(proc: Any, timeout_s: float) -> None:
     try:
         while time.monotonic() < deadline:
             if proc.poll() is not None:
-                raise RuntimeError(f"firmware_sim exited: {proc.stderr.read().strip()}")
+                text = proc.stderr.read().strip().splitlines()
+                raise DeviceLostError(
+                    f"firmware_sim exited: {text[-1] if text else f'status {proc.returncode}'}"
+                )
             if sel.select(timeout=0.2):
                 line = proc.stderr.readline()
                 if "firmware_sim ready" in line:
                     return
-        raise RuntimeError("firmware_sim did not start in time")
+        raise DeviceLostError(f"firmware_sim did not start within {timeout_s:g} s")
     finally:
         sel.close()
 

@@ -175,3 +175,17 @@ def test_firmware_sim_bad_config_is_one_line(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert proc.stderr.startswith("firmware_sim: error: ") and "can.interface" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_firmware_sim_that_cannot_start_is_one_line_for_simulate(
+    udp_config: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from hilctl.cli import main
+
+    cfg = load_config(udp_config)
+    with socket.socket() as taken:  # firmware_sim's Hyperion port is already in use
+        taken.bind(("127.0.0.1", cfg.demodulator.tcp_port))
+        taken.listen()
+        assert main(["simulate", str(udp_config), "--controller", "pid"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("hilctl: error: firmware_sim exited") and err.count("\n") == 1

@@ -144,3 +144,11 @@ def test_sigterm_mid_run_leaves_a_marked_incomplete_recording_and_a_disabled_dri
     assert last["Enable"] == 0 and last["SetpointMm"] == 0.0  # the drive was disabled
     assert not (root / "rl-apid-01").exists()  # the session ended there
     assert (root / "report.md").exists()
+
+
+def test_unwritable_output_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory", encoding="utf-8")
+    assert main(["session", "run", str(_session(tmp_path)), "--out", str(blocker / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot create the session directory" in err
