@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hilctl.core.fbg import FbgLayout, wavelengths_nm
+from hilctl.core.fbg import FbgLayout
 from hilctl.core.frames import WavelengthFrame, encode_serial
 
 
@@ -41,6 +41,14 @@ class FbgEmulator:
         self.rng = np.random.default_rng(seed)
         self.sequence = 0
         self._late: list[tuple[int, WavelengthFrame]] = []
+        # wavelengths_nm's forward model with its constants taken out of the 1 kHz path:
+        # λ = λ₀ + λ₀(1 − p_e)·ε + S_T·ΔT, ε = −r(cos θ κₓ + sin θ κ_y) + ε_axial.
+        th = np.radians(np.asarray(layout.fibre_angles_deg, dtype=np.float64))[:, None]
+        self._cx = -layout.fibre_radius_mm * np.cos(th)
+        self._cy = -layout.fibre_radius_mm * np.sin(th)
+        self._lam0 = np.asarray(layout.center_wavelengths_nm, dtype=np.float64)
+        self._gain = self._lam0 * (1.0 - layout.photoelastic_coefficient)
+        self._nm_per_k = layout.temperature_sensitivity_pm_per_k * 1e-3
 
     def temperature_k(self, t_s: float) -> float:
         p = self.params
@@ -53,9 +61,13 @@ class FbgEmulator:
         dropped or held back, two when a late one is released with it."""
         p = self.params
         self.sequence += 1
-        wl = wavelengths_nm(self.layout, kappa_x, kappa_y, p.axial_strain, self.temperature_k(t_s))
+        eps = self._cx * kappa_x + self._cy * kappa_y
+        if p.axial_strain:
+            eps += p.axial_strain
+        wl = self._lam0 + self._gain * eps
+        wl += self._nm_per_k * self.temperature_k(t_s)
         if p.noise_pm:
-            wl = wl + self.rng.normal(0.0, p.noise_pm * 1e-3, wl.shape)
+            wl += self.rng.normal(0.0, p.noise_pm * 1e-3, wl.shape)
         if p.nan_rate and self.rng.random() < p.nan_rate:
             wl = wl.copy()
             wl[self.rng.integers(wl.shape[0]), self.rng.integers(wl.shape[1])] = np.nan

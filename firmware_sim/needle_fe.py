@@ -19,6 +19,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import solve_banded
@@ -137,9 +138,10 @@ class FESolution:
     def curvature_ends(self) -> tuple[FloatArray, FloatArray]:
         """w'' at the start and at the end of each element (it is linear in between)."""
         h = np.diff(self.z_mm)
-        dofs = np.stack([self.w_mm[:-1], self.theta[:-1], self.w_mm[1:], self.theta[1:]], -1)
-        left = np.sum(_hermite_dd(np.zeros_like(h), h) * dofs, axis=-1)
-        right = np.sum(_hermite_dd(np.ones_like(h), h) * dofs, axis=-1)
+        w1, t1, w2, t2 = self.w_mm[:-1], self.theta[:-1], self.w_mm[1:], self.theta[1:]
+        chord = 6.0 * (w2 - w1) / h**2
+        left = chord - (4.0 * t1 + 2.0 * t2) / h
+        right = -chord + (2.0 * t1 + 4.0 * t2) / h
         return left, right
 
     def _locate(
@@ -227,46 +229,17 @@ class FENeedle:
         cz = np.asarray(self.cut_z)
         cu = np.asarray(self.cut_u)
 
-        # Element matrices, all elements at once: (ne, 4, 4).
-        ke = np.empty((ne, 4, 4))
-        c = self.EI / h**3
-        base = np.array(
-            [[12, 6, -12, 6], [6, 4, -6, 2], [-12, -6, 12, -6], [6, 2, -6, 4]], dtype=float
-        )
-        hp = np.stack([np.ones_like(h), h, np.ones_like(h), h], -1)  # h-powers per dof
-        ke[:] = base[None] * c[:, None, None] * hp[:, :, None] * hp[:, None, :]
-
         zg = z[:-1, None] + h[:, None] * _GAUSS_S[None, :]  # (ne, 4) Gauss points
-        wg = h[:, None] * _GAUSS_WS[None, :]
-        kg = self.tissue(zg) * (zg > self.l0)
-        ng = _hermite(_GAUSS_S[None, :], h[:, None])  # (ne, 4 gauss, 4 dof)
-        kw = kg * wg
-        ke += np.einsum("eg,ega,egb->eab", kw, ng, ng)
-
-        # Cut path at the Gauss points; on the newest increment it depends on the tip.
-        in_new = zg > z_prev + 1e-12
-        span_new = l - z_prev
-        s_new = np.where(in_new, (zg - z_prev) / (span_new if span_new > 0 else 1.0), 0.0)
-        ut_fixed = np.where(in_new, (1.0 - s_new) * u_prev, np.interp(zg, cz, cu))
-        fe = np.einsum("eg,ega->ea", kw * ut_fixed, ng)  # (ne, 4)
-        couple = np.einsum("eg,ega->ea", kw * s_new, ng)  # coefficient of w_tip
-
-        # Banded assembly of the global matrix (clamped dofs 0, 1 removed afterwards).
+        kg = np.ascontiguousarray(self.tissue(zg) * (zg > self.l0))
+        # Elements on the newest increment couple to the tip: the band reaches the tip dof.
+        in_new = np.any(zg > z_prev + 1e-12, axis=1)
+        first_new = int(np.argmax(in_new)) if in_new.any() else ne
         tip_dof = ndof - 2
-        first_new = int(np.argmax(np.any(in_new, axis=1))) if np.any(in_new) else ne
         upper = max(3, tip_dof - 2 * first_new)
         lower = 3
         ab = np.zeros((lower + upper + 1, ndof))
-        rows = 2 * np.arange(ne)[:, None] + np.arange(4)[None, :]
-        for a in range(4):
-            for b in range(4):
-                ab[upper + a - b, rows[:, b]] += ke[:, a, b]
         rhs = np.zeros(ndof)
-        np.add.at(rhs, rows, fe)
-        # −couple·w_tip moved to the left-hand side: column tip_dof.
-        crow = rows[first_new:].ravel()
-        cval = couple[first_new:].ravel()
-        np.subtract.at(ab, (upper + crow - tip_dof, np.full(crow.size, tip_dof)), cval)
+        _assemble_banded(z, kg, self.EI, z_prev, u_prev, l, cz, cu, upper, ab, rhs)
 
         i_c2 = int(np.argmin(np.abs(z - self.c2)))
         rhs_all = np.repeat(rhs[:, None], len(loads), axis=1)
@@ -296,3 +269,76 @@ class FENeedle:
             self.cut_z.append(free_length_mm)
             self.cut_u.append(sol.tip_mm)
         return sol.tip_mm
+
+
+@numba.njit(cache=True)
+def _assemble_banded(
+    z: FloatArray,
+    kg: FloatArray,
+    ei: float,
+    z_prev: float,
+    u_prev: float,
+    l: float,
+    cz: FloatArray,
+    cu: FloatArray,
+    upper: int,
+    ab: FloatArray,
+    rhs: FloatArray,
+) -> None:
+    """Banded stiffness (LAPACK layout, clamped dofs still in) and load vector, in place.
+
+    Per element: the beam block EI/h³·[12 6h −12 6h; …], plus the tissue springs by 4-point
+    Gauss with the cut path u_t on the right-hand side. On the newest increment (z > z_prev)
+    u_t = (1 − s)·u_prev + s·w_tip; the w_tip part is moved into the tip dof's column.
+    """
+    ne = z.size - 1
+    tip_dof = 2 * ne
+    span = l - z_prev if l - z_prev > 0.0 else 1.0
+    base = np.array(
+        [[12.0, 6.0, -12.0, 6.0], [6.0, 4.0, -6.0, 2.0], [-12.0, -6.0, 12.0, -6.0],
+         [6.0, 2.0, -6.0, 4.0]]
+    )  # fmt: skip
+    ke = np.empty((4, 4))
+    hp = np.empty(4)
+    n = np.empty(4)
+    fe = np.empty(4)
+    couple = np.empty(4)
+    for e in range(ne):
+        h = z[e + 1] - z[e]
+        c = ei / h**3
+        hp[0], hp[1], hp[2], hp[3] = 1.0, h, 1.0, h
+        for a in range(4):
+            fe[a] = 0.0
+            couple[a] = 0.0
+            for b in range(4):
+                ke[a, b] = base[a, b] * c * hp[a] * hp[b]
+        coupled = False
+        for g in range(_GAUSS_S.size):
+            s = _GAUSS_S[g]
+            kw = kg[e, g] * h * _GAUSS_WS[g]
+            if kw == 0.0:
+                continue
+            n[0] = 1.0 - 3.0 * s**2 + 2.0 * s**3
+            n[1] = h * (s - 2.0 * s**2 + s**3)
+            n[2] = 3.0 * s**2 - 2.0 * s**3
+            n[3] = h * (-(s**2) + s**3)
+            zg = z[e] + h * s
+            if zg > z_prev + 1e-12:
+                s_new = (zg - z_prev) / span
+                ut_fixed = (1.0 - s_new) * u_prev
+                coupled = True
+            else:
+                s_new = 0.0
+                ut_fixed = np.interp(zg, cz, cu)
+            for a in range(4):
+                fe[a] += kw * ut_fixed * n[a]
+                couple[a] += kw * s_new * n[a]
+                for b in range(4):
+                    ke[a, b] += kw * n[a] * n[b]
+        for a in range(4):
+            row = 2 * e + a
+            rhs[row] += fe[a]
+            for b in range(4):
+                ab[upper + a - b, 2 * e + b] += ke[a, b]
+            if coupled:
+                ab[upper + row - tip_dof, tip_dof] -= couple[a]

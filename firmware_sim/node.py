@@ -80,10 +80,7 @@ class SimNode:
         return ticks
 
     def _handle(self, frame: can.Message) -> int:
-        try:
-            name = self.codec.db.get_message_by_frame_id(frame.arbitration_id).name
-        except KeyError:
-            name = ""
+        name = self.codec.name_of(frame.arbitration_id)
         if name and name not in _CONSUMED:
             return 0  # someone else's frame (or our own, looped back)
         decoded = self.codec.receive(frame)

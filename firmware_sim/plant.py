@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from firmware_sim.drive import DriveParams, LinearDrive
@@ -53,7 +54,10 @@ class EndEffectorPlant:
             params.tissue,
             extra_nodes_mm=params.tissue.boundaries_mm(),
         )
-        self._positions = np.asarray(layout.grating_positions_from_tip_mm)
+        self._positions = np.asarray(layout.grating_positions_from_tip_mm, dtype=np.float64)
+        self._z = np.empty_like(self._positions)  # grating z, κₓ, κ_y: reused every tick
+        self._kx = np.empty_like(self._positions)
+        self._ky = np.zeros_like(self._positions)
         self.time_s = 0.0
         self.depth_mm = 0.0
         self.speed_mm_s = 0.0
@@ -84,9 +88,10 @@ class EndEffectorPlant:
         self._fc = fc
         self._base, one = self.needle.solve_cases(l, [(0.0, fc), (1.0, fc)])
         self._unit = FESolution(one.z_mm, one.w_mm - self._base.w_mm, one.theta - self._base.theta)
-        c2 = np.array([self.p.guide_to_force_mm])
-        self._c2_base = float(self._base.deflection(c2)[0])
-        self._c2_unit = float(self._unit.deflection(c2)[0])
+        # c2 is a mesh node (FENeedle puts one there).
+        i_c2 = int(np.argmin(np.abs(self._base.z_mm - self.p.guide_to_force_mm)))
+        self._c2_base = float(self._base.w_mm[i_c2])
+        self._c2_unit = float(self._unit.w_mm[i_c2])
         # Nodal curvature (the mean of the two elements' ends at each node), interpolated
         # linearly between nodes at every tick.
         self._kz = self._base.z_mm
@@ -114,10 +119,16 @@ class EndEffectorPlant:
 
     def true_curvature(self, z_mm: np.ndarray) -> np.ndarray:
         """κ(z) now; zero behind the guide."""
-        k = np.interp(z_mm, self._kz, self._k_base) + self.force_n * np.interp(
-            z_mm, self._kz, self._k_unit
+        out = np.empty(np.shape(z_mm))
+        _curvature_at(
+            np.ravel(np.asarray(z_mm, dtype=np.float64)),
+            self._kz,
+            self._k_base,
+            self._k_unit,
+            self.force_n,
+            out.reshape(-1),
         )
-        return np.where(z_mm > 0.0, k, 0.0)
+        return out
 
     # ------------------------------------------------------------------ tick
     def tick(self) -> list[WavelengthFrame]:
@@ -136,9 +147,9 @@ class EndEffectorPlant:
         self._force_ticks += 1
         self._advance_needle()
         self.time_s += p.tick_s
-        z = self.free_length_mm - self._positions
-        kx = self.true_curvature(z)
-        return self.fbg.frames(self.time_s, kx, np.zeros_like(kx))
+        np.subtract(self.free_length_mm, self._positions, out=self._z)
+        _curvature_at(self._z, self._kz, self._k_base, self._k_unit, self.force_n, self._kx)
+        return self.fbg.frames(self.time_s, self._kx, self._ky)
 
 
 def _nodal(left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -147,3 +158,16 @@ def _nodal(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     out[0], out[-1] = left[0], right[-1]
     out[1:-1] = 0.5 * (right[:-1] + left[1:])
     return out
+
+
+@numba.njit(cache=True)
+def _curvature_at(
+    z: np.ndarray, kz: np.ndarray, k_base: np.ndarray, k_unit: np.ndarray, force: float,
+    out: np.ndarray,
+) -> None:  # fmt: skip
+    """out = κ_base(z) + F·κ_unit(z), linear between nodes; zero behind the guide."""
+    for i in range(z.size):
+        if z[i] > 0.0:
+            out[i] = np.interp(z[i], kz, k_base) + force * np.interp(z[i], kz, k_unit)
+        else:
+            out[i] = 0.0

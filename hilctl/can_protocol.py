@@ -15,6 +15,7 @@ good frame.
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -106,6 +107,31 @@ class RxCounters:
         )
 
 
+@dataclass(frozen=True)
+class _Entry:
+    """One DBC message, with what encode/receive need per frame looked up once."""
+
+    message: Message
+    data_id: int
+    names: frozenset[str]  # the signals a caller gives (all but Crc and Counter)
+    #: (signal, minimum, maximum, tolerance): cantools' own range rule, a scale's 1e-6.
+    ranges: tuple[tuple[str, float, float, float], ...]
+
+
+def _entry(msg: Message) -> _Entry:
+    ranges = tuple(
+        (
+            sig.name,
+            -math.inf if sig.minimum is None else float(sig.minimum),
+            math.inf if sig.maximum is None else float(sig.maximum),
+            abs(sig.conversion.scale) * 1e-6,
+        )
+        for sig in msg.signals
+    )
+    names = frozenset(sig.name for sig in msg.signals) - {"Crc", "Counter"}
+    return _Entry(msg, DATA_IDS[msg.name], names, ranges)
+
+
 @dataclass
 class Codec:
     """Encode/decode the DBC's messages with E2E protection and counter supervision."""
@@ -113,13 +139,22 @@ class Codec:
     db: Database
     on_fault: Callable[[str, str], None] | None = None
     #: True: out-of-range values raise (hilctl's commands). False: values are clipped to the
-    #: DBC's range first (firmware_sim's status frames, which report physics), then encoded
-    #: without cantools' per-call check, which is the costliest part of an encode.
+    #: DBC's range first (firmware_sim's status frames, which report physics).
     strict: bool = True
     counters: RxCounters = field(default_factory=RxCounters)
     _tx_counter: dict[str, int] = field(default_factory=dict)
     _rx_counter: dict[str, int] = field(default_factory=dict)
     _in_burst: bool = False
+    _by_name: dict[str, _Entry] = field(default_factory=dict)
+    _by_id: dict[int, _Entry] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for msg in self.db.messages:
+            if msg.name not in DATA_IDS:
+                raise ConfigError(f"DBC message {msg.name} has no E2E data ID")
+            entry = _entry(msg)
+            self._by_name[msg.name] = entry
+            self._by_id[msg.frame_id] = entry
 
     @classmethod
     def load(
@@ -138,23 +173,41 @@ class Codec:
     def message(self, name: str) -> Message:
         return self.db.get_message_by_name(name)
 
+    def name_of(self, frame_id: int) -> str:
+        """The DBC name of a frame ID; "" when the DBC has none."""
+        entry = self._by_id.get(frame_id)
+        return "" if entry is None else entry.message.name
+
     def encode(self, name: str, signals: dict[str, Any]) -> can.Message:
-        """A protected frame; the counter advances per message. Values are range-checked
-        against the DBC (``strict``): out of range raises ``cantools.database.EncodeError``
-        (a programming error: callers clip to the DBC's ranges)."""
-        msg = self.db.get_message_by_name(name)
+        """A protected frame; the counter advances per message.
+
+        ``strict``: the signals must be exactly the message's (Crc and Counter aside) and
+        within the DBC's ranges, else ``cantools.database.EncodeError`` (a programming error:
+        callers clip to the DBC's ranges). This is the check cantools' ``strict=True`` makes,
+        with the ranges looked up once instead of per call (it was two thirds of an encode);
+        the bytes come from cantools' ``Message.encode``.
+        """
+        entry = self._by_name[name]
+        if self.strict and signals.keys() != entry.names:
+            raise cantools.database.EncodeError(
+                f"{name}: signals {sorted(signals)}, expected {sorted(entry.names)}"
+            )
         counter = (self._tx_counter.get(name, -1) + 1) & 0xF
         self._tx_counter[name] = counter
         values = {**signals, "Crc": 0, "Counter": counter}
-        if not self.strict:
-            for sig in msg.signals:
-                v = values[sig.name]
-                lo = sig.minimum if sig.minimum is not None else v
-                hi = sig.maximum if sig.maximum is not None else v
-                values[sig.name] = min(max(v, lo), hi)
-        data = bytearray(msg.encode(values, strict=self.strict))
-        data[0] = profile2_crc(data, DATA_IDS[name])
-        return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False)
+        for sig, lo, hi, tol in entry.ranges:
+            v = values[sig]
+            if lo - tol <= v <= hi + tol:
+                continue
+            if self.strict:
+                raise cantools.database.EncodeError(
+                    f'Expected signal "{sig}" value in [{lo}, {hi}] in message "{name}", '
+                    f"but got {v}."
+                )
+            values[sig] = min(max(v, lo), hi)  # NaN fails the test above and stays NaN
+        data = bytearray(entry.message.encode(values, strict=False))
+        data[0] = profile2_crc(data, entry.data_id)
+        return can.Message(arbitration_id=entry.message.frame_id, data=data, is_extended_id=False)
 
     def receive(self, frame: can.Message) -> tuple[str, dict[str, Any]] | None:
         """(message name, signals) for a good frame; None (and counted) otherwise."""
@@ -163,18 +216,18 @@ class Codec:
             c.error_frames += 1
             self._fault("error_frame", f"CAN error frame 0x{frame.arbitration_id:x}")
             return None
-        try:
-            msg = self.db.get_message_by_frame_id(frame.arbitration_id)
-        except KeyError:
+        entry = self._by_id.get(frame.arbitration_id)
+        if entry is None:
             c.unknown_id += 1
             self._fault("unknown_id", f"unknown CAN ID 0x{frame.arbitration_id:x}")
             return None
+        msg = entry.message
         data = bytes(frame.data)
         if len(data) < msg.length:
             c.short += 1
             self._fault("short", f"{msg.name}: {len(data)} bytes, {msg.length} expected")
             return None
-        if profile2_crc(data, DATA_IDS[msg.name]) != data[0]:
+        if profile2_crc(data, entry.data_id) != data[0]:
             c.bad_crc += 1
             self._fault("bad_crc", f"{msg.name}: CRC mismatch")
             return None
@@ -184,13 +237,11 @@ class Codec:
             c.out_of_range += 1
             self._fault("out_of_range", f"{msg.name}: {err}")
             return None
-        for sig in msg.signals:
-            v = signals[sig.name]
-            if (sig.minimum is not None and v < sig.minimum) or (
-                sig.maximum is not None and v > sig.maximum
-            ):
+        for sig, lo, hi, _ in entry.ranges:
+            v = signals[sig]
+            if not lo <= v <= hi:
                 c.out_of_range += 1
-                self._fault("out_of_range", f"{msg.name}.{sig.name} = {v} out of range")
+                self._fault("out_of_range", f"{msg.name}.{sig} = {v} out of range")
                 return None
         counter = int(signals["Counter"])
         last = self._rx_counter.get(msg.name)

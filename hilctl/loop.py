@@ -201,10 +201,7 @@ class ControlLoop:
             self.codec.receive(frame)  # counted
             self._guard("bus error frame")
             return
-        try:
-            name = self.codec.db.get_message_by_frame_id(frame.arbitration_id).name
-        except KeyError:
-            name = ""
+        name = self.codec.name_of(frame.arbitration_id)
         if name and name not in _CONSUMED:
             return
         decoded = self.codec.receive(frame)
@@ -258,8 +255,8 @@ class ControlLoop:
         if abs(self.force_n) > cfg.plan.max_force_n + cfg.loop.force_margin_n:
             self.safe_stop(f"measured force {self.force_n:+.2f} N beyond the limit")
             return
-        kx, ky, _ = self.decoder.curvatures(frame.wavelengths_nm)
-        tip = self.estimator.estimate(self.l0 + d, kx, ky, self.force_n).tip_x_mm
+        kx = self.decoder.curvature_x(frame.wavelengths_nm)
+        tip = self.estimator.tip_x(self.l0 + d, kx, self.force_n)
         if self.l0 + d >= self.cut.last[0] + cfg.loop.cut_path_spacing_mm:
             self.cut.append(self.l0 + d, tip)
         if d >= self._replan_at:
@@ -270,9 +267,9 @@ class ControlLoop:
         # the needle and the tip hardly answers a force at c2; a δ_e taken from a path
         # planned a millimetre ago then asks the reverse model for tens of newtons.
         system = self.model.system(self.l0 + ahead, self.cut)
-        profile = ForceProfile(self._replan_force, 0.0, cfg.plan.force_stop_depth_mm)
-        target = float(self.model.solve_forward(system, profile.at(ahead)).sum())
-        ref = self.reverse.reference(self.cut, ahead, target)
+        force_ahead = self._replan_force if ahead <= cfg.plan.force_stop_depth_mm else 0.0
+        target = float(self.model.solve_forward(system, force_ahead).sum())
+        ref = self.reverse.reference(self.cut, ahead, target, system=system)
         if ref.removal and ref.removal != "past_stop_depth":
             self.counters["removed"] += 1
         u = self.controller.update(ref.force_n, self.force_n)

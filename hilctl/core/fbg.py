@@ -93,6 +93,14 @@ class CurvatureDecoder:
         lam0 = self.layout.center_wavelengths_nm
         return np.asarray((wavelengths_nm - lam0) * self._scale)
 
+    def curvature_x(self, wavelengths_nm: FloatArray) -> FloatArray:
+        """κₓ per grating for one frame (fibres × gratings): :meth:`curvatures`' first part,
+        without the stacking, for the 1 kHz loop."""
+        eps = (wavelengths_nm - self.layout.center_wavelengths_nm) * self._scale
+        if self.calibration is None:
+            return np.asarray(self._pinv[1] @ eps)
+        return self.curvatures(wavelengths_nm)[0]
+
     def curvatures(self, wavelengths_nm: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(κₓ, κ_y, common-mode strain) per grating, each of shape (…, gratings), in 1/mm."""
         eps = self.strains(wavelengths_nm)
@@ -212,6 +220,11 @@ class TipEstimator:
         tip_x = float(w @ kappa_x[mask] + per_force * corrective_force_n)
         tip_y = float(w @ kappa_y[mask])
         return TipEstimate(tip_x, tip_y)
+
+    def tip_x(self, free_length_mm: float, kappa_x: FloatArray, corrective_force_n: float) -> float:
+        """:meth:`estimate`'s tip_x_mm for one frame (the control loop's need)."""
+        mask, w, per_force = self.weights(free_length_mm)
+        return float(w @ kappa_x[mask]) + per_force * corrective_force_n
 
     def estimate_many(
         self,

@@ -15,6 +15,7 @@ without cancellation, which is exact in floating point up to n = 30 (β ≈ 92) 
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -302,6 +303,45 @@ class RitzModel:
         )
         return StepSystem(free_length_mm, phi, couple, omega, q_c2)
 
+    def run_steps(
+        self, cut_path: CutPath, depths_mm: FloatArray, forces_n: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Insert through ``depths_mm`` (increasing) with ``forces_n`` during each step,
+        appending each tip to ``cut_path``; returns (tips, the final g). One compiled call:
+        :func:`insert` and :func:`insert_from` step here."""
+        p = self.params
+        need = len(cut_path) + depths_mm.size
+        if need > cut_path._z.size:
+            cut_path._z = np.concatenate([cut_path._z, np.empty(need)])
+            cut_path._u = np.concatenate([cut_path._u, np.empty(need)])
+        tips = np.empty(depths_mm.size)
+        g = np.zeros(p.n_modes)
+        cut_path._n = _run_steps(
+            p.guide_to_tissue_mm,
+            p.guide_to_force_mm,
+            p.stiffness_n_per_mm2,
+            p.cutting_force_n,
+            self._table_q,
+            self._table_dq,
+            self._table_q1,
+            self._table_dq1,
+            self._table_q2,
+            self._table_dq2,
+            self._table_m,
+            self._table_dm,
+            self._bending_const,
+            self._new_nodes,
+            self._new_weights,
+            cut_path._z,
+            cut_path._u,
+            len(cut_path),
+            np.ascontiguousarray(depths_mm, dtype=np.float64),
+            np.ascontiguousarray(forces_n, dtype=np.float64),
+            tips,
+            g,
+        )
+        return tips, g
+
     # ------------------------------------------------------------------ solves
     def solve_forward(
         self, system: StepSystem, corrective_force_n: float, cutting_force_n: float | None = None
@@ -395,22 +435,14 @@ def insert_from(
     """Continue an insertion from a measured state: the cut path so far (not modified) and
     the depth reached; returns the tip deflection at ``at_depths_mm`` (interpolated between
     steps; depths before ``from_depth_mm`` give the cut path's last tip)."""
-    l0 = model.params.guide_to_tissue_mm
     cut = cut_path.copy()
     span = to_depth_mm - from_depth_mm
     n = max(1, math.ceil(span / step_mm - 1e-9)) if span > 0 else 0
-    depths = [from_depth_mm]
-    tips = [cut.last[1]]
-    prev = from_depth_mm
-    for k in range(1, n + 1):
-        d = from_depth_mm + span * k / n
-        system = model.system(l0 + d, cut)
-        tip = float(model.solve_forward(system, profile.mean_over(prev, d)).sum())
-        if l0 + d > cut.last[0]:
-            cut.append(l0 + d, tip)
-        depths.append(d)
-        tips.append(tip)
-        prev = d
+    depths = from_depth_mm + span * np.arange(n + 1) / max(n, 1)
+    forces = np.array([profile.mean_over(a, b) for a, b in itertools.pairwise(depths)])
+    tips = np.empty(n + 1)
+    tips[0] = cut.last[1]
+    tips[1:], _ = model.run_steps(cut, depths[1:], forces)
     return np.asarray(np.interp(at_depths_mm, depths, tips))
 
 
@@ -429,19 +461,9 @@ def insert(
     l0 = model.params.guide_to_tissue_mm
     depths = depth_grid(depth_mm, step_mm)
     cut = CutPath(l0, 0.0, capacity=depths.size + 2)
-    tips = np.empty(depths.size)
-    forces = np.empty(depths.size)
-    prev = 0.0
-    g = np.zeros(model.params.n_modes)
-    for k, d in enumerate(depths):
-        f = profile.mean_over(prev, d)
-        system = model.system(l0 + d, cut)
-        g = model.solve_forward(system, f)
-        tip = float(g.sum())
-        cut.append(l0 + d, tip)
-        tips[k] = tip
-        forces[k] = f
-        prev = d
+    starts = np.concatenate([[0.0], depths[:-1]])
+    forces = np.array([profile.mean_over(a, b) for a, b in zip(starts, depths, strict=True)])
+    tips, g = model.run_steps(cut, depths, forces)
     return Insertion(depths, tips, forces, g, l0 + depth_mm, cut)
 
 
@@ -596,3 +618,55 @@ def _reverse(
     for i in range(n):
         g[i] = sol[i, 0] + force * sol[i, 1]
     return force
+
+
+@njit(cache=True)
+def _run_steps(
+    l0: float,
+    c2: float,
+    stiffness: float,
+    fc: float,
+    table_q: FloatArray,
+    table_dq: FloatArray,
+    table_q1: FloatArray,
+    table_dq1: FloatArray,
+    table_q2: FloatArray,
+    table_dq2: FloatArray,
+    table_m: FloatArray,
+    table_dm: FloatArray,
+    bending_const: FloatArray,
+    new_nodes: FloatArray,
+    new_weights: FloatArray,
+    cut_z: FloatArray,
+    cut_u: FloatArray,
+    n_cut: int,
+    depths: FloatArray,
+    forces: FloatArray,
+    tips: FloatArray,
+    g: FloatArray,
+) -> int:
+    """A quasi-static insertion: per step assemble, solve forward, append the tip to the cut
+    path (capacity checked by the caller). Returns the cut path's new length."""
+    n = g.size
+    phi = np.empty((n, n))
+    omega = np.empty(n)
+    couple = np.empty(n)
+    q_c2 = np.empty(n)
+    for k in range(depths.size):
+        l = l0 + depths[k]
+        _assemble(
+            l, l0, c2, stiffness, table_q, table_dq, table_q1, table_dq1, table_q2, table_dq2,
+            table_m, table_dm, bending_const, new_nodes, new_weights, cut_z[:n_cut],
+            cut_u[:n_cut], phi, omega, couple, q_c2,
+        )  # fmt: skip
+        step_g = _forward(phi, omega, couple, q_c2, forces[k], fc)
+        tip = 0.0
+        for i in range(n):
+            g[i] = step_g[i]
+            tip += step_g[i]
+        tips[k] = tip
+        if l > cut_z[n_cut - 1]:
+            cut_z[n_cut] = l
+            cut_u[n_cut] = tip
+            n_cut += 1
+    return n_cut

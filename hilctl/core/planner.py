@@ -42,15 +42,14 @@ class Plan:
     def profile(self) -> ForceProfile:
         return ForceProfile(self.force_n, self.start_depth_mm, self.stop_depth_mm)
 
+    def __post_init__(self) -> None:
+        # The trajectory with its start at the tissue surface, once (tip_at runs at 1 kHz).
+        object.__setattr__(self, "_d", np.concatenate([[0.0], self.depth_mm]))
+        object.__setattr__(self, "_u", np.concatenate([[0.0], self.tip_deflection_mm]))
+
     def tip_at(self, depth_mm: float) -> float:
         """The planned tip deflection at ``depth_mm`` (0 at the tissue surface)."""
-        return float(
-            np.interp(
-                depth_mm,
-                np.concatenate([[0.0], self.depth_mm]),
-                np.concatenate([[0.0], self.tip_deflection_mm]),
-            )
-        )
+        return float(np.interp(depth_mm, self._d, self._u))  # type: ignore[attr-defined]
 
 
 def shape_cost_mm3(model: RitzModel, insertion: Insertion, desired_offset_mm: float = 0.0) -> float:
