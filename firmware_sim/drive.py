@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_sim.draws import Draws
+
 
 @dataclass(frozen=True)
 class DriveParams:
@@ -45,6 +47,7 @@ class LinearDrive:
     def __init__(self, params: DriveParams, seed: int = 0) -> None:
         self.p = params
         self.rng = np.random.default_rng(seed)
+        self._noise = Draws(self.rng, "normal")
         n_delay = max(0, round(params.dead_time_ms * params.tick_hz / 1000.0))
         self._delay: deque[float] = deque([0.0] * n_delay, maxlen=n_delay or None)
         self.position_mm = 0.0
@@ -80,5 +83,5 @@ class LinearDrive:
             )
         else:
             self.force_n = kc * (self.position_mm - needle_at_c2_mm)
-        noise = self.rng.normal(0.0, p.load_cell_noise_n) if p.load_cell_noise_n else 0.0
+        noise = p.load_cell_noise_n * self._noise.scalar() if p.load_cell_noise_n else 0.0
         return self.force_n + p.load_cell_offset_n + noise

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
+from firmware_sim.draws import Draws
 from hilctl.core.fbg import FbgLayout
 from hilctl.core.frames import WavelengthFrame, encode_serial
 
@@ -49,6 +51,9 @@ class FbgEmulator:
         self._lam0 = np.asarray(layout.center_wavelengths_nm, dtype=np.float64)
         self._gain = self._lam0 * (1.0 - layout.photoelastic_coefficient)
         self._nm_per_k = layout.temperature_sensitivity_pm_per_k * 1e-3
+        self._cx, self._cy = self._cx.ravel(), self._cy.ravel()
+        self._noise = Draws(self.rng, "normal", self._lam0.shape)
+        self._uniform = Draws(self.rng, "uniform")
 
     def temperature_k(self, t_s: float) -> float:
         p = self.params
@@ -61,20 +66,22 @@ class FbgEmulator:
         dropped or held back, two when a late one is released with it."""
         p = self.params
         self.sequence += 1
-        eps = self._cx * kappa_x + self._cy * kappa_y
-        if p.axial_strain:
-            eps += p.axial_strain
-        wl = self._lam0 + self._gain * eps
-        wl += self._nm_per_k * self.temperature_k(t_s)
+        wl: np.ndarray = np.empty(self._lam0.shape)
+        _wavelengths(
+            self._cx, self._cy, self._lam0, self._gain, kappa_x, kappa_y,
+            p.axial_strain, self._nm_per_k * self.temperature_k(t_s), wl,
+        )  # fmt: skip
         if p.noise_pm:
-            wl += self.rng.normal(0.0, p.noise_pm * 1e-3, wl.shape)
+            wl += (p.noise_pm * 1e-3) * self._noise.array()
         if p.nan_rate and self.rng.random() < p.nan_rate:
-            wl = wl.copy()
-            wl[self.rng.integers(wl.shape[0]), self.rng.integers(wl.shape[1])] = np.nan
+            fibres, gratings = self._lam0.shape
+            wl[self.rng.integers(fibres), self.rng.integers(gratings)] = np.nan
         frame = WavelengthFrame(self.sequence, round(t_s * 1e9), wl)
-        out = [f for due, f in self._late if due <= self.sequence]
-        self._late = [(due, f) for due, f in self._late if due > self.sequence]
-        u = self.rng.random()
+        out: list[WavelengthFrame] = []
+        if self._late:
+            out = [f for due, f in self._late if due <= self.sequence]
+            self._late = [(due, f) for due, f in self._late if due > self.sequence]
+        u = self._uniform.scalar()
         if u < p.drop_rate:
             return out
         if u < p.drop_rate + p.late_rate:
@@ -91,3 +98,15 @@ class FbgEmulator:
             b[i] ^= 0xFF
             data = bytes(b)
         return data
+
+
+@numba.njit(cache=True)
+def _wavelengths(
+    cx: np.ndarray, cy: np.ndarray, lam0: np.ndarray, gain: np.ndarray, kappa_x: np.ndarray,
+    kappa_y: np.ndarray, axial: float, shift_nm: float, out: np.ndarray,
+) -> None:  # fmt: skip
+    """λ = λ₀ + λ₀(1 − p_e)(−r(cos θ κₓ + sin θ κ_y) + ε_axial) + S_T ΔT, fibres × gratings."""
+    for f in range(lam0.shape[0]):
+        for g in range(lam0.shape[1]):
+            eps = cx[f] * kappa_x[g] + cy[f] * kappa_y[g] + axial
+            out[f, g] = lam0[f, g] + gain[f, g] * eps + shift_nm

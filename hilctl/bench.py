@@ -123,3 +123,33 @@ def bench_fbg(cfg: HilctlConfig, frames: int = 20_000) -> dict[str, Any]:
         "seconds": wall,
         "decode_frames_per_s": result["good_frames"] / wall,
     }
+
+
+def bench_lockstep(cfg: HilctlConfig, runs: int = 5, controller: str = "rl-apid") -> dict[str, Any]:
+    """Wall time of whole lockstep insertions (``hilctl simulate``'s path: both nodes, every
+    frame through cantools, E2E and counters), after one warm-up run. The plan is made once,
+    outside the timing, as a session does."""
+    from hilctl.simulate import nominal_plan, simulate
+
+    plan = nominal_plan(cfg)
+    simulate(cfg, controller, seed=0, plan=plan)  # JIT caches, imports
+    walls, cpus, cycles = [], [], 0
+    for seed in range(runs):
+        c0 = time.process_time()
+        out = simulate(cfg, controller, seed=seed, plan=plan)
+        cpus.append(time.process_time() - c0)
+        walls.append(float(out["wall_s"]))
+        cycles = int(out["cycles"])
+    w = np.asarray(walls)
+    return {
+        "controller": controller,
+        "runs": runs,
+        "depth_mm": cfg.insertion.depth_mm,
+        "cycles_per_run": cycles,
+        "wall_s_median": float(np.median(w)),
+        "wall_s_min": float(w.min()),
+        "wall_s_max": float(w.max()),
+        "cpu_s_median": float(np.median(cpus)),
+        "us_per_cycle_median": float(np.median(w)) / max(cycles, 1) * 1e6,
+        "wall_s_runs": [round(x, 3) for x in walls],
+    }

@@ -116,6 +116,10 @@ class _Entry:
     names: frozenset[str]  # the signals a caller gives (all but Crc and Counter)
     #: (signal, minimum, maximum, tolerance): cantools' own range rule, a scale's 1e-6.
     ranges: tuple[tuple[str, float, float, float], ...]
+    caller_ranges: tuple[tuple[str, float, float, float], ...]  # without Crc and Counter
+    #: The signals whose raw field can hold a value outside the DBC's range: the only ones
+    #: a decoded frame has to be checked for.
+    rx_ranges: tuple[tuple[str, float, float, float], ...]
 
 
 def _entry(msg: Message) -> _Entry:
@@ -129,7 +133,21 @@ def _entry(msg: Message) -> _Entry:
         for sig in msg.signals
     )
     names = frozenset(sig.name for sig in msg.signals) - {"Crc", "Counter"}
-    return _Entry(msg, DATA_IDS[msg.name], names, ranges)
+    own = tuple(r for r in ranges if r[0] in names)
+    rx = tuple(
+        r
+        for r, sig in zip(ranges, msg.signals, strict=True)
+        if not (r[1] <= min(_field_span(sig)) and max(_field_span(sig)) <= r[2])
+    )
+    return _Entry(msg, DATA_IDS[msg.name], names, ranges, own, rx)
+
+
+def _field_span(sig: Any) -> tuple[float, float]:
+    """The physical values at the raw field's two extremes."""
+    bits = sig.length
+    lo, hi = (-(2 ** (bits - 1)), 2 ** (bits - 1) - 1) if sig.is_signed else (0, 2**bits - 1)
+    scale, offset = float(sig.conversion.scale), float(sig.conversion.offset)
+    return lo * scale + offset, hi * scale + offset
 
 
 @dataclass
@@ -194,8 +212,10 @@ class Codec:
             )
         counter = (self._tx_counter.get(name, -1) + 1) & 0xF
         self._tx_counter[name] = counter
-        values = {**signals, "Crc": 0, "Counter": counter}
-        for sig, lo, hi, tol in entry.ranges:
+        values = dict(signals)
+        values["Crc"] = 0
+        values["Counter"] = counter
+        for sig, lo, hi, tol in entry.caller_ranges:
             v = values[sig]
             if lo - tol <= v <= hi + tol:
                 continue
@@ -232,12 +252,12 @@ class Codec:
             self._fault("bad_crc", f"{msg.name}: CRC mismatch")
             return None
         try:
-            signals: dict[str, Any] = dict(msg.decode(data, decode_choices=False))  # type: ignore[arg-type]
+            signals: dict[str, Any] = msg.decode(data, decode_choices=False)  # type: ignore[assignment]
         except (ValueError, cantools.database.DecodeError) as err:
             c.out_of_range += 1
             self._fault("out_of_range", f"{msg.name}: {err}")
             return None
-        for sig, lo, hi, _ in entry.ranges:
+        for sig, lo, hi, _ in entry.rx_ranges:
             v = signals[sig]
             if not lo <= v <= hi:
                 c.out_of_range += 1

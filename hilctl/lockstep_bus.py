@@ -36,6 +36,14 @@ class LockstepBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         return (self._rx.popleft() if self._rx else None), False
 
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """BusABC.recv without its clock and logging when no filters are set: in lockstep
+        nothing ever waits (the other node has run before this one reads), so a read is a
+        pop. With filters, BusABC.recv as it is."""
+        if self._filters:
+            return super().recv(0.0 if timeout is None else timeout)
+        return self._rx.popleft() if self._rx else None
+
     def shutdown(self) -> None:
         self._open = False
         super().shutdown()

@@ -266,10 +266,12 @@ class ControlLoop:
         # look-ahead on under the replanned force. Late in the insertion the tissue holds
         # the needle and the tip hardly answers a force at c2; a δ_e taken from a path
         # planned a millimetre ago then asks the reverse model for tens of newtons.
-        system = self.model.system(self.l0 + ahead, self.cut)
         force_ahead = self._replan_force if ahead <= cfg.plan.force_stop_depth_mm else 0.0
-        target = float(self.model.solve_forward(system, force_ahead).sum())
-        ref = self.reverse.reference(self.cut, ahead, target, system=system)
+        try:
+            _, raw = self.model.predict_and_reverse(self.l0 + ahead, self.cut, force_ahead)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            raw = math.nan  # a singular system: F* is removed (not_finite)
+        ref = self.reverse.apply(raw, ahead)
         if ref.removal and ref.removal != "past_stop_depth":
             self.counters["removed"] += 1
         u = self.controller.update(ref.force_n, self.force_n)

@@ -114,6 +114,25 @@ def test_out_of_range_value_is_rejected() -> None:
         tx.encode("DriveCommand", {"Enable": 1, "SetpointMm": 99.0})
 
 
+def test_strict_encode_checks_signals_and_ranges_as_cantools_does() -> None:
+    tx = Codec.load()
+    for bad in (
+        {"Enable": 1},  # a signal missing
+        {"Enable": 1, "SetpointMm": 0.0, "Extra": 1},  # one too many
+        {"Enable": 1, "SetpointMm": math.nan},
+        {"Enable": 1, "SetpointMm": -80.5},  # the DBC's range is ±80 mm
+    ):
+        with pytest.raises(cantools.database.EncodeError):
+            tx.encode("DriveCommand", bad)
+    # At the range's edge, within cantools' own tolerance of 1e-6 of a scale step: accepted.
+    assert tx.encode("DriveCommand", {"Enable": 1, "SetpointMm": 80.0}) is not None
+    # Non-strict (firmware_sim's statuses): clipped to the DBC's range, then encoded.
+    lax, rx = Codec.load(strict=False), Codec.load()
+    status = dict(SAMPLES["DriveStatus"], ForceN=99.0)
+    decoded = rx.receive(lax.encode("DriveStatus", status))
+    assert decoded is not None and decoded[1]["ForceN"] == pytest.approx(32.0, abs=2e-3)
+
+
 def _node() -> tuple[SimNode, can.BusABC, Codec, deque[WavelengthFrame]]:
     ctl_bus, sim_bus = lockstep_pair()
     frames: deque[WavelengthFrame] = deque()

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -118,8 +119,8 @@ def frame_fault(wavelengths_nm: FloatArray, layout: FbgLayout, band_nm: float) -
     wl = np.asarray(wavelengths_nm)
     if wl.shape != layout.shape:
         return f"shape {wl.shape} is not the layout's {layout.shape}"
-    if float(np.max(np.abs(wl - layout.center_wavelengths_nm))) <= band_nm:
-        return ""  # the common case in one pass (NaN compares False and falls through)
+    if _max_deviation(wl, layout.center_wavelengths_nm) <= band_nm:
+        return ""  # the common case in one pass (NaN gives inf and falls through)
     if not np.all(np.isfinite(wl)):
         return "non-finite wavelength"
     if np.any(wl <= 0.0):
@@ -153,6 +154,10 @@ class TipEstimate:
         return math.degrees(math.atan2(self.tip_y_mm, self.tip_x_mm))
 
 
+#: TipEstimator weights per geometry, then per quantised free length.
+_WEIGHTS: dict[tuple[object, ...], dict[int, tuple[NDArray[np.bool_], FloatArray, float]]] = {}
+
+
 class TipEstimator:
     """The mechanics-informed tip estimator for one needle geometry (see the module doc)."""
 
@@ -167,7 +172,10 @@ class TipEstimator:
         self.EI = flexural_rigidity_n_mm2
         self.l0 = guide_to_tissue_mm
         self.c2 = guide_to_force_mm
-        self._cache: dict[float, tuple[NDArray[np.bool_], FloatArray, float]] = {}
+        # Shared by every estimator of the same geometry: a session's runs (and a daemon's
+        # sessions) all walk the same free lengths.
+        geometry = (tuple(self.positions.tolist()), self.EI, self.l0, self.c2)
+        self._cache = _WEIGHTS.setdefault(geometry, {})
 
     def _basis(self, z: FloatArray, order: int) -> FloatArray:
         t = z - self.l0
@@ -236,3 +244,15 @@ class TipEstimator:
         """Vectorised :meth:`estimate` for frames × gratings arrays at one depth and force."""
         mask, w, per_force = self.weights(free_length_mm)
         return (kappa_x[:, mask] @ w + per_force * corrective_force_n, kappa_y[:, mask] @ w)
+
+
+@numba.njit(cache=True)
+def _max_deviation(wl: FloatArray, lam0: FloatArray) -> float:
+    """max |λ − λ₀| over a frame; inf if any λ is NaN."""
+    worst = 0.0
+    for i in range(wl.shape[0]):
+        for j in range(wl.shape[1]):
+            d = abs(wl[i, j] - lam0[i, j])
+            if not d <= worst:
+                worst = d if d == d else np.inf
+    return worst

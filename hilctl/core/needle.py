@@ -342,6 +342,38 @@ class RitzModel:
         )
         return tips, g
 
+    def predict_and_reverse(
+        self, free_length_mm: float, cut_path: CutPath, force_n: float
+    ) -> tuple[float, float]:
+        """The control cycle's model work in one compiled call, on one assembled system:
+        the tip the model predicts at ``free_length_mm`` under ``force_n`` (δ_e), and the
+        raw F* of the reverse model for that target (Eq 18–19). Same results as
+        :meth:`system`, :meth:`solve_forward` and :meth:`solve_reverse` in turn; NaN F* for a
+        singular system."""
+        p = self.params
+        target, force = _predict_reverse(
+            free_length_mm,
+            p.guide_to_tissue_mm,
+            p.guide_to_force_mm,
+            p.stiffness_n_per_mm2,
+            p.cutting_force_n,
+            self._table_q,
+            self._table_dq,
+            self._table_q1,
+            self._table_dq1,
+            self._table_q2,
+            self._table_dq2,
+            self._table_m,
+            self._table_dm,
+            self._bending_const,
+            self._new_nodes,
+            self._new_weights,
+            cut_path.z_mm,
+            cut_path.u_mm,
+            force_n,
+        )
+        return float(target), float(force)
+
     # ------------------------------------------------------------------ solves
     def solve_forward(
         self, system: StepSystem, corrective_force_n: float, cutting_force_n: float | None = None
@@ -670,3 +702,44 @@ def _run_steps(
             cut_u[n_cut] = tip
             n_cut += 1
     return n_cut
+
+
+@njit(cache=True)
+def _predict_reverse(
+    l: float,
+    l0: float,
+    c2: float,
+    stiffness: float,
+    fc: float,
+    table_q: FloatArray,
+    table_dq: FloatArray,
+    table_q1: FloatArray,
+    table_dq1: FloatArray,
+    table_q2: FloatArray,
+    table_dq2: FloatArray,
+    table_m: FloatArray,
+    table_dm: FloatArray,
+    bending_const: FloatArray,
+    new_nodes: FloatArray,
+    new_weights: FloatArray,
+    cut_z: FloatArray,
+    cut_u: FloatArray,
+    force: float,
+) -> tuple[float, float]:
+    """(forward tip under ``force``, reverse F* for that tip) on one assembled system."""
+    n = table_q.shape[1]
+    phi = np.empty((n, n))
+    omega = np.empty(n)
+    couple = np.empty(n)
+    q_c2 = np.empty(n)
+    _assemble(
+        l, l0, c2, stiffness, table_q, table_dq, table_q1, table_dq1, table_q2, table_dq2,
+        table_m, table_dm, bending_const, new_nodes, new_weights, cut_z, cut_u, phi, omega,
+        couple, q_c2,
+    )  # fmt: skip
+    target = _forward(phi, omega, couple, q_c2, force, fc).sum()
+    g = np.empty(n)
+    f_star = _reverse(phi, omega, couple, q_c2, target, fc, g)
+    if not np.isfinite(f_star):
+        f_star = np.nan
+    return target, f_star

@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass
 from enum import StrEnum
 
-from hilctl.core.needle import CutPath, RitzModel, StepSystem
+from hilctl.core.needle import CutPath, RitzModel
 
 
 class Removal(StrEnum):
@@ -65,20 +65,23 @@ class ReverseModel:
         next_depth_mm: float,
         tip_target_mm: float,
         cutting_force_n: float | None = None,
-        system: StepSystem | None = None,
     ) -> ForceReference:
         """F* that brings the tip from the cut path's last point to ``tip_target_mm``.
 
-        ``cut_path`` ends at the current tip; ``next_depth_mm`` is d + Δd. ``system``, when
-        the caller has assembled it already for this cut path and depth, is used as it is.
-        Raises nothing: a singular system gives a NOT_FINITE removal.
+        ``cut_path`` ends at the current tip; ``next_depth_mm`` is d + Δd. Raises nothing:
+        a singular system gives a NOT_FINITE removal.
         """
         l = self.model.params.guide_to_tissue_mm + next_depth_mm
         try:
-            if system is None:
-                system = self.model.system(l, cut_path)
+            system = self.model.system(l, cut_path)
             raw, _ = self.model.solve_reverse(system, tip_target_mm, cutting_force_n)
         except (ValueError, ArithmeticError):
             raw = math.nan
         force, removal = self.rules.apply(raw, next_depth_mm)
         return ForceReference(raw, force, removal)
+
+    def apply(self, raw_force_n: float, next_depth_mm: float) -> ForceReference:
+        """The removal rules on an F* computed by the caller (e.g. with
+        :meth:`RitzModel.predict_and_reverse`)."""
+        force, removal = self.rules.apply(raw_force_n, next_depth_mm)
+        return ForceReference(raw_force_n, force, removal)
