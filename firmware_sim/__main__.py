@@ -9,6 +9,7 @@ SIGTERM or SIGINT: a clean exit that prints one JSON line of counters on stdout.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import sys
@@ -46,7 +47,12 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    plant = EndEffectorPlant(plant_params(cfg), cfg.fbg.layout(), seed=args.seed)
+    params, layout = plant_params(cfg), cfg.fbg.layout()
+    plant = EndEffectorPlant(params, layout, seed=args.seed)
+
+    def fresh_plant(n: int) -> EndEffectorPlant:  # StageCommand Reset: the n-th new track
+        return EndEffectorPlant(params, layout, seed=args.seed + 1000 * n)
+
     node = SimNode(
         bus,
         plant,
@@ -54,7 +60,10 @@ def main(argv: list[str] | None = None) -> int:
         watchdog_ms=cfg.loop.watchdog_ms,
         lockstep=args.clock == "lockstep",
         seed_depths_mm=tuple(cfg.seeds.depths_mm),
+        plant_factory=fresh_plant,
     )
+    gc.collect()
+    gc.freeze()  # start-up objects out of the collector's way: no long pauses at 1 kHz
     print(
         f"firmware_sim ready: {cfg.can.interface} {cfg.can.channel or '(default)'}, "
         f"hyperion 127.0.0.1:{server.port}, {args.clock}",
@@ -75,10 +84,13 @@ def main(argv: list[str] | None = None) -> int:
             "commands": node.stats.commands,
             "watchdog_trips": node.stats.watchdog_trips,
             "estops": node.stats.estops,
+            "resets": node.stats.resets,
+            "enabled": node.enabled,
+            "disabled_at_monotonic": node.stats.disabled_at_monotonic,
             "faults": int(node.faults),
             "rx": asdict(node.codec.counters),
-            "depth_mm": plant.depth_mm,
-            "tip_mm": plant.true_tip_mm(),
+            "depth_mm": node.plant.depth_mm,
+            "tip_mm": node.plant.true_tip_mm(),
             "seed_tips_mm": node.seed_tips_mm,
         }
         print(json.dumps(report), flush=True)

@@ -54,6 +54,11 @@ class FbgEmulator:
         self._cx, self._cy = self._cx.ravel(), self._cy.ravel()
         self._noise = Draws(self.rng, "normal", self._lam0.shape)
         self._uniform = Draws(self.rng, "uniform")
+        zero = np.zeros(self._lam0.shape[1])  # load the kernel now, not on the first tick
+        _wavelengths(
+            self._cx, self._cy, self._lam0, self._gain, zero, zero, 0.0, 0.0,
+            np.empty(self._lam0.shape),
+        )  # fmt: skip
 
     def temperature_k(self, t_s: float) -> float:
         p = self.params

@@ -38,6 +38,9 @@ class NodeStats:
     commands: int = 0
     watchdog_trips: int = 0
     estops: int = 0
+    resets: int = 0
+    #: CLOCK_MONOTONIC (system-wide) when an enabled drive was last disabled by command.
+    disabled_at_monotonic: float | None = None
     first_zero_after_fault_tick: int | None = None  # when the ramp reached zero
 
 
@@ -51,9 +54,12 @@ class SimNode:
         lockstep: bool = True,
         codec: Codec | None = None,
         seed_depths_mm: tuple[float, ...] = (),
+        plant_factory: Callable[[int], EndEffectorPlant] | None = None,
     ) -> None:
         self.bus = bus
         self.plant = plant
+        #: Makes the plant of the n-th fresh needle track (StageCommand Reset); None: refused.
+        self.plant_factory = plant_factory
         self.fbg_sink = fbg_sink
         self.lockstep = lockstep
         self.codec = codec or Codec.load(strict=False)  # statuses clipped to the DBC
@@ -65,6 +71,7 @@ class SimNode:
         self._since_command = 0
         self._closed = False
         self._seed_depths = list(seed_depths_mm)
+        self._all_seed_depths = tuple(seed_depths_mm)
         #: The true tip when the depth reached each seed depth (mm): the ground truth.
         self.seed_tips_mm: list[float] = []
 
@@ -91,12 +98,16 @@ class SimNode:
             self.stats.commands += 1
             self._since_command = 0
             if not s["Enable"]:
+                if self.enabled:
+                    self.stats.disabled_at_monotonic = time.monotonic()
                 self.enabled = False
                 self.faults = DriveFault(0)  # an explicit disable clears latched faults
                 self.commanded_mm = 0.0
             elif not self.faults:
                 self.enabled = True
                 self.commanded_mm = float(s["SetpointMm"])
+        elif name == "StageCommand" and s["Reset"]:
+            self._reset()
         elif name == "StageCommand":
             p = self.plant
             p.stage_enabled = bool(s["Enable"]) and not (self.faults & DriveFault.ESTOP)
@@ -110,6 +121,18 @@ class SimNode:
             self.tick()
             return 1
         return 0
+
+    def _reset(self) -> None:
+        """A fresh needle track: a new plant at depth 0, latched faults cleared. Refused
+        (ignored) while the drive is enabled, or without a plant factory."""
+        if self.enabled or self.plant_factory is None:
+            return
+        self.stats.resets += 1
+        self.plant = self.plant_factory(self.stats.resets)
+        self.faults = DriveFault(0)
+        self.commanded_mm = 0.0
+        self._seed_depths = list(self._all_seed_depths)
+        self.seed_tips_mm = []
 
     def _fault(self, fault: DriveFault) -> None:
         if not self.faults:

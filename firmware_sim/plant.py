@@ -55,7 +55,7 @@ class EndEffectorPlant:
             extra_nodes_mm=params.tissue.boundaries_mm(),
         )
         self._positions = np.asarray(layout.grating_positions_from_tip_mm, dtype=np.float64)
-        self._z = np.empty_like(self._positions)  # grating z, κₓ, κ_y: reused every tick
+        self._z = np.zeros_like(self._positions)  # grating z, κₓ, κ_y: reused every tick
         self._kx = np.empty_like(self._positions)
         self._ky = np.zeros_like(self._positions)
         self.time_s = 0.0
@@ -73,6 +73,8 @@ class EndEffectorPlant:
         self._base: FESolution
         self._unit: FESolution
         self._solve_pair()
+        # Load the per-tick kernel now, not on the first real-time tick.
+        _curvature_at(self._z, self._kz, self._k_base, self._k_unit, 0.0, self._kx)
 
     # ------------------------------------------------------------------ needle
     def cutting_force_n(self, depth_mm: float) -> float:

@@ -260,6 +260,47 @@ def cmd_session_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _socket_path(args: argparse.Namespace) -> str:
+    if args.socket:
+        return str(args.socket)
+    from hilctl.config import DaemonConfig, load_config
+
+    if args.config:
+        return load_config(args.config).daemon.socket_path
+    return DaemonConfig().socket_path
+
+
+def cmd_session_client(args: argparse.Namespace) -> int:
+    """``session submit|status|abort``: one request to the daemon's socket."""
+    import os
+
+    from hilctl.daemon import request
+
+    if args.session_command == "submit":
+        req = {"cmd": "submit", "session": os.path.abspath(args.session)}
+        if args.out:
+            req["out"] = os.path.abspath(args.out)
+    else:
+        req = {"cmd": args.session_command}
+    reply = request(_socket_path(args), req)
+    if args.json or args.session_command == "status":
+        _print_json(reply)
+    elif reply.get("ok"):
+        print(f"{args.session_command}: ok" + (f", {reply['dir']}" if "dir" in reply else ""))
+    if not reply.get("ok"):
+        print(f"hilctl: error: {reply.get('error', 'refused')}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_daemon(args: argparse.Namespace) -> int:
+    from hilctl import logs
+    from hilctl.daemon import Daemon
+
+    logs.configure()
+    return Daemon(args.config).serve()
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -337,6 +378,23 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("session", metavar="SESSION.toml")
     q.add_argument("--out", default="runs", help="output directory (default: runs)")
     q.set_defaults(func=cmd_session_run)
+    for action, text in (
+        ("submit", "hand a session file to the running daemon"),
+        ("status", "the daemon's state and its current session"),
+        ("abort", "stop the daemon's running session safely"),
+    ):
+        q = ssub.add_parser(action, help=text)
+        if action == "submit":
+            q.add_argument("session", metavar="SESSION.toml")
+            q.add_argument("--out", help="output directory (default: [daemon] out_dir)")
+        q.add_argument("--socket", help="the daemon's socket (default: from --config)")
+        q.add_argument("--config", metavar="CONFIG", help="the daemon's config file")
+        q.add_argument("--json", action="store_true", help="print the daemon's JSON reply")
+        q.set_defaults(func=cmd_session_client)
+
+    p = sub.add_parser("daemon", help="the service: sessions over a UNIX socket, sd_notify")
+    p.add_argument("--config", required=True, metavar="CONFIG")
+    p.set_defaults(func=cmd_daemon)
 
     p = sub.add_parser("report", help="report.md, plots and summary.json for a session")
     p.add_argument("dir", metavar="RUN_DIR_OR_SESSION_DIR")

@@ -238,6 +238,18 @@ class ScenarioConfig(_Section):
     fbg_nan_rate: float = Field(0.0, ge=0, le=1)
 
 
+class DaemonConfig(_Section):
+    """[daemon]: the service (hilctl/daemon.py)."""
+
+    socket_path: str = "/run/hilctl/hilctl.sock"  # session requests; mode 0660
+    out_dir: str = "/var/lib/hilctl/runs"  # where sessions submitted without --out go
+    demodulator_retry_ms: float = Field(500.0, gt=0)  # reconnect period while it is away
+    realtime_priority: int = Field(50, ge=0, le=99)  # SCHED_FIFO priority, 0: do not ask
+    lock_memory: bool = True  # mlockall when permitted
+    after_stop_ms: float = Field(200.0, ge=0)  # keep reading after a stop (the ramp is seen)
+    reset_timeout_ms: float = Field(3000.0, gt=0)  # fresh needle track before each run
+
+
 class HilctlConfig(_Section):
     """The whole file. Sections may be left out; each defaults to the nominal values."""
 
@@ -258,6 +270,7 @@ class HilctlConfig(_Section):
     can: CanConfig = CanConfig()
     loop: LoopConfig = LoopConfig()
     scenario: ScenarioConfig = ScenarioConfig()
+    daemon: DaemonConfig = DaemonConfig()
 
     def needle_params(self) -> NeedleParams:
         """The controller's model parameters (nominal tissue, not the plant's)."""

@@ -80,6 +80,26 @@ class _StreamDemodulator:
     def _decode(self, data: bytes) -> list[WavelengthFrame]:
         raise NotImplementedError
 
+    def fileno(self) -> int:
+        """The descriptor to wait on in an event loop (-1 when there is none)."""
+        return -1
+
+    def _read_now(self) -> bytes:
+        """The bytes already waiting, without blocking (b"" if none)."""
+        return self._read_chunk(0.0)
+
+    def read_available(self) -> list[WavelengthFrame]:
+        """Every frame that can be had now without waiting (the real-time loop's read);
+        DeviceLostError if the device is gone."""
+        if not self._open:
+            raise DeviceLostError(f"{self.name}: not open")
+        data = self._read_now()
+        if data:
+            self._frames.extend(self._decode(data))
+        out = list(self._frames)
+        self._frames.clear()
+        return out
+
     def read_frame(self, timeout_s: float | None = None) -> WavelengthFrame:
         if not self._open:
             raise DeviceLostError(f"{self.name}: not open")
@@ -138,6 +158,22 @@ class SerialDemodulator(_StreamDemodulator):
             self.close()
             raise DeviceLostError(f"serial: {self.port} vanished: {err}") from err
         return bytes(first + rest)
+
+    def fileno(self) -> int:
+        ser = self._serial
+        return int(ser.fileno()) if ser is not None and hasattr(ser, "fileno") else -1
+
+    def _read_now(self) -> bytes:
+        import serial
+
+        ser = self._serial
+        assert ser is not None
+        try:
+            waiting = ser.in_waiting  # type: ignore[attr-defined]
+            return bytes(ser.read(waiting)) if waiting else b""  # type: ignore[attr-defined]
+        except (serial.SerialException, OSError) as err:
+            self.close()
+            raise DeviceLostError(f"serial: {self.port} vanished: {err}") from err
 
     def _decode(self, data: bytes) -> list[WavelengthFrame]:
         return self._decoder.feed(data)
@@ -198,6 +234,29 @@ class HyperionDemodulator(_StreamDemodulator):
             raise DeviceLostError(f"hyperion: {self.host}:{self.port} closed the connection")
         return data
 
+    def fileno(self) -> int:
+        return self._sock.fileno() if self._sock is not None else -1
+
+    def _read_now(self) -> bytes:
+        sock = self._sock
+        assert sock is not None
+        chunks = []
+        while True:
+            try:
+                data = sock.recv(_CHUNK, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as err:
+                self.close()
+                raise DeviceLostError(f"hyperion: connection lost: {err}") from err
+            if not data:
+                self.close()
+                raise DeviceLostError(f"hyperion: {self.host}:{self.port} closed the connection")
+            chunks.append(data)
+            if len(data) < _CHUNK:
+                break
+        return b"".join(chunks)
+
     def _decode(self, data: bytes) -> list[WavelengthFrame]:
         try:
             messages = self._decoder.feed(data)
@@ -240,6 +299,26 @@ class ReplayDemodulator(_StreamDemodulator):
 
     def close(self) -> None:
         self._open = False
+
+    def fileno(self) -> int:
+        """The descriptor to wait on in an event loop (-1 when there is none)."""
+        return -1
+
+    def _read_now(self) -> bytes:
+        """The bytes already waiting, without blocking (b"" if none)."""
+        return self._read_chunk(0.0)
+
+    def read_available(self) -> list[WavelengthFrame]:
+        """Every frame that can be had now without waiting (the real-time loop's read);
+        DeviceLostError if the device is gone."""
+        if not self._open:
+            raise DeviceLostError(f"{self.name}: not open")
+        data = self._read_now()
+        if data:
+            self._frames.extend(self._decode(data))
+        out = list(self._frames)
+        self._frames.clear()
+        return out
 
     def read_frame(self, timeout_s: float | None = None) -> WavelengthFrame:
         if not self._open:

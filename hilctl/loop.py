@@ -98,7 +98,8 @@ class ControlLoop:
         self.bus = bus
         self.controller = controller
         self.plan = plan
-        self.codec = codec or Codec.load(on_fault=self._bus_fault)
+        self.codec = codec or Codec.load()
+        self.codec.on_fault = self._bus_fault  # a shared codec reports to its current loop
         self.truth = truth
         self.on_event = on_event
         self.state = LoopState.UNCONFIGURED
@@ -106,6 +107,8 @@ class ControlLoop:
         self.faults: list[str] = []
         self.seed_errors_mm: list[float] = []
         self.seed_estimate_errors_mm: list[float] = []
+        #: Called with every frame this loop sends or receives (a CAN trace), if set.
+        self.trace: Callable[[can.Message], None] | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def configure(self) -> None:
@@ -145,6 +148,7 @@ class ControlLoop:
         self._replan_tips = np.empty(0)
         self._replan_force = 0.0
         self.counters = {"fbg_frames": 0, "fbg_bad": 0, "replans": 0, "removed": 0}
+        self._warm_up()
         self.controller.reset()
         self.state = LoopState.INACTIVE
 
@@ -152,17 +156,30 @@ class ControlLoop:
         if self.state != LoopState.INACTIVE:
             raise RuntimeError(f"activate() in state {self.state}")
         ins = self.cfg.insertion
+        self._last_status_tick = self._last_frame_tick = self.ticks  # silence clocks start now
         self._send("DriveCommand", {"Enable": 1, "SetpointMm": 0.0})
         self._send(
-            "StageCommand", {"Enable": 1, "SpeedMmS": ins.speed_mm_s, "TargetDepthMm": ins.depth_mm}
+            "StageCommand",
+            {"Enable": 1, "Reset": 0, "SpeedMmS": ins.speed_mm_s, "TargetDepthMm": ins.depth_mm},
         )
         self.state = LoopState.ACTIVE
         self._event("activated", {})
 
+    def send_reset(self) -> None:
+        """Before a run: drive disabled, then StageCommand Reset (a fresh needle track at
+        depth 0). Only while inactive."""
+        if self.state != LoopState.INACTIVE:
+            raise RuntimeError(f"send_reset() in state {self.state}")
+        self._send("DriveCommand", {"Enable": 0, "SetpointMm": 0.0})
+        self._send("StageCommand", {"Enable": 0, "Reset": 1, "SpeedMmS": 0.0, "TargetDepthMm": 0.0})
+
     def deactivate(self) -> None:
         """Zero force, drive disabled, stage stopped. Idempotent."""
         self._send("DriveCommand", {"Enable": 0, "SetpointMm": 0.0})
-        self._send("StageCommand", {"Enable": 0, "SpeedMmS": 0.0, "TargetDepthMm": self.depth_mm})
+        self._send(
+            "StageCommand",
+            {"Enable": 0, "Reset": 0, "SpeedMmS": 0.0, "TargetDepthMm": self.depth_mm},
+        )
         if self.state == LoopState.ACTIVE:
             self.state = LoopState.DONE
             self._event("done", {"depth_mm": self.depth_mm})
@@ -176,7 +193,7 @@ class ControlLoop:
         self._send("DriveCommand", {"Enable": 0, "SetpointMm": 0.0})
         self._send(
             "StageCommand",
-            {"Enable": 0, "SpeedMmS": 0.0, "TargetDepthMm": min(self.depth_mm, 160.0)},
+            {"Enable": 0, "Reset": 0, "SpeedMmS": 0.0, "TargetDepthMm": min(self.depth_mm, 160.0)},
         )
         self._send("EmergencyStop", {"Source": 1, "Reason": 2})
         self.state = LoopState.SAFE_STOP
@@ -203,7 +220,9 @@ class ControlLoop:
             return
         name = self.codec.name_of(frame.arbitration_id)
         if name and name not in _CONSUMED:
-            return
+            return  # our own frames, looped back by udp_multicast
+        if self.trace is not None:
+            self.trace(frame)
         decoded = self.codec.receive(frame)
         if decoded is None:
             return
@@ -308,6 +327,19 @@ class ControlLoop:
             self.deactivate()
 
     # ------------------------------------------------------------------ internals
+    def _warm_up(self) -> None:
+        """Every compiled kernel of a cycle once, before the first real one: loading them
+        from numba's cache takes tens of ms on first use, which in real time would be a
+        silence long enough to stop the run."""
+        lam0 = np.asarray(self.layout.center_wavelengths_nm, dtype=np.float64)
+        frame_fault(lam0, self.layout, self.cfg.fbg.band_nm)
+        kx = self.decoder.curvature_x(lam0)
+        self.estimator.tip_x(self.l0 + 1.0, kx, 0.0)
+        self.model.predict_and_reverse(self.l0 + 1.0, self.cut, 0.0)
+        stop = self.cfg.plan.force_stop_depth_mm
+        insert_from(self.model, self.cut, 0.0, 1.0, 0.5, ForceProfile(0.0, 0.0, stop), lam0[0])
+        self.controller.update(0.0, 0.0)
+
     def _replan(self, d: float) -> None:
         """Constant force from here to d_l2 minimising the tip error at the remaining seeds
         and the final depth, plus λF² (two forward runs: the model is linear in the force)."""
@@ -347,10 +379,14 @@ class ControlLoop:
         self._replan_force = force
 
     def _send(self, name: str, signals: dict[str, float]) -> None:
+        msg = self.codec.encode(name, signals)
         try:
-            self.bus.send(self.codec.encode(name, signals))
+            self.bus.send(msg)
         except (can.CanError, OSError) as err:
             self._guard(f"bus error on send: {err}")
+            return
+        if self.trace is not None:
+            self.trace(msg)
 
     def _guard(self, reason: str) -> None:
         if self.state == LoopState.ACTIVE:

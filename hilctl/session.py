@@ -58,7 +58,9 @@ class SessionSection(_Section):
     config: str = "../nominal.toml"
     repetitions: int = Field(5, ge=1, le=1000)
     seed: int = 1
-    clock: Literal["lockstep"] = "lockstep"
+    #: lockstep: in-process simulation (``session run`` and the daemon); realtime: against
+    #: the end effector on the bus (the daemon only: the rig, or firmware_sim in real time).
+    clock: Literal["lockstep", "realtime"] = "lockstep"
 
 
 class GroupSection(_Section):
@@ -133,16 +135,29 @@ def write_cycles(path: Path, loop: ControlLoop) -> int:
     return int(rec.n)
 
 
-def run_session(
-    path: str | Path,
-    out_dir: str | Path = "runs",
-    progress: Callable[[str, int, int], None] | None = None,
-) -> Path:
-    """Run every group × repetition; returns the session directory (report included)."""
+#: One run: (cfg, controller, seed, plan, CAN trace listener, keep) → the run's figures.
+#: It puts the ControlLoop in ``keep["loop"]`` as soon as it has one, and raises
+#: KeyboardInterrupt after stopping safely when the run is interrupted.
+Runner = Callable[[HilctlConfig, str, int, Any, Any, dict[str, Any]], dict[str, Any]]
+
+
+def lockstep_runner(
+    cfg: HilctlConfig, controller: str, seed: int, plan: Any, trace: Any, keep: dict[str, Any]
+) -> dict[str, Any]:
+    return simulate(cfg, controller, seed, plan, can_trace=trace, keep=keep)
+
+
+def create_session_dir(
+    path: str | Path, out_dir: str | Path
+) -> tuple[SessionFile, HilctlConfig, Path]:
+    """Validate the session (ConfigError naming the bad key) and make its directory."""
     session, cfg = load_session(path)
-    s = session.session
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    root = Path(out_dir) / f"{_slug(s.name)}-{stamp}"
+    root = Path(out_dir) / f"{_slug(session.session.name)}-{stamp}"
+    n = 1
+    while root.exists():  # two sessions within a second
+        n += 1
+        root = Path(out_dir) / f"{_slug(session.session.name)}-{stamp}-{n}"
     try:
         root.mkdir(parents=True, exist_ok=False)
     except OSError as err:
@@ -150,24 +165,60 @@ def run_session(
             f"{root}: cannot create the session directory: {err.strerror or err}"
         ) from None
     (root / "session.toml").write_text(Path(path).read_text(encoding="utf-8"), encoding="utf-8")
+    return session, cfg, root
+
+
+def run_session(
+    path: str | Path,
+    out_dir: str | Path = "runs",
+    progress: Callable[[str, int, int], None] | None = None,
+) -> Path:
+    """Run every group × repetition in lockstep; returns the session directory (report
+    included). SIGTERM stops the current run safely and ends the session (KeyboardInterrupt)."""
+    session, _ = load_session(path)
+    if session.session.clock == "realtime":
+        raise ConfigError(
+            f"{path}: session.clock: a realtime session runs against the end effector "
+            "through the daemon: hilctl session submit"
+        )
+    session, cfg, root = create_session_dir(path, out_dir)
+    with _sigterm_as_interrupt():
+        run_prepared(session, cfg, root, lockstep_runner, progress)
+    return root
+
+
+def run_prepared(
+    session: SessionFile,
+    cfg: HilctlConfig,
+    root: Path,
+    runner: Runner,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> bool:
+    """The session's runs through ``runner``, then the report. A run that stops on a fault
+    (or is interrupted) ends the session; returns True when every run completed. Re-raises
+    KeyboardInterrupt after the report when interrupted."""
+    s = session.session
     plan = nominal_plan(cfg)
     revision = _git_revision()
     total = len(session.groups) * s.repetitions
     done = 0
     interrupted = False
-    with _sigterm_as_interrupt():
-        for group in session.groups:
-            for rep in range(s.repetitions):
-                run_dir = root / f"{_slug(group.name)}-{rep + 1:02d}"
-                run_dir.mkdir()
-                if progress is not None:
-                    progress(f"{group.name} {rep + 1}/{s.repetitions}", done, total)
-                interrupted = _one_run(cfg, group, s.seed + rep, rep, plan, run_dir, revision)
-                done += 1
-                if interrupted:
-                    break
-            if interrupted:
-                break
+    complete = True
+    for group in session.groups:
+        for rep in range(s.repetitions):
+            run_dir = root / f"{_slug(group.name)}-{rep + 1:02d}"
+            run_dir.mkdir()
+            if progress is not None:
+                progress(f"{group.name} {rep + 1}/{s.repetitions}", done, total)
+            interrupted, ok = _one_run(
+                cfg, group, s.seed + rep, rep, plan, run_dir, revision, runner
+            )
+            done += 1
+            complete = complete and ok
+            if interrupted or not ok:
+                break  # a fault ends the session: the rest would run on a stopped rig
+        if interrupted or not complete:
+            break
     if progress is not None:
         progress("report", done, total)
     from hilctl.report import write_report
@@ -175,7 +226,7 @@ def run_session(
     write_report(root)
     if interrupted:
         raise KeyboardInterrupt
-    return root
+    return complete
 
 
 def _one_run(
@@ -186,7 +237,9 @@ def _one_run(
     plan: Any,
     run_dir: Path,
     revision: str,
-) -> bool:
+    runner: Runner = lockstep_runner,
+) -> tuple[bool, bool]:
+    """One recorded run; returns (interrupted, complete)."""
     (run_dir / INCOMPLETE).write_text("running\n", encoding="utf-8")
     (run_dir / "config.json").write_text(cfg.model_dump_json(indent=1), encoding="utf-8")
     keep: dict[str, Any] = {}
@@ -194,7 +247,7 @@ def _one_run(
     result: dict[str, Any] = {}
     interrupted = False
     try:
-        result = simulate(cfg, group.controller, seed, plan, can_trace=writer, keep=keep)
+        result = runner(cfg, group.controller, seed, plan, writer, keep)
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -223,7 +276,7 @@ def _one_run(
     else:
         reason = "; ".join(meta["faults"]) or "did not finish"
         (run_dir / INCOMPLETE).write_text(reason + "\n", encoding="utf-8")
-    return interrupted
+    return interrupted, complete
 
 
 def _clean(v: Any) -> Any:

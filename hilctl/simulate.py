@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
@@ -33,6 +34,8 @@ from hilctl.loop import ControlLoop, LoopState
 
 #: Ticks the simulation goes on after a stop, so that the drive's ramp to zero is seen.
 AFTER_STOP_TICKS = 200
+#: How often (ticks) ``simulate``'s ``poll`` runs.
+POLL_TICKS = 20
 
 
 def plant_params(cfg: HilctlConfig) -> PlantParams:
@@ -86,6 +89,7 @@ def simulate(
     plan: Plan | None = None,
     can_trace: Any | None = None,
     keep: dict[str, Any] | None = None,
+    poll: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """One lockstep insertion; the spec §7 keys plus a few more (see the README).
 
@@ -94,7 +98,9 @@ def simulate(
     Otherwise the node runs in this process on a lockstep bus pair; ``can_trace`` (a
     python-can Listener, e.g. ``can.ASCWriter``) then receives every frame of both nodes, and
     ``keep`` (a dict) receives the loop, so that a caller can save its cycle data. A
-    KeyboardInterrupt stops the run safely (zero force, drive disabled) and is re-raised.
+    KeyboardInterrupt stops the run safely (zero force, drive disabled) and is re-raised;
+    ``poll`` (called every :data:`POLL_TICKS` ticks: the daemon's sockets and watchdog) may
+    raise it.
     """
     name = controller or cfg.controller.name
     plan = plan or nominal_plan(cfg)
@@ -140,6 +146,8 @@ def simulate(
             after = _countdown(loop, after)
             if after > AFTER_STOP_TICKS:
                 break
+            if poll is not None and tick % POLL_TICKS == 0:
+                poll()
         if loop.state == LoopState.ACTIVE:
             loop.safe_stop("insertion did not finish in time")
         final_true_tip = plant.true_tip_mm()

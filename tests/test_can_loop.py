@@ -41,7 +41,7 @@ SAMPLES = {
     "Sync": {"Tick": 123456},
     "DriveCommand": {"Enable": 1, "SetpointMm": -1.23456},
     "DriveStatus": {"State": 1, "Faults": 5, "ForceN": -3.456, "PositionMm": 2.5},
-    "StageCommand": {"Enable": 1, "SpeedMmS": 5.0, "TargetDepthMm": 80.0},
+    "StageCommand": {"Enable": 1, "Reset": 0, "SpeedMmS": 5.0, "TargetDepthMm": 80.0},
     "StageStatus": {"State": 1, "DepthMm": 42.12345, "SpeedMmS": 5.0},
     "HeartbeatHilctl": {"State": 1},
     "HeartbeatFwsim": {"State": 2},

@@ -102,7 +102,9 @@ def test_frames_cross_processes_and_bad_ones_are_counted(
     link: tuple[can.BusABC, Codec, Codec], sim_process: subprocess.Popen[str]
 ) -> None:
     bus, tx, rx = link
-    bus.send(tx.encode("StageCommand", {"Enable": 1, "SpeedMmS": 5.0, "TargetDepthMm": 3.0}))
+    bus.send(
+        tx.encode("StageCommand", {"Enable": 1, "Reset": 0, "SpeedMmS": 5.0, "TargetDepthMm": 3.0})
+    )
     bus.send(tx.encode("HeartbeatHilctl", {"State": 1}))
     got: list = []  # type: ignore[type-arg]
     for tick in range(150):

@@ -1,0 +1,167 @@
+"""One insertion in real time against an end effector (the rig, or firmware_sim with
+``--clock realtime``): the daemon's run, and ``hilctl bench realtime``'s.
+
+A single-threaded event loop on two descriptors, the CAN bus and the demodulator: it wakes
+when either has data or when the next 1 ms tick is due. Each FBG frame is a control cycle
+at once (:meth:`ControlLoop.on_fbg` sends the DriveCommand before the loop waits again);
+status frames are drained first so that the cycle sees the newest force and depth.
+
+Before the run a StageCommand with Reset asks the end effector for a fresh needle track at
+depth 0 (firmware_sim: a new needle in fresh tissue). ``stop()`` is asked every iteration: a
+reason (SIGTERM, an operator's abort) stops the run safely at once.
+"""
+
+from __future__ import annotations
+
+import selectors
+import time
+from collections.abc import Callable
+from typing import Any
+
+import can
+
+from hilctl.can_protocol import Codec
+from hilctl.config import HilctlConfig
+from hilctl.controllers import make_controller
+from hilctl.core.planner import Plan
+from hilctl.demodulators import _StreamDemodulator
+from hilctl.errors import DeviceLostError
+from hilctl.loop import ControlLoop, LoopState
+
+#: How often (ticks) the caller's ``poll`` runs during an insertion: its control socket and
+#: watchdog. 10 ms is well inside any watchdog and a human's patience.
+POLL_TICKS = 10
+
+
+def run_insertion(
+    cfg: HilctlConfig,
+    bus: can.BusABC,
+    demod: _StreamDemodulator,
+    controller: str,
+    plan: Plan,
+    *,
+    stop: Callable[[], str] = lambda: "",
+    poll: Callable[[], None] | None = None,
+    trace: Callable[[can.Message], None] | None = None,
+    keep: dict[str, Any] | None = None,
+    on_event: Callable[[str, dict[str, object]], None] | None = None,
+    max_seconds: float | None = None,
+    codec: Codec | None = None,
+) -> dict[str, Any]:
+    """Run one planned insertion in real time; returns figures (see :func:`_figures`).
+
+    ``keep["loop"]`` receives the ControlLoop as soon as it exists, so that a caller can save
+    what was recorded whatever happens. Never raises for a device problem: it becomes the
+    loop's stop reason. ``codec``: a long-lived caller (the daemon) passes the same one to
+    every run, so that the alive counters run on; a fresh codec's first frames would look
+    like a counter jump to the end effector and be rejected.
+    """
+    loop = ControlLoop(
+        cfg, bus, make_controller(cfg, controller), plan, codec=codec, on_event=on_event
+    )
+    loop.trace = trace
+    if keep is not None:
+        keep["loop"] = loop
+    loop.configure()
+    sel = selectors.DefaultSelector()
+    for f in (bus.fileno(), demod.fileno()):
+        if f >= 0:
+            sel.register(f, selectors.EVENT_READ)
+    period = 1.0 / cfg.drive.tick_hz
+    late_ticks = 0
+    t0 = time.monotonic()
+    limit = max_seconds or (cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * 1.5 + 10.0)
+    try:
+        reason = _fresh_track(cfg, loop, demod, sel, stop)
+        if reason:
+            loop.safe_stop(reason)
+        else:
+            loop.activate()
+        next_tick = time.monotonic() + period
+        stopped_at: float | None = None
+        polled = 0
+        while True:
+            timeout = next_tick - time.monotonic()
+            if timeout > 0:
+                sel.select(timeout)
+            loop.on_bus()
+            try:
+                frames = demod.read_available()
+            except DeviceLostError as err:
+                loop.safe_stop(f"demodulator: {err}")
+                frames = []
+            for frame in frames:
+                loop.on_fbg(frame)
+            now = time.monotonic()
+            if now >= next_tick:
+                behind = int((now - next_tick) / period)
+                late_ticks += behind
+                for _ in range(behind + 1):
+                    loop.on_tick()
+                next_tick += (behind + 1) * period
+            why = stop()
+            if why:
+                loop.safe_stop(why)
+            if loop.state == LoopState.ACTIVE and now - t0 > limit:
+                loop.safe_stop(f"insertion did not finish within {limit:.0f} s")
+            if loop.state != LoopState.ACTIVE:
+                stopped_at = stopped_at or now
+                if now - stopped_at >= cfg.daemon.after_stop_ms / 1000.0:
+                    break
+            polled += 1
+            if poll is not None and polled >= POLL_TICKS:
+                polled = 0
+                poll()
+    finally:
+        sel.close()
+    out = _figures(loop, time.monotonic() - t0)
+    out["late_ticks"] = late_ticks
+    return out
+
+
+def _fresh_track(
+    cfg: HilctlConfig,
+    loop: ControlLoop,
+    demod: _StreamDemodulator,
+    sel: selectors.BaseSelector,
+    stop: Callable[[], str],
+) -> str:
+    """StageCommand Reset (every 100 ms until seen), then a StageStatus at depth 0; ""
+    or why not."""
+    deadline = time.monotonic() + cfg.daemon.reset_timeout_ms / 1000.0
+    seen = loop.stage_count
+    resend = 0.0
+    while time.monotonic() < deadline:
+        if time.monotonic() >= resend:
+            loop.send_reset()
+            resend = time.monotonic() + 0.1
+            seen = loop.stage_count
+        why = stop()
+        if why:
+            return why
+        sel.select(0.01)
+        loop.on_bus()
+        try:
+            demod.read_available()  # frames before the run are not control input
+        except DeviceLostError as err:
+            return f"demodulator: {err}"
+        if loop.stage_count > seen + 2 and loop.depth_mm <= 1e-6:
+            return ""
+    return (
+        f"the end effector did not report a fresh track at depth 0 within "
+        f"{cfg.daemon.reset_timeout_ms:g} ms (is firmware_sim / the rig running?)"
+    )
+
+
+def _figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
+    return {
+        "state": str(loop.state),
+        "stop_reason": loop.stop_reason,
+        "faults": list(loop.faults),
+        "cycles": loop.recorder.n,
+        "depth_final_mm": loop.depth_mm,
+        "seed_estimate_errors_mm": list(loop.seed_estimate_errors_mm),
+        "can_rejected_frames": loop.codec.counters.rejected(),
+        "fbg_bad_frames": loop.counters["fbg_bad"],
+        "wall_s": wall_s,
+    }

@@ -1,0 +1,295 @@
+"""The service: sd_notify, the control socket, sessions, SIGTERM and SIGHUP (issue 6).
+
+The lab set-up on one machine: ``hilctl daemon`` and ``python -m firmware_sim --clock
+realtime`` as separate processes over udp_multicast (the ff11 group), the FBG frames on
+firmware_sim's Hyperion stream. Each test has its own UDP port, TCP port and socket.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from hilctl.daemon import Daemon, request
+from hilctl.notify import Notifier
+from hilctl.simulate import wait_ready
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _write_config(tmp: Path, depth_mm: float = 4.0, speed_mm_s: float = 5.0) -> Path:
+    path = tmp / "daemon.toml"
+    path.write_text(
+        f"[insertion]\ndepth_mm = {depth_mm}\nspeed_mm_s = {speed_mm_s}\n"
+        f"[seeds]\ndepths_mm = [{depth_mm / 2}, {depth_mm}]\n"
+        f"[plan]\nforce_stop_depth_mm = {depth_mm * 0.75}\n"
+        f'[can]\ninterface = "udp_multicast"\nudp_port = {random.randint(40000, 60000)}\n'
+        f'[demodulator]\nkind = "hyperion"\ntcp_port = {_free_tcp_port()}\n'
+        f'[daemon]\nsocket_path = "{tmp / "d.sock"}"\nout_dir = "{tmp / "runs"}"\n'
+        "demodulator_retry_ms = 100.0\nrealtime_priority = 0\nlock_memory = false\n",
+        encoding="utf-8",
+    )
+    return path
+
+
+def _session(tmp: Path, cfg: Path, clock: str = "realtime", reps: int = 1) -> Path:
+    path = tmp / f"s-{clock}.toml"
+    path.write_text(
+        f'[session]\nname = "t-{clock}"\nconfig = "{cfg}"\nrepetitions = {reps}\n'
+        f'clock = "{clock}"\n[[groups]]\nname = "RL-APID"\ncontroller = "rl-apid"\n',
+        encoding="utf-8",
+    )
+    return path
+
+
+class _NotifySocket:
+    """A test NOTIFY_SOCKET: what systemd would receive."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.path = str(tmp / "notify.sock")
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.sock.settimeout(0.2)
+        self.messages: list[str] = []
+
+    def wait_for(self, text: str, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if any(text in m for m in self.messages):
+                return True
+            with contextlib.suppress(TimeoutError):
+                self.messages.append(self.sock.recv(4096).decode())
+        return any(text in m for m in self.messages)
+
+
+def _start_daemon(cfg: Path, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "hilctl.cli", "daemon", "--config", str(cfg)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **(env or {})},
+    )
+
+
+def _start_sim(cfg: Path) -> subprocess.Popen[str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "firmware_sim", "--config", str(cfg), "--clock", "realtime"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    wait_ready(proc, 60.0)
+    return proc
+
+
+def _wait_state(sock: str, state: str, timeout_s: float) -> dict:  # type: ignore[type-arg]
+    end = time.monotonic() + timeout_s
+    last: dict = {}  # type: ignore[type-arg]
+    while time.monotonic() < end:
+        try:
+            last = request(sock, {"cmd": "status"})
+            if last.get("state") == state:
+                return last
+        except Exception:
+            pass
+        time.sleep(0.1)
+    raise AssertionError(f"daemon never reached {state!r}; last status {last}")
+
+
+def _stop(proc: subprocess.Popen[str], timeout_s: float = 20.0) -> tuple[int, str, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=timeout_s)
+    return proc.returncode, out, err
+
+
+@pytest.fixture
+def lab(tmp_path: Path) -> Iterator[dict]:  # type: ignore[type-arg]
+    """The config; processes started by a test go in lab["procs"] and are stopped after."""
+    env: dict = {"cfg": _write_config(tmp_path), "tmp": tmp_path, "procs": []}  # type: ignore[type-arg]
+    env["sock"] = str(tmp_path / "d.sock")
+    yield env
+    for p in env["procs"]:
+        if p.poll() is None:
+            p.kill()
+            p.communicate(timeout=20)
+
+
+def test_notifier_sends_datagrams_and_halves_the_watchdog(tmp_path: Path) -> None:
+    ns = _NotifySocket(tmp_path)
+    n = Notifier({"NOTIFY_SOCKET": ns.path, "WATCHDOG_USEC": "400000"})
+    assert n.watchdog_period_s == pytest.approx(0.2)
+    n.ready("idle")
+    n.watchdog(now=10.0)
+    n.watchdog(now=10.1)  # too soon: not sent
+    n.watchdog(now=10.25)
+    n.stopping()
+    assert ns.wait_for("STOPPING=1", 2.0)
+    assert ns.messages[0] == "READY=1\nSTATUS=idle"
+    assert ns.messages.count("WATCHDOG=1") == 2
+    # Another process's watchdog, and no systemd at all: nothing is sent, nothing fails.
+    assert Notifier({"WATCHDOG_USEC": "400000", "WATCHDOG_PID": "1"}).watchdog_period_s is None
+    Notifier({}).ready("idle")
+
+
+def test_daemon_either_start_order_sd_notify_and_sigterm_when_idle(lab: dict) -> None:  # type: ignore[type-arg]
+    ns = _NotifySocket(lab["tmp"])
+    env = {"NOTIFY_SOCKET": ns.path, "WATCHDOG_USEC": "300000"}
+    daemon = _start_daemon(lab["cfg"], env)  # daemon first: it waits for the demodulator
+    lab["procs"].append(daemon)
+    status = _wait_state(lab["sock"], "waiting", 60.0)
+    assert "demodulator" in status["detail"]
+    assert not any("READY=1" in m for m in ns.messages)
+    assert oct(os.stat(lab["sock"]).st_mode & 0o777) == "0o660"
+    sim = _start_sim(lab["cfg"])
+    lab["procs"].append(sim)
+    assert ns.wait_for("READY=1", 30.0)
+    _wait_state(lab["sock"], "idle", 10.0)
+    assert ns.wait_for("WATCHDOG=1", 2.0)
+    rc, _, err = _stop(daemon)
+    assert rc == 0
+    assert ns.wait_for("STOPPING=1", 2.0)
+    assert not os.path.exists(lab["sock"])
+    lines = [json.loads(ln) for ln in err.splitlines() if ln.startswith("{")]
+    assert {"state", "demodulator up", "stopped"} <= {ln["event"] for ln in lines}  # JSON logs
+
+    # firmware_sim first this time (it is still running): the daemon is ready at once.
+    daemon2 = _start_daemon(lab["cfg"])
+    lab["procs"].append(daemon2)
+    _wait_state(lab["sock"], "idle", 60.0)
+    assert _stop(daemon2)[0] == 0
+
+
+def test_control_socket_refuses_malformed_requests_clearly(lab: dict, tmp_path: Path) -> None:  # type: ignore[type-arg]
+    daemon = _start_daemon(lab["cfg"])
+    lab["procs"].append(daemon)
+    _wait_state(lab["sock"], "waiting", 60.0)
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.connect(lab["sock"])
+        s.settimeout(5.0)
+        f = s.makefile("rwb")
+        replies = []
+        for line in (b"not json", b"[1, 2]", b'{"cmd": "dance"}', b'{"cmd": "submit"}',
+                     b'{"cmd": "submit", "session": "relative.toml"}', b'{"cmd": "abort"}',
+                     b'{"cmd": "status"}'):  # fmt: skip
+            f.write(line + b"\n")
+            f.flush()
+            replies.append(json.loads(f.readline()))
+    assert [r["ok"] for r in replies] == [False] * 6 + [True]  # the connection stays usable
+    errors = [r["error"] for r in replies[:6]]
+    assert "not JSON" in errors[0] and "JSON object" in errors[1]
+    assert "unknown cmd 'dance'" in errors[2] and "session" in errors[3]
+    assert "absolute" in errors[4] and "nothing to abort" in errors[5]
+    # A bad session file: the reply names the bad key, and the daemon carries on.
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[session]\nname = "x"\nrepetitons = 3\n[[groups]]\nname = "a"\n'
+                   'controller = "pid"\n', encoding="utf-8")  # fmt: skip
+    reply = request(lab["sock"], {"cmd": "submit", "session": str(bad)})
+    assert not reply["ok"] and "session.repetitons" in reply["error"]
+    # The CLI client: one line on stderr, exit 1, no traceback.
+    cli = [sys.executable, "-m", "hilctl.cli", "session", "submit", str(bad)]
+    out = subprocess.run(
+        [*cli, "--socket", lab["sock"]], capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 1 and "session.repetitons" in out.stderr
+    assert "Traceback" not in out.stderr
+    assert _stop(daemon)[0] == 0
+
+
+def test_lockstep_session_through_the_daemon_and_sighup_reload(lab: dict) -> None:  # type: ignore[type-arg]
+    daemon = _start_daemon(lab["cfg"])
+    lab["procs"].append(daemon)
+    _wait_state(lab["sock"], "waiting", 60.0)  # lockstep needs no end effector
+    session = _session(lab["tmp"], lab["cfg"], clock="lockstep", reps=2)
+    reply = request(lab["sock"], {"cmd": "submit", "session": str(session)})
+    assert reply["ok"], reply
+    root = Path(reply["dir"])
+    end = time.monotonic() + 120
+    while time.monotonic() < end and not (root / "report.md").exists():
+        time.sleep(0.2)
+    status = _wait_state(lab["sock"], "waiting", 30.0)
+    assert status["last_session"]["result"] == "complete"
+    runs = sorted(p for p in root.iterdir() if p.is_dir())
+    assert [p.name for p in runs] == ["rl-apid-01", "rl-apid-02"]
+    assert all((p / "cycles.csv").exists() and not (p / "INCOMPLETE").exists() for p in runs)
+    # SIGHUP between sessions: a bad file is refused and the old config kept...
+    good = lab["cfg"].read_text(encoding="utf-8")
+    lab["cfg"].write_text(good + "[loop]\nlookahed_mm = 1.0\n", encoding="utf-8")
+    daemon.send_signal(signal.SIGHUP)
+    time.sleep(1.0)
+    assert request(lab["sock"], {"cmd": "status"})["ok"]
+    # ...a good one is taken.
+    lab["cfg"].write_text(good, encoding="utf-8")
+    daemon.send_signal(signal.SIGHUP)
+    time.sleep(1.0)
+    rc, _, err = _stop(daemon)
+    assert rc == 0
+    events = [json.loads(ln) for ln in err.splitlines() if ln.startswith("{")]
+    refused = [e for e in events if e["event"].startswith("reload refused")]
+    assert refused and "loop.lookahed_mm" in refused[0]["error"]
+    assert any(e["event"] == "reloaded" for e in events)
+
+
+def test_sigterm_mid_insertion_stops_safely_and_keeps_the_recording(lab: dict) -> None:  # type: ignore[type-arg]
+    cfg = _write_config(lab["tmp"], depth_mm=8.0, speed_mm_s=1.0)  # an 8 s insertion
+    sim = _start_sim(cfg)
+    lab["procs"].append(sim)
+    daemon = _start_daemon(cfg)
+    lab["procs"].append(daemon)
+    _wait_state(lab["sock"], "idle", 60.0)
+    reply = request(lab["sock"], {"cmd": "submit", "session": str(_session(lab["tmp"], cfg))})
+    assert reply["ok"], reply
+    run = Path(reply["dir"]) / "rl-apid-01"
+    end = time.monotonic() + 30
+    while time.monotonic() < end:
+        s = request(lab["sock"], {"cmd": "status"})
+        if s["state"] == "running" and run.exists() and s["run"]:
+            break
+        time.sleep(0.1)
+    time.sleep(2.0)  # well into the insertion
+    t_kill = time.monotonic()
+    daemon.send_signal(signal.SIGTERM)
+    rc, _, err = _stop(daemon)
+    assert rc == 0, err
+    rows = (run / "cycles.csv").read_text(encoding="utf-8").splitlines()
+    assert len(rows) > 1000  # ~2 s at 1 kHz, header included
+    assert "SIGTERM" in (run / "INCOMPLETE").read_text(encoding="utf-8")
+    assert json.loads((run / "meta.json").read_text(encoding="utf-8"))["complete"] is False
+    assert (run / "can.asc").stat().st_size > 0
+    assert (Path(reply["dir"]) / "report.md").exists()
+    sim.send_signal(signal.SIGTERM)
+    out, _ = sim.communicate(timeout=20)
+    fw = json.loads([ln for ln in out.splitlines() if ln.startswith("{")][-1])
+    assert fw["enabled"] is False and fw["estops"] >= 1
+    stop_ms = (fw["disabled_at_monotonic"] - t_kill) * 1000.0
+    print(f"SIGTERM → drive disabled at firmware_sim: {stop_ms:.1f} ms")
+    assert 0.0 < stop_ms <= 50.0
+
+
+def test_daemon_config_errors_are_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[daemon]\nsocket_pth = 'x'\n", encoding="utf-8")
+    out = subprocess.run(
+        [sys.executable, "-m", "hilctl.cli", "daemon", "--config", str(bad)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2 and "daemon.socket_pth" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    with pytest.raises(Exception, match="socket_pth"):
+        Daemon(bad)
