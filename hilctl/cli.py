@@ -249,13 +249,13 @@ def cmd_session_run(args: argparse.Namespace) -> int:
             def progress(label: str, done: int, total: int) -> None:
                 bar.update(task, description=label, completed=done, total=total)
 
-            root = run_session(args.session, args.out, progress)
+            root = run_session(args.session, args.out, progress, args.jobs)
     else:
 
         def progress(label: str, done: int, total: int) -> None:
             print(f"[{done}/{total}] {label}", file=sys.stderr, flush=True)
 
-        root = run_session(args.session, args.out, progress)
+        root = run_session(args.session, args.out, progress, args.jobs)
     print(f"session written to {root}; report: {root / 'report.md'}")
     return 0
 
@@ -377,6 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
     q = ssub.add_parser("run", help="run a session file (groups × repetitions), then report")
     q.add_argument("session", metavar="SESSION.toml")
     q.add_argument("--out", default="runs", help="output directory (default: runs)")
+    q.add_argument(
+        "--jobs", type=int, help="lockstep runs at a time (default: one per core, at most 2)"
+    )
     q.set_defaults(func=cmd_session_run)
     for action, text in (
         ("submit", "hand a session file to the running daemon"),

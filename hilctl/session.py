@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import json
+import os
 import re
 import signal
 import subprocess
@@ -168,13 +169,21 @@ def create_session_dir(
     return session, cfg, root
 
 
+def default_jobs() -> int:
+    """Parallel lockstep runs: one per core, at most 2 (the lab PC has 2 cores)."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
 def run_session(
     path: str | Path,
     out_dir: str | Path = "runs",
     progress: Callable[[str, int, int], None] | None = None,
+    jobs: int | None = None,
 ) -> Path:
     """Run every group × repetition in lockstep; returns the session directory (report
-    included). SIGTERM stops the current run safely and ends the session (KeyboardInterrupt)."""
+    included). Runs are independent (each has its own seed and plant), so ``jobs`` of them
+    run at once in worker processes; the results are the same as one at a time. SIGTERM
+    stops the current runs safely and ends the session (KeyboardInterrupt)."""
     session, _ = load_session(path)
     if session.session.clock == "realtime":
         raise ConfigError(
@@ -182,9 +191,110 @@ def run_session(
             "through the daemon: hilctl session submit"
         )
     session, cfg, root = create_session_dir(path, out_dir)
+    jobs = default_jobs() if jobs is None else jobs
+    if jobs > 1:
+        _run_parallel(session, cfg, root, jobs, progress)
+        return root
     with _sigterm_as_interrupt():
         run_prepared(session, cfg, root, lockstep_runner, progress)
     return root
+
+
+_IN_RUN = False
+
+
+def _worker_init() -> None:
+    # A worker stops its run safely on SIGTERM (sent by the parent) or SIGINT (Ctrl-C
+    # reaches the whole process group) and records it as interrupted; between runs the
+    # signal is ignored and the pool's shutdown ends the worker.
+    signal.signal(signal.SIGTERM, _worker_signal)
+    signal.signal(signal.SIGINT, _worker_signal)
+
+
+def _worker_signal(signum: int, frame: object) -> None:
+    if _IN_RUN:
+        raise KeyboardInterrupt
+
+
+def _worker_run(job: tuple[Any, ...]) -> tuple[bool, bool]:
+    global _IN_RUN
+    cfg, group, seed, rep, plan, run_dir, revision = job
+    _IN_RUN = True
+    try:
+        return _one_run(cfg, group, seed, rep, plan, Path(run_dir), revision, lockstep_runner)
+    finally:
+        _IN_RUN = False
+
+
+def _run_parallel(
+    session: SessionFile,
+    cfg: HilctlConfig,
+    root: Path,
+    jobs: int,
+    progress: Callable[[str, int, int], None] | None,
+) -> None:
+    """:func:`run_prepared` with the runs spread over ``jobs`` worker processes. A faulted
+    run ends the session: runs not yet started are cancelled (their directories are not
+    made); runs under way finish."""
+    import concurrent.futures as cf
+
+    s = session.session
+    plan = nominal_plan(cfg)
+    revision = _git_revision()
+    work = []
+    for group in session.groups:
+        for rep in range(s.repetitions):
+            run_dir = root / f"{_slug(group.name)}-{rep + 1:02d}"
+            work.append((f"{group.name} {rep + 1}/{s.repetitions}", group, rep, run_dir))
+    total = len(work)
+    interrupted = False
+    pool = cf.ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init)
+
+    def on_term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    futures: dict[cf.Future[tuple[bool, bool]], str] = {}
+    try:
+        for label, group, rep, run_dir in work:
+            run_dir.mkdir()
+            job = (cfg, group, s.seed + rep, rep, plan, str(run_dir), revision)
+            futures[pool.submit(_worker_run, job)] = label
+        if progress is not None:
+            progress(f"{jobs} runs at a time", 0, total)
+        for done, fut in enumerate(cf.as_completed(futures), start=1):
+            was_interrupted, ok = fut.result()
+            if progress is not None:
+                progress(futures[fut], done, total)
+            if was_interrupted or not ok:
+                interrupted = interrupted or was_interrupted
+                _cancel_pending(futures, root)
+    except KeyboardInterrupt:
+        interrupted = True
+        _cancel_pending(futures, root)
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            with contextlib.suppress(OSError):
+                proc.terminate()  # SIGTERM: the worker stops its run safely and records it
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not break the flush
+        pool.shutdown(wait=True, cancel_futures=True)
+        signal.signal(signal.SIGTERM, old)
+    if progress is not None:
+        progress("report", total, total)
+    from hilctl.report import write_report
+
+    write_report(root)
+    if interrupted:
+        raise KeyboardInterrupt
+
+
+def _cancel_pending(futures: dict[Any, str], root: Path) -> None:
+    for fut, label in futures.items():
+        if fut.cancel():
+            name, rep = label.rsplit(" ", 1)
+            run_dir = root / f"{_slug(name)}-{int(rep.split('/')[0]):02d}"
+            with contextlib.suppress(OSError):
+                run_dir.rmdir()  # never started: nothing in it
 
 
 def run_prepared(

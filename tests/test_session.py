@@ -112,19 +112,21 @@ def test_bad_session_file_names_the_key(
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("jobs", [1, 2])
 def test_sigterm_mid_run_leaves_a_marked_incomplete_recording_and_a_disabled_drive(
-    tmp_path: Path,
+    tmp_path: Path, jobs: int
 ) -> None:
     path = _session(tmp_path, depth_mm=60.0, reps=1)
     out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "hilctl", "session", "run", str(path), "--out", str(out)]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hilctl", "session", "run", str(path), "--out", str(out)],
+        [*cmd, "--jobs", str(jobs)],
         stderr=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
     )
     assert proc.stderr is not None
-    line = proc.stderr.readline()  # "[0/2] No correction 1/1": the first run has started
+    line = proc.stderr.readline()  # "[0/2] ...": the first run (or two) has started
     assert line.startswith("[0/2]"), line
     time.sleep(2.0)
     proc.send_signal(signal.SIGTERM)
@@ -142,7 +144,12 @@ def test_sigterm_mid_run_leaves_a_marked_incomplete_recording_and_a_disabled_dri
     commands = [f for f in can.ASCReader(str(run / "can.asc")) if f.arbitration_id == 0x100]
     last = codec.message("DriveCommand").decode(bytes(commands[-1].data))
     assert last["Enable"] == 0 and last["SetpointMm"] == 0.0  # the drive was disabled
-    assert not (root / "rl-apid-01").exists()  # the session ended there
+    if jobs == 1:
+        assert not (root / "rl-apid-01").exists()  # the session ended there
+    else:  # both runs were under way: both stopped safely and are marked
+        other = root / "rl-apid-01"
+        assert "interrupted" in (other / "INCOMPLETE").read_text(encoding="utf-8")
+        assert (other / "cycles.csv").exists()
     assert (root / "report.md").exists()
 
 
