@@ -92,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
             "depth_mm": node.plant.depth_mm,
             "tip_mm": node.plant.true_tip_mm(),
             "seed_tips_mm": node.seed_tips_mm,
+            "latency": node.latency.summary(),
         }
         print(json.dumps(report), flush=True)
     return 0

@@ -16,6 +16,7 @@ real time and reproducibly from its seed); otherwise :meth:`run_realtime` ticks 
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -74,6 +75,7 @@ class SimNode:
         self._all_seed_depths = tuple(seed_depths_mm)
         #: The true tip when the depth reached each seed depth (mm): the ground truth.
         self.seed_tips_mm: list[float] = []
+        self.latency = LatencyStamps()
 
     # ------------------------------------------------------------------ receive
     def poll(self, timeout_s: float = 0.0) -> int:
@@ -95,11 +97,14 @@ class SimNode:
             return 0
         name, s = decoded
         if name == "DriveCommand":
+            if s["Enable"] and self.enabled:
+                self.latency.answered(int(s["FrameTick"]))
             self.stats.commands += 1
             self._since_command = 0
             if not s["Enable"]:
                 if self.enabled:
                     self.stats.disabled_at_monotonic = time.monotonic()
+                    self.latency.pause()
                 self.enabled = False
                 self.faults = DriveFault(0)  # an explicit disable clears latched faults
                 self.commanded_mm = 0.0
@@ -162,6 +167,8 @@ class SimNode:
                 self.stats.first_zero_after_fault_tick = self.stats.ticks
         for frame in p.tick():
             self.fbg_sink(frame)
+            if self.enabled:
+                self.latency.sent(frame.timestamp_ns // 1_000_000)
         while self._seed_depths and p.depth_mm >= self._seed_depths[0] - 1e-9:
             self._seed_depths.pop(0)
             self.seed_tips_mm.append(p.true_tip_mm())
@@ -222,6 +229,54 @@ class SimNode:
         if not self._closed:
             self._closed = True
             self.bus.shutdown()
+
+
+class LatencyStamps:
+    """Spec §7's latency, stamped here: an FBG frame handed to the demodulator stream →
+    the DriveCommand that answers it (its FrameTick), on CLOCK_MONOTONIC. A frame not
+    answered before the next one is sent is a missed cycle. Only while the drive is enabled
+    (a run is under way)."""
+
+    def __init__(self) -> None:
+        self._sent: dict[int, float] = {}
+        self._last_key: int | None = None
+        self.latencies_s: list[float] = []
+        self.frames = 0
+        self.missed = 0
+
+    def sent(self, tick_ms: int) -> None:
+        key = tick_ms & 0xFFFF
+        if self._last_key is not None and self._last_key in self._sent:
+            self.missed += 1  # the previous frame got no command before this one
+            del self._sent[self._last_key]
+        self._sent[key] = time.monotonic()
+        self._last_key = key
+        self.frames += 1
+
+    def pause(self) -> None:
+        """The run ended: the last frame is not a missed cycle."""
+        self._sent.clear()
+        self._last_key = None
+
+    def answered(self, frame_tick: int) -> None:
+        t = self._sent.pop(frame_tick, None)
+        if t is not None:
+            self.latencies_s.append(time.monotonic() - t)
+
+    def summary(self) -> dict[str, float | int]:
+        lat = sorted(self.latencies_s)
+
+        def q(p: float) -> float:
+            return lat[min(len(lat) - 1, int(p * len(lat)))] * 1e6 if lat else math.nan
+
+        return {
+            "frames": self.frames,
+            "answered": len(lat),
+            "missed_cycles": self.missed,
+            "latency_us_p50": q(0.5),
+            "latency_us_p99": q(0.99),
+            "latency_us_max": lat[-1] * 1e6 if lat else math.nan,
+        }
 
 
 def _clip(v: float, limit: float) -> float:

@@ -153,3 +153,117 @@ def bench_lockstep(cfg: HilctlConfig, runs: int = 5, controller: str = "rl-apid"
         "us_per_cycle_median": float(np.median(w)) / max(cycles, 1) * 1e6,
         "wall_s_runs": [round(x, 3) for x in walls],
     }
+
+
+def bench_realtime(cfg: HilctlConfig, seconds: float = 60.0) -> dict[str, Any]:
+    """The daemon's real-time loop (:func:`hilctl.realtime.run_insertion`, this process)
+    against ``python -m firmware_sim --clock realtime`` (its own process) over udp_multicast
+    on the ff11 group, FBG frames on its Hyperion stream, at 1 kHz for ``seconds`` (one
+    insertion slowed to last that long). Latency as spec §7 defines it, stamped at
+    firmware_sim. Run without SCHED_FIFO, then with it for both processes where permitted;
+    the top-level figures are the last run's."""
+    runs = [_realtime_once(cfg, seconds, fifo=False)]
+    if _fifo_permitted():
+        runs.append(_realtime_once(cfg, seconds, fifo=True))
+    out = dict(runs[-1])
+    out["runs"] = runs
+    return out
+
+
+def _fifo_permitted() -> bool:
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except OSError:
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+def _realtime_once(cfg: HilctlConfig, seconds: float, fifo: bool) -> dict[str, Any]:
+    import gc
+    import json
+    import os
+    import random
+    import resource
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    from hilctl.bus import make_bus
+    from hilctl.demodulators import make_demodulator
+    from hilctl.realtime import run_insertion
+    from hilctl.simulate import nominal_plan, wait_ready
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        tcp_port = int(s.getsockname()[1])
+    depth = cfg.insertion.depth_mm
+    cfg = cfg.model_copy(
+        update={
+            "can": cfg.can.model_copy(
+                update={
+                    "interface": "udp_multicast",
+                    "channel": "",
+                    "udp_port": random.randint(40000, 60000),
+                }
+            ),
+            "demodulator": cfg.demodulator.model_copy(
+                update={"kind": "hyperion", "host": "127.0.0.1", "tcp_port": tcp_port}
+            ),
+            "insertion": cfg.insertion.model_copy(update={"speed_mm_s": depth / seconds}),
+        }
+    )
+    plan = nominal_plan(cfg)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.json"
+        path.write_text(cfg.model_dump_json(), encoding="utf-8")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "firmware_sim", "--config", str(path), "--clock", "realtime"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            wait_ready(proc, 60.0)
+            prio = os.sched_param(cfg.daemon.realtime_priority or 50)
+            if fifo:
+                os.sched_setscheduler(proc.pid, os.SCHED_FIFO, prio)
+                os.sched_setscheduler(0, os.SCHED_FIFO, prio)
+            bus = make_bus(cfg.can)
+            demod = make_demodulator(cfg)
+            demod.open()
+            gc.collect()
+            gc.freeze()
+            r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
+            result = run_insertion(cfg, bus, demod, "rl-apid", plan, max_seconds=seconds + 15)
+            r1, t1 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
+            demod.close()
+            bus.shutdown()
+        finally:
+            if fifo:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            proc.send_signal(signal.SIGTERM)
+            out, _ = proc.communicate(timeout=30)
+    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+    fw = json.loads(lines[-1]) if lines else {}
+    lat = fw.get("latency", {})
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    return {
+        "sched": "SCHED_FIFO" if fifo else "SCHED_OTHER",
+        "seconds": round(t1 - t0, 2),
+        "cycles": lat.get("answered", 0),
+        "frames": lat.get("frames", 0),
+        "missed_cycles": lat.get("missed_cycles", 0),
+        "latency_us_p50": lat.get("latency_us_p50"),
+        "latency_us_p99": lat.get("latency_us_p99"),
+        "latency_us_max": lat.get("latency_us_max"),
+        "daemon_cpu_share": round(cpu / max(t1 - t0, 1e-9), 3),
+        "run_state": result["state"],
+        "stop_reason": result["stop_reason"],
+        "late_ticks": result["late_ticks"],
+    }

@@ -34,6 +34,8 @@ DATA_IDS: dict[str, int] = {
     "EmergencyStop": 0x11, "Sync": 0x22, "DriveCommand": 0x33, "DriveStatus": 0x44,
     "StageCommand": 0x55, "StageStatus": 0x66, "HeartbeatHilctl": 0x77, "HeartbeatFwsim": 0x88,
 }  # fmt: skip
+#: Bookkeeping signals a caller may leave out, with the value they then get.
+OPTIONAL_SIGNALS: dict[str, int] = {"FrameTick": 0, "Reset": 0}
 #: A counter may advance by at most this much (frames lost in between are tolerated).
 MAX_COUNTER_DELTA = 3
 
@@ -120,6 +122,7 @@ class _Entry:
     #: The signals whose raw field can hold a value outside the DBC's range: the only ones
     #: a decoded frame has to be checked for.
     rx_ranges: tuple[tuple[str, float, float, float], ...]
+    optional: tuple[str, ...]  # of OPTIONAL_SIGNALS, those this message has
 
 
 def _entry(msg: Message) -> _Entry:
@@ -139,7 +142,8 @@ def _entry(msg: Message) -> _Entry:
         for r, sig in zip(ranges, msg.signals, strict=True)
         if not (r[1] <= min(_field_span(sig)) and max(_field_span(sig)) <= r[2])
     )
-    return _Entry(msg, DATA_IDS[msg.name], names, ranges, own, rx)
+    optional = tuple(n for n in OPTIONAL_SIGNALS if n in names)
+    return _Entry(msg, DATA_IDS[msg.name], names, ranges, own, rx, optional)
 
 
 def _field_span(sig: Any) -> tuple[float, float]:
@@ -206,13 +210,15 @@ class Codec:
         the bytes come from cantools' ``Message.encode``.
         """
         entry = self._by_name[name]
-        if self.strict and signals.keys() != entry.names:
+        values = dict(signals)
+        for opt in entry.optional:
+            values.setdefault(opt, OPTIONAL_SIGNALS[opt])
+        if self.strict and values.keys() != entry.names:
             raise cantools.database.EncodeError(
                 f"{name}: signals {sorted(signals)}, expected {sorted(entry.names)}"
             )
         counter = (self._tx_counter.get(name, -1) + 1) & 0xF
         self._tx_counter[name] = counter
-        values = dict(signals)
         values["Crc"] = 0
         values["Counter"] = counter
         for sig, lo, hi, tol in entry.caller_ranges:

@@ -143,6 +143,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         out = bench.bench_model(cfg, solves=args.solves)
     elif args.bench_command == "fbg":
         out = bench.bench_fbg(cfg, frames=args.frames)
+    elif args.bench_command == "realtime":
+        out = bench.bench_realtime(cfg, seconds=args.seconds)
     elif args.bench_command == "lockstep":
         out = bench.bench_lockstep(cfg, runs=args.runs, controller=args.controller)
     else:
@@ -347,6 +349,11 @@ def build_parser() -> argparse.ArgumentParser:
     q = bsub.add_parser("fbg", help="throughput of fbg decode (frames/s)")
     q.add_argument("--config", metavar="CONFIG", help="config file (default: nominal values)")
     q.add_argument("--frames", type=int, default=20_000, help="frames decoded (default 20000)")
+    q.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    q.set_defaults(func=cmd_bench)
+    q = bsub.add_parser("realtime", help="1 kHz loop against firmware_sim: latency, misses")
+    q.add_argument("--config", metavar="CONFIG", help="config file (default: nominal values)")
+    q.add_argument("--seconds", type=float, default=60.0, help="length of each run (default 60)")
     q.add_argument("--json", action="store_true", help="one JSON object on stdout")
     q.set_defaults(func=cmd_bench)
     q = bsub.add_parser("lockstep", help="wall time of whole lockstep insertions")

@@ -294,7 +294,8 @@ class ControlLoop:
         if ref.removal and ref.removal != "past_stop_depth":
             self.counters["removed"] += 1
         u = self.controller.update(ref.force_n, self.force_n)
-        self._send("DriveCommand", {"Enable": 1, "SetpointMm": u})
+        tick = (frame.timestamp_ns // 1_000_000) & 0xFFFF
+        self._send("DriveCommand", {"Enable": 1, "SetpointMm": u, "FrameTick": tick})
         gains = (
             self.controller.gains
             if isinstance(self.controller, RlApid)
