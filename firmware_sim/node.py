@@ -165,10 +165,7 @@ class SimNode:
                 and self.stats.first_zero_after_fault_tick is None
             ):
                 self.stats.first_zero_after_fault_tick = self.stats.ticks
-        for frame in p.tick():
-            self.fbg_sink(frame)
-            if self.enabled:
-                self.latency.sent(frame.timestamp_ns // 1_000_000)
+        frames = p.tick()
         while self._seed_depths and p.depth_mm >= self._seed_depths[0] - 1e-9:
             self._seed_depths.pop(0)
             self.seed_tips_mm.append(p.true_tip_mm())
@@ -209,6 +206,12 @@ class SimNode:
         )
         if self.stats.ticks % HEARTBEAT_TICKS == 0:
             self._send("HeartbeatFwsim", {"State": int(state)})
+        # The FBG frame goes out last: the statuses are on the bus before the cycle it starts
+        # needs them, and nothing here delays receiving the command that answers it.
+        for frame in frames:
+            self.fbg_sink(frame)
+            if self.enabled:
+                self.latency.sent(frame.timestamp_ns // 1_000_000)
 
     def _send(self, name: str, signals: dict[str, float]) -> None:
         # A failed send is not retried: the controller's status watchdog sees the silence.

@@ -240,10 +240,13 @@ class HyperionDemodulator(_StreamDemodulator):
     def _read_now(self) -> bytes:
         sock = self._sock
         assert sock is not None
+        # Non-blocking for real: a socket with a timeout waits in Python's own poll() before
+        # recv, whatever the flags (MSG_DONTWAIT included).
+        sock.settimeout(0.0)
         chunks = []
         while True:
             try:
-                data = sock.recv(_CHUNK, socket.MSG_DONTWAIT)
+                data = sock.recv(_CHUNK)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as err:

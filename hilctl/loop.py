@@ -239,6 +239,10 @@ class ControlLoop:
         elif name == "EmergencyStop" and int(s["Source"]) != 1:
             self._guard("emergency stop from the end effector")
 
+    def set_clock(self, ticks: int) -> None:
+        """Real time: the tick count before this instant's inputs (never goes back)."""
+        self.ticks = max(self.ticks, ticks)
+
     def on_tick(self) -> None:
         """Time has advanced one tick (lockstep: one Sync sent; real time: 1 ms)."""
         self.ticks += 1
@@ -335,7 +339,11 @@ class ControlLoop:
         lam0 = np.asarray(self.layout.center_wavelengths_nm, dtype=np.float64)
         frame_fault(lam0, self.layout, self.cfg.fbg.band_nm)
         kx = self.decoder.curvature_x(lam0)
-        self.estimator.tip_x(self.l0 + 1.0, kx, 0.0)
+        # The estimator's weights for every free length of the insertion, computed now
+        # rather than one every 0.2 mm during it (~0.1 ms each).
+        depth = self.cfg.insertion.depth_mm + self.cfg.loop.depth_margin_mm
+        for d in np.arange(0.0, depth + 0.2, 0.2):
+            self.estimator.tip_x(self.l0 + d, kx, 0.0)
         self.model.predict_and_reverse(self.l0 + 1.0, self.cut, 0.0)
         stop = self.cfg.plan.force_stop_depth_mm
         insert_from(self.model, self.cut, 0.0, 1.0, 0.5, ForceProfile(0.0, 0.0, stop), lam0[0])

@@ -69,6 +69,7 @@ def run_insertion(
             sel.register(f, selectors.EVENT_READ)
     period = 1.0 / cfg.drive.tick_hz
     late_ticks = 0
+    skipped = 0
     t0 = time.monotonic()
     limit = max_seconds or (cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * 1.5 + 10.0)
     try:
@@ -77,28 +78,37 @@ def run_insertion(
             loop.safe_stop(reason)
         else:
             loop.activate()
-        next_tick = time.monotonic() + period
+        t_run = time.monotonic()
+        next_tick = t_run + period
         stopped_at: float | None = None
         polled = 0
         while True:
             timeout = next_tick - time.monotonic()
             if timeout > 0:
                 sel.select(timeout)
-            loop.on_bus()
+            # The tick count is the elapsed time. It is set before this instant's inputs are
+            # handled and checked after them, so that a pause of this process (frames waiting
+            # in the socket meanwhile) is not taken for silence of the end effector.
+            now = time.monotonic()
+            elapsed = int((now - t_run) / period)
+            late_ticks += max(0, elapsed - loop.ticks - 1)
+            loop.set_clock(elapsed - 1)
             try:
                 frames = demod.read_available()
             except DeviceLostError as err:
                 loop.safe_stop(f"demodulator: {err}")
                 frames = []
-            for frame in frames:
-                loop.on_fbg(frame)
-            now = time.monotonic()
-            if now >= next_tick:
-                behind = int((now - next_tick) / period)
-                late_ticks += behind
-                for _ in range(behind + 1):
-                    loop.on_tick()
-                next_tick += (behind + 1) * period
+            if frames:
+                # The newest frame is the cycle; older ones that piled up while this process
+                # was late are stale measurements (counted; missed cycles at the drive).
+                # The cycle runs before the bus is drained: the force and depth it uses are
+                # then up to one status period (1 ms) old, and the command goes out sooner.
+                skipped += len(frames) - 1
+                loop.on_fbg(frames[-1])
+            loop.on_bus()
+            if elapsed > loop.ticks:
+                loop.on_tick()
+            next_tick = t_run + (elapsed + 1) * period
             why = stop()
             if why:
                 loop.safe_stop(why)
@@ -116,6 +126,7 @@ def run_insertion(
         sel.close()
     out = _figures(loop, time.monotonic() - t0)
     out["late_ticks"] = late_ticks
+    out["stale_frames_skipped"] = skipped
     return out
 
 

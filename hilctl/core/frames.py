@@ -19,6 +19,7 @@ import itertools
 import struct
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -250,11 +251,12 @@ class HyperionStreamDecoder:
         hlen, _ver, _res, serial, ts_s, ts_ns = _PEAK_HEADER.unpack_from(body, 0)
         if hlen != _PEAK_HEADER.size:
             return None
-        counts = np.frombuffer(body, "<i2", self.channels, _PEAK_HEADER.size)
-        if np.any(counts < 0) or len(body) != need + 8 * int(counts.sum()):
+        counts = struct.unpack_from(f"<{self.channels}h", body, _PEAK_HEADER.size)
+        total = sum(counts)
+        if min(counts) < 0 or len(body) != need + 8 * total:
             return None
-        waves = np.frombuffer(body, "<f8", int(counts.sum()), need).astype(np.float64)
-        edges = np.concatenate([[0], np.cumsum(counts)])
+        waves = np.frombuffer(body, "<f8", total, need).astype(np.float64)
+        edges = [0, *itertools.accumulate(counts)]
         peaks = tuple(waves[a:b] for a, b in itertools.pairwise(edges))
         return PeakMessage(serial, ts_s * 1_000_000_000 + ts_ns, peaks)
 
@@ -268,10 +270,22 @@ def assign_peaks(
     out = np.full((c, g), np.nan)
     for ch in range(min(c, len(peaks_nm))):
         p = peaks_nm[ch]
-        if p.size == 0:
-            continue
-        d = np.abs(p[None, :] - center_nm[ch][:, None])
-        best = np.argmin(d, axis=1)
-        ok = d[np.arange(g), best] <= band_nm
-        out[ch, ok] = p[best[ok]]
+        if p.size:
+            _nearest_peaks(p, center_nm[ch], band_nm, out[ch])
     return out
+
+
+@numba.njit(cache=True)
+def _nearest_peaks(peaks: NDArray[np.float64], centers: NDArray[np.float64], band: float,
+                   out: NDArray[np.float64]) -> None:  # fmt: skip
+    """out[g] = the peak nearest centers[g] if within ±band (else left as it is)."""
+    for g in range(centers.size):
+        best = np.inf
+        value = np.nan
+        for k in range(peaks.size):
+            d = abs(peaks[k] - centers[g])
+            if d < best:
+                best = d
+                value = peaks[k]
+        if best <= band:
+            out[g] = value
