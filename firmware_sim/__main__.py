@@ -16,6 +16,7 @@ import sys
 from dataclasses import asdict
 
 from firmware_sim.demodulator import HyperionServer
+from firmware_sim.faults import FaultInjector
 from firmware_sim.node import SimNode
 from firmware_sim.plant import EndEffectorPlant
 from hilctl.bus import make_bus
@@ -47,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    injector = FaultInjector(cfg.faults, seed=args.seed) if cfg.faults.kind != "none" else None
+    if injector is not None:
+        injector.on_vanish = server.close  # the interrogator is unplugged
     params, layout = plant_params(cfg), cfg.fbg.layout()
     plant = EndEffectorPlant(params, layout, seed=args.seed)
 
@@ -61,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         lockstep=args.clock == "lockstep",
         seed_depths_mm=tuple(cfg.seeds.depths_mm),
         plant_factory=fresh_plant,
+        injector=injector,
     )
     gc.collect()
     gc.freeze()  # start-up objects out of the collector's way: no long pauses at 1 kHz
@@ -85,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
             "watchdog_trips": node.stats.watchdog_trips,
             "estops": node.stats.estops,
             "resets": node.stats.resets,
+            "max_tick_late_ms": node.stats.max_tick_late_s * 1e3,
+            "ticks_late_5": node.stats.ticks_late_5,
             "enabled": node.enabled,
             "disabled_at_monotonic": node.stats.disabled_at_monotonic,
             "faults": int(node.faults),
@@ -93,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             "tip_mm": node.plant.true_tip_mm(),
             "seed_tips_mm": node.seed_tips_mm,
             "latency": node.latency.summary(),
+            "faults_injected": injector.report() if injector is not None else None,
         }
         print(json.dumps(report), flush=True)
     return 0

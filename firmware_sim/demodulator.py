@@ -144,6 +144,8 @@ class HyperionServer(_Streamer):
         """Send one frame now, from the caller's thread (lockstep); accepts a waiting client
         first. Frames pushed while no client is connected are dropped, as a real
         interrogator's would be."""
+        if self._closed:
+            return  # closed (unplugged): frames go nowhere
         if self._client is None:
             self._listener.setblocking(False)
             try:

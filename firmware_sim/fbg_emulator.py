@@ -43,6 +43,8 @@ class FbgEmulator:
         self.rng = np.random.default_rng(seed)
         self.sequence = 0
         self._late: list[tuple[int, WavelengthFrame]] = []
+        #: Added to the drift (K): a temperature step injected by firmware_sim's [faults].
+        self.temperature_offset_k = 0.0
         # wavelengths_nm's forward model with its constants taken out of the 1 kHz path:
         # λ = λ₀ + λ₀(1 − p_e)·ε + S_T·ΔT, ε = −r(cos θ κₓ + sin θ κ_y) + ε_axial.
         th = np.radians(np.asarray(layout.fibre_angles_deg, dtype=np.float64))[:, None]
@@ -74,7 +76,8 @@ class FbgEmulator:
         wl: np.ndarray = np.empty(self._lam0.shape)
         _wavelengths(
             self._cx, self._cy, self._lam0, self._gain, kappa_x, kappa_y,
-            p.axial_strain, self._nm_per_k * self.temperature_k(t_s), wl,
+            p.axial_strain, self._nm_per_k * (self.temperature_k(t_s) + self.temperature_offset_k),
+            wl,
         )  # fmt: skip
         if p.noise_pm:
             wl += (p.noise_pm * 1e-3) * self._noise.array()

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import can
 
+from firmware_sim.faults import FaultInjector
 from firmware_sim.plant import EndEffectorPlant
 from hilctl.can_protocol import Codec, DriveFault, DriveState
 from hilctl.core.frames import WavelengthFrame
@@ -40,6 +41,8 @@ class NodeStats:
     watchdog_trips: int = 0
     estops: int = 0
     resets: int = 0
+    max_tick_late_s: float = 0.0  # real time: the worst lateness of a tick
+    ticks_late_5: int = 0  # real time: ticks more than 5 periods late
     #: CLOCK_MONOTONIC (system-wide) when an enabled drive was last disabled by command.
     disabled_at_monotonic: float | None = None
     first_zero_after_fault_tick: int | None = None  # when the ramp reached zero
@@ -56,6 +59,7 @@ class SimNode:
         codec: Codec | None = None,
         seed_depths_mm: tuple[float, ...] = (),
         plant_factory: Callable[[int], EndEffectorPlant] | None = None,
+        injector: FaultInjector | None = None,
     ) -> None:
         self.bus = bus
         self.plant = plant
@@ -76,6 +80,8 @@ class SimNode:
         #: The true tip when the depth reached each seed depth (mm): the ground truth.
         self.seed_tips_mm: list[float] = []
         self.latency = LatencyStamps()
+        #: ``[faults]``: what this end effector does wrong on purpose (None: nothing).
+        self.injector = injector
 
     # ------------------------------------------------------------------ receive
     def poll(self, timeout_s: float = 0.0) -> int:
@@ -165,7 +171,16 @@ class SimNode:
                 and self.stats.first_zero_after_fault_tick is None
             ):
                 self.stats.first_zero_after_fault_tick = self.stats.ticks
+        inj = self.injector
+        if inj is not None:
+            p.fbg.temperature_offset_k = inj.temperature_offset_k()
         frames = p.tick()
+        if inj is not None:
+            inj.update(p.depth_mm, self.enabled)
+            frames = [inj.frame(f) for f in frames]
+            for extra in inj.extra_frames():
+                with contextlib.suppress(can.CanError):
+                    self.bus.send(extra)
         while self._seed_depths and p.depth_mm >= self._seed_depths[0] - 1e-9:
             self._seed_depths.pop(0)
             self.seed_tips_mm.append(p.true_tip_mm())
@@ -215,8 +230,11 @@ class SimNode:
 
     def _send(self, name: str, signals: dict[str, float]) -> None:
         # A failed send is not retried: the controller's status watchdog sees the silence.
+        msg = self.codec.encode(name, signals)
+        out = [msg] if self.injector is None else self.injector.outgoing(name, msg)
         with contextlib.suppress(can.CanError):
-            self.bus.send(self.codec.encode(name, signals))
+            for m in out:
+                self.bus.send(m)
 
     def run_realtime(self, stop: Callable[[], bool], tick_hz: float = 1000.0) -> None:
         """Tick at ``tick_hz`` on the monotonic clock, handling frames in between."""
@@ -224,7 +242,12 @@ class SimNode:
         due = time.monotonic()
         while not stop():
             self.poll(max(0.0, due - time.monotonic()))
-            if time.monotonic() >= due:
+            now = time.monotonic()
+            if now >= due:
+                late = now - due
+                self.stats.max_tick_late_s = max(self.stats.max_tick_late_s, late)
+                if late > 5 * period:
+                    self.stats.ticks_late_5 += 1
                 self.tick()
                 due += period
 

@@ -238,6 +238,32 @@ class ScenarioConfig(_Section):
     fbg_nan_rate: float = Field(0.0, ge=0, le=1)
 
 
+FaultKind = Literal[
+    "none",
+    "can_loss",
+    "can_delay",
+    "bad_crc",
+    "repeated_counter",
+    "drive_silent",
+    "demod_vanish",
+    "fbg_nan",
+    "fbg_out_of_band",
+    "temperature_step",
+    "error_frame",
+]
+FAULT_KINDS: tuple[str, ...] = FaultKind.__args__  # type: ignore[attr-defined]
+
+
+class FaultsConfig(_Section):
+    """[faults]: what firmware_sim does wrong on purpose (firmware_sim/faults.py)."""
+
+    kind: FaultKind = "none"
+    at_depth_mm: float = Field(1.0, ge=0)  # injected when the stage passes this depth
+    rate: float = Field(1.0, ge=0, le=1)  # can_loss: the share of status frames dropped
+    delay_ms: float = Field(30.0, ge=0)  # can_delay
+    temperature_step_k: float = 15.0  # temperature_step
+
+
 class DaemonConfig(_Section):
     """[daemon]: the service (hilctl/daemon.py)."""
 
@@ -271,6 +297,7 @@ class HilctlConfig(_Section):
     loop: LoopConfig = LoopConfig()
     scenario: ScenarioConfig = ScenarioConfig()
     daemon: DaemonConfig = DaemonConfig()
+    faults: FaultsConfig = FaultsConfig()
 
     def needle_params(self) -> NeedleParams:
         """The controller's model parameters (nominal tissue, not the plant's)."""

@@ -13,6 +13,7 @@ reason (SIGTERM, an operator's abort) stops the run safely at once.
 
 from __future__ import annotations
 
+import gc
 import selectors
 import time
 from collections.abc import Callable
@@ -68,6 +69,10 @@ def run_insertion(
         if f >= 0:
             sel.register(f, selectors.EVENT_READ)
     period = 1.0 / cfg.drive.tick_hz
+    # Everything alive now out of the cyclic collector's way: a full collection over a big
+    # heap (numba, cantools, pytest...) is tens of ms, longer than the drive's watchdog.
+    gc.collect()
+    gc.freeze()
     late_ticks = 0
     skipped = 0
     t0 = time.monotonic()
