@@ -10,6 +10,7 @@ counter checks both ways: the real CAN code path, bit-for-bit reproducible from 
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections import deque
 from collections.abc import Callable
@@ -93,7 +94,8 @@ def simulate(
 ) -> dict[str, Any]:
     """One lockstep insertion; the spec §7 keys plus a few more (see the README).
 
-    ``[can] interface = "udp_multicast"``: firmware_sim runs as its own process
+    ``[can] interface = "udp_multicast"`` or ``"socketcan"`` (vcan0, a real bus): firmware_sim
+    runs as its own process
     (``python -m firmware_sim``), FBG frames come over its Hyperion stream on loopback TCP.
     Otherwise the node runs in this process on a lockstep bus pair; ``can_trace`` (a
     python-can Listener, e.g. ``can.ASCWriter``) then receives every frame of both nodes, and
@@ -104,7 +106,7 @@ def simulate(
     """
     name = controller or cfg.controller.name
     plan = plan or nominal_plan(cfg)
-    if cfg.can.interface == "udp_multicast":
+    if cfg.can.interface in ("udp_multicast", "socketcan"):
         return _simulate_process(cfg, name, seed, plan)
     ctl_bus, sim_bus = lockstep_pair()
     frames: deque[WavelengthFrame] = deque()
@@ -165,13 +167,16 @@ def simulate(
     return _summary(cfg, name, seed, loop, node, plan, final_true_tip, wall)
 
 
-#: How long firmware_sim may take to start, and to answer one Sync (s).
-PROCESS_START_S = 60.0
-SYNC_ANSWER_S = 2.0
+#: How long firmware_sim may take to start, and to answer one Sync (s). On an emulated
+#: machine (tools/vcan-vm sets HILCTL_TIMEOUT_SCALE=20) both are scaled.
+_SCALE = float(os.environ.get("HILCTL_TIMEOUT_SCALE", "1") or 1)
+PROCESS_START_S = 60.0 * _SCALE
+SYNC_ANSWER_S = 2.0 * _SCALE
 
 
 def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> dict[str, Any]:
-    """firmware_sim as a subprocess over udp_multicast, FBG over its Hyperion stream."""
+    """firmware_sim as a subprocess on the configured bus (udp_multicast or socketcan), FBG
+    over its Hyperion stream."""
     import json
     import subprocess
     import sys
