@@ -22,7 +22,7 @@ EXPECTED = {
     "fbg_nan": r"non-finite wavelength",
     "fbg_out_of_band": r"non-finite wavelength|out of band",
     "error_frame": r"bus error frame",
-    "sigkill": r"no drive status|no FBG frame",
+    "sigkill": r"no drive status|no FBG frame|demodulator: .*closed",  # whichever is first
 }
 #: The loop's silence timeouts are 20 ms (drive status) and 10 cycles (FBG); the rest is
 #: one cycle. The bound leaves room for this VM's stalls.
