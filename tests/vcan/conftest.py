@@ -12,7 +12,7 @@ import pytest
 
 
 def vcan_reason() -> str:
-    """"" if vcan0 is usable here, else why not."""
+    """ "" if vcan0 is usable here, else why not."""
     if not hasattr(socket, "AF_CAN"):
         return "this Python has no AF_CAN"
     try:
