@@ -293,3 +293,49 @@ def test_daemon_config_errors_are_one_line(tmp_path: Path) -> None:
     assert len(out.stderr.strip().splitlines()) == 1
     with pytest.raises(Exception, match="socket_pth"):
         Daemon(bad)
+
+
+def test_abort_and_a_fault_end_the_session_never_the_daemon(lab: dict) -> None:  # type: ignore[type-arg]
+    # A realtime session whose end effector fails (NaN wavelengths from 1 mm on).
+    cfg = _write_config(lab["tmp"], depth_mm=6.0, speed_mm_s=2.0)
+    text = cfg.read_text(encoding="utf-8")
+    faulty = lab["tmp"] / "faulty.toml"
+    faulty.write_text(text + '[faults]\nkind = "fbg_nan"\nat_depth_mm = 1.0\n', encoding="utf-8")
+    sim = _start_sim(faulty)
+    lab["procs"].append(sim)
+    daemon = _start_daemon(cfg)
+    lab["procs"].append(daemon)
+    _wait_state(lab["sock"], "idle", 60.0)
+    reply = request(
+        lab["sock"], {"cmd": "submit", "session": str(_session(lab["tmp"], cfg, reps=3))}
+    )
+    assert reply["ok"], reply
+    status = _wait_state(lab["sock"], "idle", 60.0)
+    for _ in range(50):  # the state is idle once the session has ended
+        if status["last_session"]:
+            break
+        time.sleep(0.1)
+        status = request(lab["sock"], {"cmd": "status"})
+    assert "fault" in status["last_session"]["result"], status
+    root = Path(reply["dir"])
+    runs = sorted(p.name for p in root.iterdir() if p.is_dir())
+    assert runs == ["rl-apid-01"]  # the session ended at the faulted run
+    assert "non-finite" in (root / "rl-apid-01" / "INCOMPLETE").read_text(encoding="utf-8")
+    # The daemon is still up and takes the next session; this one is aborted.
+    lock = _session(lab["tmp"], cfg, clock="lockstep", reps=3)
+    slow = lab["tmp"] / "slow.toml"
+    slow.write_text(text.replace("depth_mm = 6.0", "depth_mm = 60.0", 1)
+                    .replace("force_stop_depth_mm = 4.5", "force_stop_depth_mm = 45.0"),
+                    encoding="utf-8")  # fmt: skip
+    lock.write_text(lock.read_text(encoding="utf-8").replace(str(cfg), str(slow)), encoding="utf-8")
+    reply = request(lab["sock"], {"cmd": "submit", "session": str(lock)})
+    assert reply["ok"], reply
+    _wait_state(lab["sock"], "running", 30.0)
+    time.sleep(1.0)
+    assert request(lab["sock"], {"cmd": "abort"})["ok"]
+    status = _wait_state(lab["sock"], "idle", 60.0)
+    assert "aborted by the operator" in status["last_session"]["result"], status
+    first = Path(reply["dir"]) / "rl-apid-01"
+    assert "interrupted" in (first / "INCOMPLETE").read_text(encoding="utf-8")
+    assert daemon.poll() is None
+    assert _stop(daemon)[0] == 0
