@@ -190,13 +190,16 @@ class ControlLoop:
             return
         self.stop_reason = reason
         self.faults.append(reason)
+        # Latched before sending: if the bus itself has failed, the sends below fail too and
+        # are recorded as faults, not taken for a new reason to stop (found on vcan0 going
+        # down, where it recursed).
+        self.state = LoopState.SAFE_STOP
         self._send("DriveCommand", {"Enable": 0, "SetpointMm": 0.0})
         self._send(
             "StageCommand",
             {"Enable": 0, "Reset": 0, "SpeedMmS": 0.0, "TargetDepthMm": min(self.depth_mm, 160.0)},
         )
         self._send("EmergencyStop", {"Source": 1, "Reason": 2})
-        self.state = LoopState.SAFE_STOP
         self._event("safe_stop", {"reason": reason, "depth_mm": self.depth_mm})
 
     # ------------------------------------------------------------------ inputs

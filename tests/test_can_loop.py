@@ -279,6 +279,25 @@ def test_depth_limit_stops() -> None:
     _assert_safe_stop(loop, node, sent, "depth")
 
 
+def test_a_bus_that_fails_every_send_stops_the_loop_once() -> None:
+    """The bus going away mid-run (vcan0 down, bus-off): the first failed send stops the loop;
+    the stop's own sends fail too and are recorded, without stopping again (this recursed
+    until the vcan lane found it)."""
+    from hilctl.controllers import make_controller
+    from hilctl.loop import ControlLoop, LoopState
+    from hilctl.simulate import nominal_plan
+
+    ctl, other = lockstep_pair()
+    loop = ControlLoop(SHORT, ctl, make_controller(SHORT, "pid"), nominal_plan(SHORT))
+    loop.configure()
+    loop.activate()
+    other.shutdown()  # every send on ctl now raises CanOperationError
+    loop._send("DriveCommand", {"Enable": 1, "SetpointMm": 0.0})
+    assert loop.state == LoopState.SAFE_STOP
+    assert loop.stop_reason.startswith("bus error on send")
+    assert loop.faults == [loop.stop_reason]  # the stop's failed sends: the same fault, once
+
+
 def test_short_insertion_completes_and_is_reproducible() -> None:
     a = simulate(SHORT, "rl-apid", seed=3, plan=PLAN)
     b = simulate(SHORT, "rl-apid", seed=3, plan=PLAN)
