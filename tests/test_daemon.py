@@ -32,14 +32,22 @@ def _free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _write_config(tmp: Path, depth_mm: float = 4.0, speed_mm_s: float = 5.0) -> Path:
+#: stall_tolerant: for the tests that need a realtime run to last. This VM's ~20 ms
+#: hypervisor stalls would otherwise trip the 10-cycle FBG silence or the 20 ms drive watchdog
+#: now and then: the right reaction, but not what these tests are about (test_faults is).
+def _write_config(
+    tmp: Path, depth_mm: float = 4.0, speed_mm_s: float = 5.0, stall_tolerant: bool = False
+) -> Path:
     path = tmp / "daemon.toml"
+    loop = "[loop]\nfbg_silence_cycles = 100\nwatchdog_ms = 200.0\n" if stall_tolerant else ""
+    status = "status_timeout_ms = 200.0\n" if stall_tolerant else ""
     path.write_text(
-        f"[insertion]\ndepth_mm = {depth_mm}\nspeed_mm_s = {speed_mm_s}\n"
+        loop + f"[insertion]\ndepth_mm = {depth_mm}\nspeed_mm_s = {speed_mm_s}\n"
         f"[seeds]\ndepths_mm = [{depth_mm / 2}, {depth_mm}]\n"
         f"[plan]\nforce_stop_depth_mm = {depth_mm * 0.75}\n"
         f'[can]\ninterface = "udp_multicast"\nudp_port = {random.randint(40000, 60000)}\n'
-        f'[demodulator]\nkind = "hyperion"\ntcp_port = {_free_tcp_port()}\n'
+        + status
+        + f'[demodulator]\nkind = "hyperion"\ntcp_port = {_free_tcp_port()}\n'
         f'[daemon]\nsocket_path = "{tmp / "d.sock"}"\nout_dir = "{tmp / "runs"}"\n'
         "demodulator_retry_ms = 100.0\nrealtime_priority = 0\nlock_memory = false\n",
         encoding="utf-8",
@@ -247,7 +255,7 @@ def test_lockstep_session_through_the_daemon_and_sighup_reload(lab: dict) -> Non
 
 
 def test_sigterm_mid_insertion_stops_safely_and_keeps_the_recording(lab: dict) -> None:  # type: ignore[type-arg]
-    cfg = _write_config(lab["tmp"], depth_mm=8.0, speed_mm_s=1.0)  # an 8 s insertion
+    cfg = _write_config(lab["tmp"], depth_mm=8.0, speed_mm_s=1.0, stall_tolerant=True)
     sim = _start_sim(cfg)
     lab["procs"].append(sim)
     daemon = _start_daemon(cfg)
@@ -297,7 +305,7 @@ def test_daemon_config_errors_are_one_line(tmp_path: Path) -> None:
 
 def test_abort_and_a_fault_end_the_session_never_the_daemon(lab: dict) -> None:  # type: ignore[type-arg]
     # A realtime session whose end effector fails (NaN wavelengths from 1 mm on).
-    cfg = _write_config(lab["tmp"], depth_mm=6.0, speed_mm_s=2.0)
+    cfg = _write_config(lab["tmp"], depth_mm=6.0, speed_mm_s=2.0, stall_tolerant=True)
     text = cfg.read_text(encoding="utf-8")
     faulty = lab["tmp"] / "faulty.toml"
     faulty.write_text(text + '[faults]\nkind = "fbg_nan"\nat_depth_mm = 1.0\n', encoding="utf-8")
