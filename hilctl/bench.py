@@ -183,21 +183,16 @@ def _fifo_permitted() -> bool:
 
 def _realtime_once(cfg: HilctlConfig, seconds: float, fifo: bool) -> dict[str, Any]:
     import gc
-    import json
     import os
     import random
     import resource
-    import signal
     import socket
-    import subprocess
-    import sys
-    import tempfile
-    from pathlib import Path
 
     from hilctl.bus import make_bus
     from hilctl.demodulators import make_demodulator
+    from hilctl.fwsim_process import FirmwareSim
     from hilctl.realtime import run_insertion
-    from hilctl.simulate import nominal_plan, wait_ready
+    from hilctl.simulate import nominal_plan
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -219,21 +214,12 @@ def _realtime_once(cfg: HilctlConfig, seconds: float, fifo: bool) -> dict[str, A
         }
     )
     plan = nominal_plan(cfg)
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "bench.json"
-        path.write_text(cfg.model_dump_json(), encoding="utf-8")
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "firmware_sim", "--config", str(path), "--clock", "realtime"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
+    with FirmwareSim(cfg, "realtime") as sim:
+        prio = os.sched_param(cfg.daemon.realtime_priority or 50)
+        if fifo:
+            os.sched_setscheduler(sim.pid, os.SCHED_FIFO, prio)
+            os.sched_setscheduler(0, os.SCHED_FIFO, prio)
         try:
-            wait_ready(proc, 60.0)
-            prio = os.sched_param(cfg.daemon.realtime_priority or 50)
-            if fifo:
-                os.sched_setscheduler(proc.pid, os.SCHED_FIFO, prio)
-                os.sched_setscheduler(0, os.SCHED_FIFO, prio)
             bus = make_bus(cfg.can)
             demod = make_demodulator(cfg)
             demod.open()
@@ -247,11 +233,7 @@ def _realtime_once(cfg: HilctlConfig, seconds: float, fifo: bool) -> dict[str, A
         finally:
             if fifo:
                 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-            proc.send_signal(signal.SIGTERM)
-            out, _ = proc.communicate(timeout=30)
-    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
-    fw = json.loads(lines[-1]) if lines else {}
-    lat = fw.get("latency", {})
+    lat = sim.report.get("latency", {})
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     return {
         "sched": "SCHED_FIFO" if fifo else "SCHED_OTHER",

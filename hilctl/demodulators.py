@@ -303,24 +303,15 @@ class ReplayDemodulator(_StreamDemodulator):
     def close(self) -> None:
         self._open = False
 
-    def fileno(self) -> int:
-        """The descriptor to wait on in an event loop (-1 when there is none)."""
-        return -1
-
-    def _read_now(self) -> bytes:
-        """The bytes already waiting, without blocking (b"" if none)."""
-        return self._read_chunk(0.0)
-
     def read_available(self) -> list[WavelengthFrame]:
-        """Every frame that can be had now without waiting (the real-time loop's read);
-        DeviceLostError if the device is gone."""
-        if not self._open:
-            raise DeviceLostError(f"{self.name}: not open")
-        data = self._read_now()
-        if data:
-            self._frames.extend(self._decode(data))
-        out = list(self._frames)
-        self._frames.clear()
+        """The recorded frames due by now, without waiting; DeviceLostError once the
+        recording has ended and nothing is left to return."""
+        out: list[WavelengthFrame] = []
+        while not out or self._all:
+            try:
+                out.append(self.read_frame(0.0))
+            except LinkTimeoutError:
+                break
         return out
 
     def read_frame(self, timeout_s: float | None = None) -> WavelengthFrame:

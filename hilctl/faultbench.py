@@ -11,16 +11,9 @@ safe stop). Used by ``tests/test_faults.py`` and ``tools/fault_table.py``.
 
 from __future__ import annotations
 
-import json
-import os
 import random
-import signal
 import socket
-import subprocess
-import sys
-import tempfile
 import time
-from pathlib import Path
 from typing import Any
 
 from hilctl.config import FAULT_KINDS, HilctlConfig
@@ -72,59 +65,45 @@ def run_fault(kind: str, can_interface: str = "udp_multicast", channel: str = ""
     """Run one insertion with ``kind`` injected; returns the figures (see the module doc)."""
     from hilctl.bus import make_bus
     from hilctl.demodulators import make_demodulator
+    from hilctl.fwsim_process import FirmwareSim
     from hilctl.realtime import run_insertion
-    from hilctl.simulate import nominal_plan, wait_ready
+    from hilctl.simulate import nominal_plan
 
     cfg = fault_config(kind, can_interface, channel)
     plan = nominal_plan(cfg)
     events: list[tuple[float, str, dict[str, object]]] = []
     keep: dict[str, Any] = {}
     killed_at: list[float] = []
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "fault.json"
-        path.write_text(cfg.model_dump_json(), encoding="utf-8")
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "firmware_sim", "--config", str(path), "--clock", "realtime"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
+    with FirmwareSim(cfg, "realtime") as sim:
+        bus = make_bus(cfg.can)
+        demod = make_demodulator(cfg)
+        demod.open()
+
+        def poll() -> None:
+            loop = keep.get("loop")
+            if (
+                kind == "sigkill"
+                and not killed_at
+                and loop is not None
+                and loop.depth_mm >= AT_DEPTH_MM
+            ):
+                killed_at.append(time.monotonic())
+                sim.kill()
+
+        result = run_insertion(
+            cfg,
+            bus,
+            demod,
+            "rl-apid",
+            plan,
+            poll=poll,
+            keep=keep,
+            on_event=lambda name, fields: events.append((time.monotonic(), name, fields)),
+            max_seconds=15.0,
         )
-        try:
-            wait_ready(proc, 60.0)
-            bus = make_bus(cfg.can)
-            demod = make_demodulator(cfg)
-            demod.open()
-
-            def poll() -> None:
-                loop = keep.get("loop")
-                if (
-                    kind == "sigkill"
-                    and not killed_at
-                    and loop is not None
-                    and loop.depth_mm >= AT_DEPTH_MM
-                ):
-                    killed_at.append(time.monotonic())
-                    os.kill(proc.pid, signal.SIGKILL)
-
-            result = run_insertion(
-                cfg,
-                bus,
-                demod,
-                "rl-apid",
-                plan,
-                poll=poll,
-                keep=keep,
-                on_event=lambda name, fields: events.append((time.monotonic(), name, fields)),
-                max_seconds=15.0,
-            )
-            demod.close()
-            bus.shutdown()
-        finally:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            out, _ = proc.communicate(timeout=30)
-    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
-    fw = json.loads(lines[-1]) if lines else {}
+        demod.close()
+        bus.shutdown()
+    fw = sim.report
     loop = keep["loop"]
     stop_t = next((t for t, name, _ in events if name == "safe_stop"), None)
     injected = (fw.get("faults_injected") or {}).get("injected_at_monotonic")

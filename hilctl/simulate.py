@@ -10,7 +10,6 @@ counter checks both ways: the real CAN code path, bit-for-bit reproducible from 
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections import deque
 from collections.abc import Callable
@@ -30,6 +29,7 @@ from hilctl.core.frames import WavelengthFrame
 from hilctl.core.metrics import run_metrics
 from hilctl.core.needle import RitzModel
 from hilctl.core.planner import Plan, make_plan
+from hilctl.fwsim_process import TIMEOUT_SCALE, FirmwareSim
 from hilctl.lockstep_bus import lockstep_pair
 from hilctl.loop import ControlLoop, LoopState
 
@@ -167,134 +167,71 @@ def simulate(
     return _summary(cfg, name, seed, loop, node, plan, final_true_tip, wall)
 
 
-#: How long firmware_sim may take to start, and to answer one Sync (s). On an emulated
-#: machine (tools/vcan-vm sets HILCTL_TIMEOUT_SCALE=20) both are scaled.
-_SCALE = float(os.environ.get("HILCTL_TIMEOUT_SCALE", "1") or 1)
-PROCESS_START_S = 60.0 * _SCALE
-SYNC_ANSWER_S = 2.0 * _SCALE
+#: How long firmware_sim may take to answer one Sync (s); scaled on an emulated machine.
+SYNC_ANSWER_S = 2.0 * TIMEOUT_SCALE
 
 
 def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> dict[str, Any]:
     """firmware_sim as a subprocess on the configured bus (udp_multicast or socketcan), FBG
     over its Hyperion stream."""
-    import json
-    import subprocess
-    import sys
-    import tempfile
-    from pathlib import Path
-
     from hilctl.bus import make_bus
     from hilctl.demodulators import HyperionDemodulator
     from hilctl.errors import DeviceLostError, LinkTimeoutError
 
-    with tempfile.TemporaryDirectory() as tmp:
-        cfg_path = Path(tmp) / "resolved.json"
-        cfg_path.write_text(cfg.model_dump_json(), encoding="utf-8")
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "firmware_sim",
-                "--config",
-                str(cfg_path),
-                "--seed",
-                str(seed),
-                "--clock",
-                "lockstep",
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
+    with FirmwareSim(cfg, "lockstep", seed) as sim:
+        bus = make_bus(cfg.can)
+        centers = np.asarray(cfg.fbg.center_wavelengths_nm, dtype=np.float64)
+        demod = HyperionDemodulator(
+            "127.0.0.1",
+            cfg.demodulator.tcp_port,
+            cfg.demodulator.hyperion_channels,
+            centers,
+            cfg.fbg.band_nm,
+            SYNC_ANSWER_S,
         )
+        loop = ControlLoop(cfg, bus, make_controller(cfg, name), plan)
+        t0 = time.perf_counter()
         try:
-            wait_ready(proc, PROCESS_START_S)
-            bus = make_bus(cfg.can)
-            centers = np.asarray(cfg.fbg.center_wavelengths_nm, dtype=np.float64)
-            demod = HyperionDemodulator(
-                "127.0.0.1",
-                cfg.demodulator.tcp_port,
-                cfg.demodulator.hyperion_channels,
-                centers,
-                cfg.fbg.band_nm,
-                SYNC_ANSWER_S,
+            demod.open()
+            loop.configure()
+            loop.activate()
+            max_ticks = (
+                int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * cfg.drive.tick_hz * 1.2)
+                + 1000
             )
-            loop = ControlLoop(cfg, bus, make_controller(cfg, name), plan)
-            t0 = time.perf_counter()
-            try:
-                demod.open()
-                loop.configure()
-                loop.activate()
-                max_ticks = (
-                    int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * cfg.drive.tick_hz * 1.2)
-                    + 1000
-                )
-                after = 0
-                for tick in range(max_ticks):
-                    bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
-                    try:
-                        frame = demod.read_frame(SYNC_ANSWER_S)
-                    except (LinkTimeoutError, DeviceLostError) as err:
-                        loop.safe_stop(f"firmware_sim: {err}")
-                        break
-                    deadline = time.monotonic() + SYNC_ANSWER_S
-                    while (
-                        loop.status_count <= tick or loop.stage_count <= tick
-                    ) and time.monotonic() < deadline:
-                        msg = bus.recv(0.05)
-                        if msg is not None:
-                            loop.handle_frame(msg)
-                    loop.on_bus()
-                    loop.on_tick()
-                    loop.on_fbg(frame)
-                    after = _countdown(loop, after)
-                    if after > AFTER_STOP_TICKS:
-                        break
-                if loop.state == LoopState.ACTIVE:
-                    loop.safe_stop("insertion did not finish in time")
-            finally:
-                wall = time.perf_counter() - t0
-                demod.close()
-                bus.shutdown()
+            after = 0
+            for tick in range(max_ticks):
+                bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
+                try:
+                    frame = demod.read_frame(SYNC_ANSWER_S)
+                except (LinkTimeoutError, DeviceLostError) as err:
+                    loop.safe_stop(f"firmware_sim: {err}")
+                    break
+                deadline = time.monotonic() + SYNC_ANSWER_S
+                while (
+                    loop.status_count <= tick or loop.stage_count <= tick
+                ) and time.monotonic() < deadline:
+                    msg = bus.recv(0.05)
+                    if msg is not None:
+                        loop.handle_frame(msg)
+                loop.on_bus()
+                loop.on_tick()
+                loop.on_fbg(frame)
+                after = _countdown(loop, after)
+                if after > AFTER_STOP_TICKS:
+                    break
+            if loop.state == LoopState.ACTIVE:
+                loop.safe_stop("insertion did not finish in time")
         finally:
-            proc.terminate()
-            try:
-                out, _ = proc.communicate(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                out, _ = proc.communicate()
-    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
-    report = json.loads(lines[-1]) if lines else {}
+            wall = time.perf_counter() - t0
+            demod.close()
+            bus.shutdown()
+    report = sim.report
     lateral = cfg.seeds.lateral_mm
     loop.seed_errors_mm = [abs(t - lateral) for t in report.get("seed_tips_mm", [])]
     summary = _summary(cfg, name, seed, loop, None, plan, report.get("tip_mm", math.nan), wall)
     summary["firmware_sim"] = report
     return summary
-
-
-def wait_ready(proc: Any, timeout_s: float) -> None:
-    """Wait for firmware_sim's "ready" line on stderr; DeviceLostError (one line for the user)
-    if it exits or is late."""
-    import selectors
-
-    from hilctl.errors import DeviceLostError
-
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stderr, selectors.EVENT_READ)
-    deadline = time.monotonic() + timeout_s
-    try:
-        while time.monotonic() < deadline:
-            if proc.poll() is not None:
-                text = proc.stderr.read().strip().splitlines()
-                raise DeviceLostError(
-                    f"firmware_sim exited: {text[-1] if text else f'status {proc.returncode}'}"
-                )
-            if sel.select(timeout=0.2):
-                line = proc.stderr.readline()
-                if "firmware_sim ready" in line:
-                    return
-        raise DeviceLostError(f"firmware_sim did not start within {timeout_s:g} s")
-    finally:
-        sel.close()
 
 
 def _summary(

@@ -22,8 +22,8 @@ from pathlib import Path
 import pytest
 
 from hilctl.daemon import Daemon, request
+from hilctl.fwsim_process import wait_ready
 from hilctl.notify import Notifier
-from hilctl.simulate import wait_ready
 
 
 def _free_tcp_port() -> int:

@@ -152,6 +152,24 @@ def test_replay_at_fixed_rate_and_end_of_recording(tmp_path: Path) -> None:
         demod.read_frame()
 
 
+def test_replay_read_available_returns_what_is_due_and_never_waits(tmp_path: Path) -> None:
+    path = tmp_path / "rec.bin"
+    path.write_bytes(
+        b"".join(
+            encode_serial(WavelengthFrame(i, i * 10_000_000, LAYOUT.center_wavelengths_nm))
+            for i in range(5)
+        )
+    )
+    demod = ReplayDemodulator(path, rate_hz=100.0, timeout_s=0.5)
+    demod.open()
+    assert [f.sequence for f in demod.read_available()] == [0]  # only the first is due
+    assert demod.read_available() == []  # the next is 10 ms away: nothing, at once
+    time.sleep(0.05)
+    assert [f.sequence for f in demod.read_available()] == [1, 2, 3, 4]
+    with pytest.raises(DeviceLostError, match="end of recording"):
+        demod.read_available()
+
+
 def test_registry_builds_each_kind() -> None:
     for kind, cls in (
         ("serial", SerialDemodulator),

@@ -18,7 +18,8 @@ from hilctl.bus import LOCAL_GROUP, make_bus
 from hilctl.can_protocol import Codec, DriveFault
 from hilctl.config import CanConfig, load_config
 from hilctl.errors import ConfigError
-from hilctl.simulate import simulate, wait_ready
+from hilctl.fwsim_process import wait_ready
+from hilctl.simulate import simulate
 
 
 def _free_tcp_port() -> int:

@@ -159,3 +159,17 @@ def test_unwritable_output_is_one_line(tmp_path: Path, capsys: pytest.CaptureFix
     assert main(["session", "run", str(_session(tmp_path)), "--out", str(blocker / "out")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "cannot create the session directory" in err
+
+
+def test_a_realtime_session_is_for_the_daemon(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = _session(tmp_path, extra="")
+    path.write_text(
+        path.read_text(encoding="utf-8").replace("[session]\n", '[session]\nclock = "realtime"\n'),
+        encoding="utf-8",
+    )
+    assert main(["session", "run", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "session.clock" in err and "session submit" in err
+    assert not (tmp_path / "out").exists()
