@@ -10,6 +10,7 @@ problem into a :class:`~hilctl.errors.ConfigError` whose message is one line,
 from __future__ import annotations
 
 import difflib
+import itertools
 import json
 import math
 import tomllib
@@ -18,9 +19,10 @@ from pathlib import Path
 from typing import Any, Literal, get_args
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from hilctl.core.fbg import FbgLayout
+from hilctl.core.identify import IdentifySettings
 from hilctl.core.needle import ForceProfile, NeedleParams, flexural_rigidity_n_mm2
 from hilctl.errors import ConfigError
 
@@ -207,15 +209,51 @@ class CanConfig(_Section):
     status_timeout_ms: float = Field(20.0, gt=0)
 
 
+class IdentifyConfig(_Section):
+    """[identify]: the loop's online estimate of the tissue's K and F_c (core/identify.py)."""
+
+    enabled: bool = True
+    window_mm: float = Field(2.0, gt=0)
+    step_mm: float = Field(0.5, gt=0)
+    stiffness_factors: list[float] = Field(default_factory=lambda: [1.0], min_length=1)
+    prior_stiffness_rel: float = Field(0.3, gt=0)
+    prior_cutting_force_n: float = Field(0.1, gt=0)
+    tip_noise_mm: float = Field(0.03, gt=0)
+    start_depth_mm: float = Field(2.0, ge=0)
+    memory_mm: float = Field(20.0, gt=0)
+
+    @field_validator("stiffness_factors")
+    @classmethod
+    def _increasing(cls, v: list[float]) -> list[float]:
+        if any(x <= 0 for x in v) or any(b <= a for a, b in itertools.pairwise(v)):
+            raise ValueError("must be positive and increasing")
+        return v
+
+    def settings(self) -> IdentifySettings:
+        return IdentifySettings(
+            window_mm=self.window_mm,
+            step_mm=self.step_mm,
+            stiffness_factors=tuple(self.stiffness_factors),
+            prior_stiffness_rel=self.prior_stiffness_rel,
+            prior_cutting_force_n=self.prior_cutting_force_n,
+            tip_noise_mm=self.tip_noise_mm,
+            start_depth_mm=self.start_depth_mm,
+            memory_mm=self.memory_mm,
+        )
+
+
 class LoopConfig(_Section):
     """[loop]: the intraoperative loop and its supervisor (hilctl/loop.py)."""
 
     lookahead_mm: float = Field(0.5, gt=0)
-    replan_mm: float = Field(1.0, gt=0)
+    replan_mm: float = Field(2.0, gt=0)
     replan_step_mm: float = Field(1.0, gt=0)
     replan_force_fraction: float = Field(0.95, gt=0, le=1)
     replan_regularization_mm2_per_n2: float = Field(1e-3, ge=0)
-    final_tip_weight: float = Field(10.0, ge=0)
+    replan_segment_mm: float = Field(5.0, gt=0)
+    replan_smoothing_mm2_per_n2: float = Field(3e-3, ge=0)
+    force_reference_slew_n_per_s: float = Field(50.0, gt=0)
+    final_tip_weight: float = Field(100.0, ge=0)
     cut_path_spacing_mm: float = Field(0.25, gt=0)
     fbg_silence_cycles: int = Field(10, ge=1)
     fbg_bad_frames_to_stop: int = Field(1, ge=1)
@@ -295,6 +333,7 @@ class HilctlConfig(_Section):
     demodulator: DemodulatorConfig = DemodulatorConfig()
     can: CanConfig = CanConfig()
     loop: LoopConfig = LoopConfig()
+    identify: IdentifyConfig = IdentifyConfig()
     scenario: ScenarioConfig = ScenarioConfig()
     daemon: DaemonConfig = DaemonConfig()
     faults: FaultsConfig = FaultsConfig()

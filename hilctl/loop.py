@@ -6,34 +6,48 @@ Lifecycle (style.md §4): :meth:`ControlLoop.configure` → :meth:`activate` →
 never an exception; a safe stop is never left by itself.
 
 A cycle: validate the frame → curvatures → tip estimate (with the measured corrective force)
-→ the measured cut path → the reverse model's F* toward δ_e → the removal rules → the force
-controller → DriveCommand. δ_e is the model's prediction, from the measured state, of the
-tip one look-ahead on under the replanned force. Every ``replan_mm`` of depth
-the rest of the insertion is replanned from the measured state: the model is linear in the
-force, so two forward runs give the constant force until d_l2 that minimises the squared tip
-error at the remaining seeds and the final depth; this anticipates the bevel's drift after
-d_l2 (spec §8).
+→ the measured cut path → the reverse model's F* toward δ_e → the removal rules → the
+reference slew → the force controller → DriveCommand. δ_e is the model's prediction, from
+the measured state, of the tip one look-ahead on under the replanned force. Every
+``replan_mm`` of depth the tissue estimate is updated (:mod:`hilctl.core.identify`) and the
+rest of the insertion is replanned from the measured state: a piecewise-constant force
+until d_l2 that minimises the squared tip error at the remaining seeds and the final depth
+(the model is linear in the force, so one forward run per segment gives every profile);
+this anticipates the bevel's drift after d_l2 (spec §8). A replan runs one model run per
+cycle, after the cycle's command is sent.
 """
 
 from __future__ import annotations
 
 import enum
+import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import can
 import numpy as np
+from scipy.optimize import lsq_linear
 
 from hilctl.can_protocol import Codec, DriveFault, DriveState
 from hilctl.config import HilctlConfig
 from hilctl.core.fbg import CurvatureDecoder, TipEstimator, frame_fault
 from hilctl.core.frames import WavelengthFrame
+from hilctl.core.identify import TissueEstimate, TissueIdentifier
 from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from
 from hilctl.core.pid import ForceController
 from hilctl.core.planner import Plan
 from hilctl.core.reverse import RemovalRules, ReverseModel
 from hilctl.core.rl_apid import RlApid
+
+
+def _segment_edges(depth_mm: float, stop_mm: float, segment_mm: float) -> list[float]:
+    """From ``depth_mm`` to d_l2 at the multiples of ``segment_mm``; a first piece shorter
+    than half a segment joins the next, so that the force applied now has room."""
+    inner = np.arange(segment_mm, stop_mm, segment_mm)
+    inner = inner[inner > depth_mm + 0.5 * segment_mm]
+    return [depth_mm, *(float(x) for x in inner), stop_mm]
+
 
 _CONSUMED = frozenset({"DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop"})
 
@@ -144,10 +158,23 @@ class ControlLoop:
         self._bad_frames_in_row = 0
         self._seeds = list(cfg.seeds.depths_mm)
         self._replan_at = 0.0
-        self._replan_depths = np.empty(0)
-        self._replan_tips = np.empty(0)
         self._replan_force = 0.0
+        self._job: Iterator[None] | None = None
+        self._force_ref = 0.0
+        self._last_cycle_tick = 0
         self.counters = {"fbg_frames": 0, "fbg_bad": 0, "replans": 0, "removed": 0}
+        tissue = cfg.tissue
+        self.identifier = (
+            TissueIdentifier(
+                self.model,
+                cfg.identify.settings(),
+                tissue.stiffness_n_per_mm2,
+                tissue.cutting_force_n,
+            )
+            if cfg.identify.enabled
+            else None
+        )
+        self.tissue_estimate = TissueEstimate(tissue.stiffness_n_per_mm2, tissue.cutting_force_n, 0)
         self._warm_up()
         self.controller.reset()
         self.state = LoopState.INACTIVE
@@ -285,8 +312,13 @@ class ControlLoop:
         tip = self.estimator.tip_x(self.l0 + d, kx, self.force_n)
         if self.l0 + d >= self.cut.last[0] + cfg.loop.cut_path_spacing_mm:
             self.cut.append(self.l0 + d, tip)
-        if d >= self._replan_at:
-            self._replan(d)
+        if self._job is None and d >= self._replan_at:
+            self._replan_at = d + cfg.loop.replan_mm
+            self._job = self._replan_job(d)
+            if self.counters["replans"] == 0:  # the first: before any force is chosen
+                for _ in self._job:
+                    pass
+                self._job = None
         ahead = d + cfg.loop.lookahead_mm
         # δ_e: what the model predicts, from the measured state now, for the tip one
         # look-ahead on under the replanned force. Late in the insertion the tissue holds
@@ -300,7 +332,17 @@ class ControlLoop:
         ref = self.reverse.apply(raw, ahead)
         if ref.removal and ref.removal != "past_stop_depth":
             self.counters["removed"] += 1
-        u = self.controller.update(ref.force_n, self.force_n)
+        # The reference moves at most force_reference_slew_n_per_s (a step from −F to +F at
+        # a segment of the replan made the force loop overshoot by ~20 %); a removal rule
+        # acts at once.
+        elapsed = max(self.ticks - self._last_cycle_tick, 1) / cfg.drive.tick_hz
+        self._last_cycle_tick = self.ticks
+        if ref.removal:
+            self._force_ref = ref.force_n
+        else:
+            most = cfg.loop.force_reference_slew_n_per_s * elapsed
+            self._force_ref += min(max(ref.force_n - self._force_ref, -most), most)
+        u = self.controller.update(self._force_ref, self.force_n)
         tick = (frame.timestamp_ns // 1_000_000) & 0xFFFF
         self._send("DriveCommand", {"Enable": 1, "SetpointMm": u, "FrameTick": tick})
         gains = (
@@ -317,7 +359,7 @@ class ControlLoop:
                 true_tip,
                 self.plan.tip_at(d),
                 ref.raw_force_n,
-                ref.force_n,
+                self._force_ref,
                 self.force_n,
                 u,
                 float(gains[0]),
@@ -325,6 +367,11 @@ class ControlLoop:
                 float(gains[2]),
             )
         )
+        if self._job is not None:  # after the command: one model run of a replan
+            try:
+                next(self._job)
+            except StopIteration:
+                self._job = None
         while self._seeds and d >= self._seeds[0] - 1e-9:
             self._seeds.pop(0)
             lateral = cfg.seeds.lateral_mm
@@ -352,43 +399,62 @@ class ControlLoop:
         insert_from(self.model, self.cut, 0.0, 1.0, 0.5, ForceProfile(0.0, 0.0, stop), lam0[0])
         self.controller.update(0.0, 0.0)
 
-    def _replan(self, d: float) -> None:
-        """Constant force from here to d_l2 minimising the tip error at the remaining seeds
-        and the final depth, plus λF² (two forward runs: the model is linear in the force)."""
+    def _replan_job(self, d: float) -> Iterator[None]:
+        """Replan from the state measured at depth ``d``: the force from here to d_l2,
+        piecewise constant on ``replan_segment_mm`` segments, minimising the tip error at
+        the remaining seeds and the final depth (the final tip weighted
+        ``final_tip_weight``), plus λ‖F‖² and μ‖ΔF‖² (from one segment to the next and from
+        the force applied now), within ±``replan_force_fraction`` F_max. The model is
+        linear in the force: one forward run per segment and one without force give every
+        profile (a small bounded least squares).
+
+        A generator that yields after each model run: the loop advances it once per cycle
+        after the cycle's command is sent, so that a replan (up to ~13 runs of ~0.1–0.7 ms)
+        never delays a command. The new force applies from the cycle that finishes it."""
         cfg = self.cfg
+        lp = cfg.loop
         self.counters["replans"] += 1
-        self._replan_at = d + cfg.loop.replan_mm
         stop = cfg.plan.force_stop_depth_mm
-        final = cfg.insertion.depth_mm
-        seeds = [s for s in cfg.seeds.depths_mm if s > d]
-        goals = np.asarray(sorted({*seeds, final}))
-        step = cfg.loop.replan_step_mm
-        grid = np.arange(d, final + step, step)
-        at = np.concatenate([goals, grid])
-        base = insert_from(self.model, self.cut, d, final, step, ForceProfile(0.0, d, stop), at)
-        unit = insert_from(self.model, self.cut, d, final, step, ForceProfile(1.0, d, stop), at)
-        slope = unit - base
-        g = goals.size
-        lateral = cfg.seeds.lateral_mm
-        weight = np.where(goals >= final - 1e-9, np.sqrt(cfg.loop.final_tip_weight), 1.0)
-        base, slope = base.copy(), slope.copy()
-        base[:g] = lateral + weight * (base[:g] - lateral)
-        slope[:g] = weight * slope[:g]
-        if d < stop:
-            # Tikhonov: late in the insertion a force before d_l2 hardly moves the final tip
-            # (the slope goes to 0 and changes sign near 48 mm nominally); unregularised, the
-            # least squares then flips between ±limit from one replan to the next.
-            lam = cfg.loop.replan_regularization_mm2_per_n2
-            force = -float(
-                np.dot(slope[:g], base[:g] - lateral) / (np.dot(slope[:g], slope[:g]) + lam)
+        cut = self.cut.copy()  # the state at d; the loop's path grows meanwhile
+        model = self.model
+        if self.identifier is not None and d < stop:
+            rec = self.recorder
+            est = self.identifier.add_window(
+                cut, self.l0, rec.column("depth_mm"), rec.column("force_measured_n")
             )
-            limit = cfg.loop.replan_force_fraction * cfg.plan.max_force_n
-            force = min(max(force, -limit), limit)
-        else:
-            force = 0.0
-        self._replan_depths = grid
-        self._replan_tips = base[g:] + force * slope[g:]  # the grid part is unweighted
-        self._replan_force = force
+            model.set_tissue(est.stiffness_n_per_mm2, est.cutting_force_n)
+            self.tissue_estimate = est
+            yield
+        if d >= stop:
+            self._replan_force = 0.0
+            return
+        final = cfg.insertion.depth_mm
+        goals = np.asarray(sorted({*(s for s in cfg.seeds.depths_mm if s > d), final}))
+        step = lp.replan_step_mm
+        base = insert_from(model, cut, d, final, step, ForceProfile(0.0, d, stop), goals)
+        yield
+        edges = _segment_edges(d, stop, lp.replan_segment_mm)
+        slopes = np.empty((goals.size, len(edges) - 1))
+        for j, (a, b) in enumerate(itertools.pairwise(edges)):
+            slopes[:, j] = insert_from(model, cut, d, final, step, ForceProfile(1.0, a, b), goals)
+            slopes[:, j] -= base
+            yield
+        m = slopes.shape[1]
+        lateral = cfg.seeds.lateral_mm
+        weight = np.where(goals >= final - 1e-9, np.sqrt(lp.final_tip_weight), 1.0)
+        # Rows: the weighted goals; Tikhonov (late in the insertion a force before d_l2
+        # hardly moves the final tip, and unregularised the solution flips between ±limit);
+        # smoothness between segments and against the force applied now.
+        lam = math.sqrt(lp.replan_regularization_mm2_per_n2)
+        mu = math.sqrt(lp.replan_smoothing_mm2_per_n2)
+        diff = mu * (np.eye(m) - np.eye(m, k=-1))
+        a_mat = np.vstack([weight[:, None] * slopes, lam * np.eye(m), diff])
+        rhs = np.concatenate(
+            [-weight * (base - lateral), np.zeros(m), [mu * self._replan_force], np.zeros(m - 1)]
+        )
+        limit = lp.replan_force_fraction * cfg.plan.max_force_n
+        forces = lsq_linear(a_mat, rhs, bounds=(-limit, limit), method="bvls").x
+        self._replan_force = float(forces[0])
 
     def _send(self, name: str, signals: dict[str, float]) -> None:
         msg = self.codec.encode(name, signals)

@@ -276,6 +276,8 @@ def _summary(
         "can_rejected_frames": counters.rejected(),
         "fbg_bad_frames": loop.counters["fbg_bad"],
         "replans": loop.counters["replans"],
+        "stiffness_estimate_n_per_mm2": loop.tissue_estimate.stiffness_n_per_mm2,
+        "cutting_force_estimate_n": loop.tissue_estimate.cutting_force_n,
         "sim_watchdog_trips": node.stats.watchdog_trips if node is not None else None,
         "wall_s": wall_s,
     }

@@ -186,6 +186,15 @@ class CutPath:
         self._u[self._n] = u_mm
         self._n += 1
 
+    def truncated(self, n_points: int) -> CutPath:
+        """A copy of the first ``n_points`` points (the path as it was back then)."""
+        n = max(1, min(n_points, self._n))
+        other = CutPath(float(self._z[0]), float(self._u[0]), capacity=n + 64)
+        other._z[:n] = self._z[:n]
+        other._u[:n] = self._u[:n]
+        other._n = n
+        return other
+
     def copy(self) -> CutPath:
         other = CutPath(float(self._z[0]), float(self._u[0]), capacity=max(self._n, 16))
         other._z[: self._n] = self.z_mm
@@ -275,6 +284,16 @@ class RitzModel:
             self._new_weights,
         )
         self._ones = np.ones(n)
+        #: The tissue the solves assume: the nominal one of ``params`` unless
+        #: :meth:`set_tissue` (the loop's online estimate, :mod:`hilctl.core.identify`)
+        #: replaced it. Nothing else depends on it, so a change costs nothing.
+        self.stiffness_n_per_mm2 = params.stiffness_n_per_mm2
+        self.cutting_force_n = params.cutting_force_n
+
+    def set_tissue(self, stiffness_n_per_mm2: float, cutting_force_n: float) -> None:
+        """Solve with this tissue stiffness K and bevel force F_c from now on."""
+        self.stiffness_n_per_mm2 = float(stiffness_n_per_mm2)
+        self.cutting_force_n = float(cutting_force_n)
 
     # ------------------------------------------------------------------ assembly
     def system(self, free_length_mm: float, cut_path: CutPath) -> StepSystem:
@@ -296,7 +315,7 @@ class RitzModel:
             free_length_mm,
             p.guide_to_tissue_mm,
             p.guide_to_force_mm,
-            p.stiffness_n_per_mm2,
+            self.stiffness_n_per_mm2,
             *self._kernel_tables,
             cut_path.z_mm,
             cut_path.u_mm,
@@ -323,8 +342,8 @@ class RitzModel:
         cut_path._n = _run_steps(
             p.guide_to_tissue_mm,
             p.guide_to_force_mm,
-            p.stiffness_n_per_mm2,
-            p.cutting_force_n,
+            self.stiffness_n_per_mm2,
+            self.cutting_force_n,
             *self._kernel_tables,
             cut_path._z,
             cut_path._u,
@@ -349,8 +368,8 @@ class RitzModel:
             free_length_mm,
             p.guide_to_tissue_mm,
             p.guide_to_force_mm,
-            p.stiffness_n_per_mm2,
-            p.cutting_force_n,
+            self.stiffness_n_per_mm2,
+            self.cutting_force_n,
             *self._kernel_tables,
             cut_path.z_mm,
             cut_path.u_mm,
@@ -363,7 +382,7 @@ class RitzModel:
         self, system: StepSystem, corrective_force_n: float, cutting_force_n: float | None = None
     ) -> FloatArray:
         """Ritz coefficients g for the given loads (Eq 15). Tip deflection = Σ gᵢ."""
-        fc = self.params.cutting_force_n if cutting_force_n is None else cutting_force_n
+        fc = self.cutting_force_n if cutting_force_n is None else cutting_force_n
         return np.asarray(
             _forward(system.phi, system.omega, system.couple, system.q_c2, corrective_force_n, fc)
         )
@@ -378,7 +397,7 @@ class RitzModel:
         right-hand sides), F* = (δ_e − 1ᵀa) / 1ᵀb and g = a + F* b. Returns (F* in N, g).
         The removal rules are applied by the caller (:mod:`hilctl.core.reverse`).
         """
-        fc = self.params.cutting_force_n if cutting_force_n is None else cutting_force_n
+        fc = self.cutting_force_n if cutting_force_n is None else cutting_force_n
         g = np.empty(self.params.n_modes)
         force = _reverse(system.phi, system.omega, system.couple, system.q_c2, tip_target_mm, fc, g)
         return float(force), g
