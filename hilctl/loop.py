@@ -176,6 +176,11 @@ class ControlLoop:
         )
         self.tissue_estimate = TissueEstimate(tissue.stiffness_n_per_mm2, tissue.cutting_force_n, 0)
         self._warm_up()
+        # The first replan (from depth 0, ~13 model runs) here, where time does not count,
+        # rather than in the first real-time cycle.
+        for _ in self._replan_job(0.0):
+            pass
+        self._replan_at = cfg.loop.replan_mm
         self.controller.reset()
         self.state = LoopState.INACTIVE
 
@@ -315,10 +320,6 @@ class ControlLoop:
         if self._job is None and d >= self._replan_at:
             self._replan_at = d + cfg.loop.replan_mm
             self._job = self._replan_job(d)
-            if self.counters["replans"] == 0:  # the first: before any force is chosen
-                for _ in self._job:
-                    pass
-                self._job = None
         ahead = d + cfg.loop.lookahead_mm
         # δ_e: what the model predicts, from the measured state now, for the tip one
         # look-ahead on under the replanned force. Late in the insertion the tissue holds
