@@ -25,6 +25,13 @@ from numpy.typing import NDArray
 from scipy.optimize import brentq
 
 FloatArray = NDArray[np.float64]
+#: What every Ritz kernel takes after the loads, in this order: the basis tables q, dq, Q₁,
+#: dQ₁, Q₂, dQ₂ (values and x-derivatives for Hermite interpolation), M and dM (the tissue
+#: mass), the bending constants EIβ⁴/4, and the newest increment's Gauss nodes and weights.
+KernelTables = tuple[
+    FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray,
+    FloatArray, FloatArray, FloatArray, FloatArray, FloatArray,
+]  # fmt: skip
 
 #: The first clamped-free roots of cos β cosh β = −1 (the paper's 1.857 and 4.695 are typos).
 #: Only starting points: :func:`clamped_free_roots` refines them to machine precision.
@@ -269,8 +276,8 @@ class RitzModel:
             (-np.einsum("ki,kj->kij", q_grid, q_grid) * h).reshape(-1, n * n)
         )
         self._bending_const = params.flexural_rigidity_n_mm2 * b.beta**4 / 4.0
-        #: What every kernel takes after the loads, in the kernels' parameter order.
-        self._kernel_tables = (
+        #: What every kernel takes after the loads (see KernelTables).
+        self._kernel_tables: KernelTables = (
             self._table_q,
             self._table_dq,
             self._table_q1,
@@ -316,7 +323,7 @@ class RitzModel:
             p.guide_to_tissue_mm,
             p.guide_to_force_mm,
             self.stiffness_n_per_mm2,
-            *self._kernel_tables,
+            self._kernel_tables,
             cut_path.z_mm,
             cut_path.u_mm,
             phi,
@@ -344,7 +351,7 @@ class RitzModel:
             p.guide_to_force_mm,
             self.stiffness_n_per_mm2,
             self.cutting_force_n,
-            *self._kernel_tables,
+            self._kernel_tables,
             cut_path._z,
             cut_path._u,
             len(cut_path),
@@ -370,7 +377,7 @@ class RitzModel:
             p.guide_to_force_mm,
             self.stiffness_n_per_mm2,
             self.cutting_force_n,
-            *self._kernel_tables,
+            self._kernel_tables,
             cut_path.z_mm,
             cut_path.u_mm,
             force_n,
@@ -530,17 +537,7 @@ def _assemble(
     l0: float,
     c2: float,
     K: float,
-    table_q: FloatArray,
-    table_dq: FloatArray,
-    table_q1: FloatArray,
-    table_dq1: FloatArray,
-    table_q2: FloatArray,
-    table_dq2: FloatArray,
-    table_m: FloatArray,
-    table_dm: FloatArray,
-    bending_const: FloatArray,
-    new_nodes: FloatArray,
-    new_weights: FloatArray,
+    tables: KernelTables,
     cut_z: FloatArray,
     cut_u: FloatArray,
     phi: FloatArray,
@@ -548,6 +545,10 @@ def _assemble(
     couple: FloatArray,
     q_c2: FloatArray,
 ) -> None:
+    (
+        table_q, table_dq, table_q1, table_dq1, table_q2, table_dq2, table_m, table_dm,
+        bending_const, new_nodes, new_weights,
+    ) = tables  # fmt: skip
     n = omega.size
     phi[:, :] = 0.0
     omega[:] = 0.0
@@ -661,17 +662,7 @@ def _run_steps(
     c2: float,
     stiffness: float,
     fc: float,
-    table_q: FloatArray,
-    table_dq: FloatArray,
-    table_q1: FloatArray,
-    table_dq1: FloatArray,
-    table_q2: FloatArray,
-    table_dq2: FloatArray,
-    table_m: FloatArray,
-    table_dm: FloatArray,
-    bending_const: FloatArray,
-    new_nodes: FloatArray,
-    new_weights: FloatArray,
+    tables: KernelTables,
     cut_z: FloatArray,
     cut_u: FloatArray,
     n_cut: int,
@@ -690,10 +681,8 @@ def _run_steps(
     for k in range(depths.size):
         l = l0 + depths[k]
         _assemble(
-            l, l0, c2, stiffness, table_q, table_dq, table_q1, table_dq1, table_q2, table_dq2,
-            table_m, table_dm, bending_const, new_nodes, new_weights, cut_z[:n_cut],
-            cut_u[:n_cut], phi, omega, couple, q_c2,
-        )  # fmt: skip
+            l, l0, c2, stiffness, tables, cut_z[:n_cut], cut_u[:n_cut], phi, omega, couple, q_c2
+        )
         step_g = _forward(phi, omega, couple, q_c2, forces[k], fc)
         tip = 0.0
         for i in range(n):
@@ -714,32 +703,18 @@ def _predict_reverse(
     c2: float,
     stiffness: float,
     fc: float,
-    table_q: FloatArray,
-    table_dq: FloatArray,
-    table_q1: FloatArray,
-    table_dq1: FloatArray,
-    table_q2: FloatArray,
-    table_dq2: FloatArray,
-    table_m: FloatArray,
-    table_dm: FloatArray,
-    bending_const: FloatArray,
-    new_nodes: FloatArray,
-    new_weights: FloatArray,
+    tables: KernelTables,
     cut_z: FloatArray,
     cut_u: FloatArray,
     force: float,
 ) -> tuple[float, float]:
     """(forward tip under ``force``, reverse F* for that tip) on one assembled system."""
-    n = table_q.shape[1]
+    n = tables[0].shape[1]
     phi = np.empty((n, n))
     omega = np.empty(n)
     couple = np.empty(n)
     q_c2 = np.empty(n)
-    _assemble(
-        l, l0, c2, stiffness, table_q, table_dq, table_q1, table_dq1, table_q2, table_dq2,
-        table_m, table_dm, bending_const, new_nodes, new_weights, cut_z, cut_u, phi, omega,
-        couple, q_c2,
-    )  # fmt: skip
+    _assemble(l, l0, c2, stiffness, tables, cut_z, cut_u, phi, omega, couple, q_c2)
     target = _forward(phi, omega, couple, q_c2, force, fc).sum()
     g = np.empty(n)
     f_star = _reverse(phi, omega, couple, q_c2, target, fc, g)
