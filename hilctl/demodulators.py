@@ -218,14 +218,19 @@ class HyperionDemodulator(_StreamDemodulator):
         if sock is not None:
             sock.close()
 
-    def _read_chunk(self, timeout_s: float) -> bytes:
+    def _recv(self, timeout_s: float) -> bytes | None:
+        """One recv of what arrives within ``timeout_s`` (0: nothing is waited for); None
+        when nothing did. A lost or closed connection closes this and raises
+        DeviceLostError."""
         sock = self._sock
         assert sock is not None
         try:
-            sock.settimeout(max(timeout_s, 1e-4))
+            # 0.0 makes it non-blocking for real: a socket with a timeout waits in Python's
+            # own poll() before recv, whatever the flags (MSG_DONTWAIT included).
+            sock.settimeout(timeout_s)
             data = sock.recv(_CHUNK)
-        except TimeoutError:
-            return b""
+        except (TimeoutError, BlockingIOError, InterruptedError):
+            return None
         except OSError as err:
             self.close()
             raise DeviceLostError(f"hyperion: connection lost: {err}") from err
@@ -234,27 +239,15 @@ class HyperionDemodulator(_StreamDemodulator):
             raise DeviceLostError(f"hyperion: {self.host}:{self.port} closed the connection")
         return data
 
+    def _read_chunk(self, timeout_s: float) -> bytes:
+        return self._recv(max(timeout_s, 1e-4)) or b""
+
     def fileno(self) -> int:
         return self._sock.fileno() if self._sock is not None else -1
 
     def _read_now(self) -> bytes:
-        sock = self._sock
-        assert sock is not None
-        # Non-blocking for real: a socket with a timeout waits in Python's own poll() before
-        # recv, whatever the flags (MSG_DONTWAIT included).
-        sock.settimeout(0.0)
         chunks = []
-        while True:
-            try:
-                data = sock.recv(_CHUNK)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError as err:
-                self.close()
-                raise DeviceLostError(f"hyperion: connection lost: {err}") from err
-            if not data:
-                self.close()
-                raise DeviceLostError(f"hyperion: {self.host}:{self.port} closed the connection")
+        while (data := self._recv(0.0)) is not None:
             chunks.append(data)
             if len(data) < _CHUNK:
                 break
