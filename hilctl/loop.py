@@ -440,6 +440,12 @@ class ControlLoop:
             slopes[:, j] = insert_from(model, cut, d, final, step, ForceProfile(1.0, a, b), goals)
             slopes[:, j] -= base
             yield
+        if not (np.isfinite(base).all() and np.isfinite(slopes).all()):
+            # A model that has failed (a singular system): no force, as the removal rule
+            # does for a non-finite F*.
+            self.counters["removed"] += 1
+            self._replan_force = 0.0
+            return
         m = slopes.shape[1]
         lateral = cfg.seeds.lateral_mm
         weight = np.where(goals >= final - 1e-9, np.sqrt(lp.final_tip_weight), 1.0)

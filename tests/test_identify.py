@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -150,3 +151,31 @@ def test_identification_runs_in_the_loop_and_can_be_switched_off() -> None:
     off = simulate(with_overrides(base, identify={"enabled": False}), "rl-apid", seed=0)
     assert off["cutting_force_estimate_n"] == 0.3
     assert on["tip_deflection_final_mm"] != off["tip_deflection_final_mm"]
+
+
+def test_a_failed_model_run_gives_no_force_and_no_exception(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import hilctl.loop as loop_module
+
+    cfg = with_overrides(
+        load_config(ROOT / "config" / "nominal.toml"),
+        insertion={"depth_mm": 8.0},
+        seeds={"depths_mm": [8.0]},
+        plan={"force_stop_depth_mm": 6.0},
+    )
+    keep: dict = {}
+    real = loop_module.insert_from
+    calls = {"n": 0}
+
+    def failing(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        out = real(*args, **kwargs)
+        return out * np.nan if calls["n"] > 4 else out  # after the warm-up and first replan
+
+    monkeypatch.setattr(loop_module, "insert_from", failing)
+    out = simulate(cfg, "rl-apid", seed=0, keep=keep)
+    loop = keep["loop"]
+    assert out["state"] == "done" and loop.counters["removed"] > 0
+    assert loop._replan_force == 0.0
+    # Nothing non-finite reached the drive or the estimate.
+    assert np.isfinite(loop.recorder.column("command_mm")).all()
+    assert math.isfinite(loop.tissue_estimate.cutting_force_n)

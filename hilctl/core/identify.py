@@ -120,6 +120,8 @@ class TissueIdentifier:
                 new[j] = (e @ e, e @ t, t @ t)
         finally:
             model.set_tissue(*saved)
+        if not np.isfinite(new).all():  # a failed model run: the window is left out
+            return self.estimate
         self._sums *= math.exp(-(b - self._last_end_mm) / s.memory_mm)
         self._sums += new
         self._last_end_mm = b
