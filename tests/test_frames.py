@@ -6,7 +6,7 @@ import struct
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from hilctl.core.frames import (
@@ -91,8 +91,12 @@ def test_assign_peaks_nearest_within_band() -> None:
     centers = np.array([[1530.0, 1540.0], [1530.0, 1540.0]])
     peaks = (np.array([1529.7, 1541.1, 1560.0]), np.array([1533.0]))
     wl = assign_peaks(peaks, centers, 2.5)
-    assert wl[0].tolist() == [1529.7, 1541.1]
-    assert np.isnan(wl[1, 1]) and wl[1, 0] == 1533.0 - 0.0 if abs(1533 - 1530) <= 2.5 else True
+    assert wl[0].tolist() == [1529.7, 1541.1]  # 1560.0 is near no grating: left out
+    # Channel 1's only peak is 3 nm from 1530 and 7 nm from 1540: outside the ±2.5 nm band
+    # of both, so both gratings have no peak.
+    assert np.isnan(wl[1]).all()
+    wide = assign_peaks(peaks, centers, 3.5)
+    assert wide[1, 0] == 1533.0 and np.isnan(wide[1, 1])
     assert np.isnan(assign_peaks(peaks, centers, 0.1)).sum() == 4
 
 
@@ -129,6 +133,9 @@ def test_stream_decoder_never_raises(data: bytes, cut: int) -> None:
     garbage=st.lists(st.binary(max_size=40), min_size=1, max_size=9),
     cuts=st.lists(st.integers(1, 97), min_size=1, max_size=20),
 )
+# Found on a fresh clone: the first frame's CRC ends in 0xAA, the next frame's AA 55 follows at
+# once, fed a byte at a time. The decoder kept the spent 0xAA and counted a lost sync.
+@example(frames=[(2958, 249788119, 4, 5, 43113), (0, 0, 1, 1, 0)], garbage=[b""], cuts=[1])
 def test_stream_decoder_recovers_every_frame_after_garbage(frames, garbage, cuts) -> None:  # type: ignore[no-untyped-def]
     parts = []
     for i, f in enumerate(frames):

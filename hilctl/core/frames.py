@@ -131,8 +131,10 @@ class SerialStreamDecoder:
         while True:
             start = buf.find(SYNC, pos)
             if start < 0:
-                # Keep a trailing 0xAA: it may be the first half of a sync.
-                keep = 1 if n and buf[n - 1] == 0xAA else 0
+                # Keep a trailing 0xAA: it may be the first half of a sync. Not one that
+                # ends the frame just decoded (a CRC whose high byte is 0xAA): that byte is
+                # spent, and keeping it made the next frame's sync look like lost sync.
+                keep = 1 if n > pos and buf[n - 1] == 0xAA else 0
                 self._skip(n - keep - pos)
                 pos = n - keep
                 break
