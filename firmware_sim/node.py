@@ -1,13 +1,22 @@
 """The firmware_sim CAN node: the end effector behind the protocol of the DBC (spec §3, §5).
 
-It consumes DriveCommand, StageCommand, EmergencyStop and (lockstep) Sync; it produces
-DriveStatus and StageStatus every tick, its heartbeat every ``HEARTBEAT_TICKS`` ticks, and
-FBG frames through ``fbg_sink`` (an in-memory queue, a pty or a TCP server).
+It consumes DriveCommand, StageCommand, EmergencyStop, HeartbeatHilctl and (lockstep) Sync;
+it produces DriveStatus and StageStatus every tick, its heartbeat every ``HEARTBEAT_TICKS``
+ticks, and FBG frames through ``fbg_sink`` (an in-memory queue, a pty or a TCP server).
 
-Its own safety, independent of hilctl's: no valid DriveCommand for ``watchdog_ms`` → the
-drive ramps its setpoint to zero at ``RAMP_MM_S``, latches COMM_TIMEOUT and stays disabled
-until a command with Enable = 0 clears it. An EmergencyStop disables the drive (ramp to zero)
-and stops the stage; it latches ESTOP the same way.
+Its own safety, independent of hilctl's, as a real device has it:
+
+* Command timeout (CiA 402's abort-connection reaction): while the drive is enabled or the
+  stage moves, no valid DriveCommand for ``watchdog_ms`` latches COMM_TIMEOUT.
+* Heartbeat consumer (CiA 301): from the first HeartbeatHilctl heard, silence for
+  ``heartbeat_timeout_ms`` latches HEARTBEAT_LOST, whatever is moving. A heartbeat with
+  State STOPPED (hilctl's clean exit) ends the monitoring until the next one.
+* An EmergencyStop latches ESTOP.
+
+A latched fault ramps the drive's setpoint to zero at ``RAMP_MM_S`` and stops the stage,
+which holds where it is. It stays latched until a DriveCommand with Enable = 0 and
+FaultReset = 1, which hilctl sends only on the operator's request: a Disable never clears
+it, and neither does a track Reset.
 
 Clock: ``lockstep`` advances one 1 ms tick per Sync frame (a whole session runs faster than
 real time and reproducibly from its seed); otherwise :meth:`run_realtime` ticks at 1 kHz.
@@ -25,13 +34,13 @@ import can
 
 from firmware_sim.faults import FaultInjector
 from firmware_sim.plant import EndEffectorPlant
-from hilctl.can_protocol import Codec, DriveFault, DriveState
+from hilctl.can_protocol import Codec, DriveFault, DriveState, HeartbeatState
 from hilctl.core.frames import WavelengthFrame
 
 HEARTBEAT_TICKS = 100
 #: Speed at which the setpoint returns to zero on a watchdog or e-stop (mm/s).
 RAMP_MM_S = 20.0
-_CONSUMED = frozenset({"DriveCommand", "StageCommand", "EmergencyStop", "Sync"})
+_CONSUMED = frozenset({"DriveCommand", "StageCommand", "EmergencyStop", "Sync", "HeartbeatHilctl"})
 
 
 @dataclass
@@ -39,11 +48,15 @@ class NodeStats:
     ticks: int = 0
     commands: int = 0
     watchdog_trips: int = 0
+    heartbeat_trips: int = 0
+    heartbeats: int = 0
     estops: int = 0
     resets: int = 0
+    fault_resets: int = 0
     max_tick_late_s: float = 0.0  # real time: the worst lateness of a tick
     ticks_late_5: int = 0  # real time: ticks more than 5 periods late
-    #: CLOCK_MONOTONIC (system-wide) when an enabled drive was last disabled by command.
+    #: CLOCK_MONOTONIC (system-wide) when an enabled drive was last disabled (by command or
+    #: by a fault).
     disabled_at_monotonic: float | None = None
     first_zero_after_fault_tick: int | None = None  # when the ramp reached zero
 
@@ -55,6 +68,7 @@ class SimNode:
         plant: EndEffectorPlant,
         fbg_sink: Callable[[WavelengthFrame], None],
         watchdog_ms: float = 20.0,
+        heartbeat_timeout_ms: float = 300.0,
         lockstep: bool = True,
         codec: Codec | None = None,
         seed_depths_mm: tuple[float, ...] = (),
@@ -69,6 +83,10 @@ class SimNode:
         self.lockstep = lockstep
         self.codec = codec or Codec.load(strict=False)  # statuses clipped to the DBC
         self.watchdog_ticks = max(1, round(watchdog_ms / (plant.p.tick_s * 1000.0)))
+        self.heartbeat_ticks = max(1, round(heartbeat_timeout_ms / (plant.p.tick_s * 1000.0)))
+        #: Ticks since hilctl's last heartbeat; None: not monitoring (none heard yet, or
+        #: its last one said STOPPED).
+        self._since_heartbeat: int | None = None
         self.stats = NodeStats()
         self.enabled = False
         self.faults = DriveFault(0)
@@ -112,8 +130,10 @@ class SimNode:
                     self.stats.disabled_at_monotonic = time.monotonic()
                     self.latency.pause()
                 self.enabled = False
-                self.faults = DriveFault(0)  # an explicit disable clears latched faults
                 self.commanded_mm = 0.0
+                if s["FaultReset"] and self.faults:
+                    self.stats.fault_resets += 1
+                    self.faults = DriveFault(0)  # only the operator's explicit reset
             elif not self.faults:
                 self.enabled = True
                 self.commanded_mm = float(s["SetpointMm"])
@@ -121,44 +141,57 @@ class SimNode:
             self._reset()
         elif name == "StageCommand":
             p = self.plant
-            p.stage_enabled = bool(s["Enable"]) and not (self.faults & DriveFault.ESTOP)
+            p.stage_enabled = bool(s["Enable"]) and not self.faults
             p.speed_mm_s = float(s["SpeedMmS"])
             p.target_depth_mm = float(s["TargetDepthMm"])
         elif name == "EmergencyStop":
             self.stats.estops += 1
             self._fault(DriveFault.ESTOP)
-            self.plant.stage_enabled = False
+        elif name == "HeartbeatHilctl":
+            self.stats.heartbeats += 1
+            stopped = int(s["State"]) == HeartbeatState.STOPPED
+            self._since_heartbeat = None if stopped else 0
         elif name == "Sync" and self.lockstep:
             self.tick()
             return 1
         return 0
 
     def _reset(self) -> None:
-        """A fresh needle track: a new plant at depth 0, latched faults cleared. Refused
-        (ignored) while the drive is enabled, or without a plant factory."""
+        """A fresh needle track: a new plant at depth 0. Latched faults stay latched.
+        Refused (ignored) while the drive is enabled, or without a plant factory."""
         if self.enabled or self.plant_factory is None:
             return
         self.stats.resets += 1
         self.plant = self.plant_factory(self.stats.resets)
-        self.faults = DriveFault(0)
         self.commanded_mm = 0.0
         self._seed_depths = list(self._all_seed_depths)
         self.seed_tips_mm = []
 
     def _fault(self, fault: DriveFault) -> None:
+        """Latch ``fault``: the drive ramps to zero, the stage stops and holds."""
         if not self.faults:
             self.stats.first_zero_after_fault_tick = None
+        if self.enabled:
+            self.stats.disabled_at_monotonic = time.monotonic()
         self.faults |= fault
         self.enabled = False
+        self.plant.stage_enabled = False
 
     # ------------------------------------------------------------------ tick
     def tick(self) -> None:
         p = self.plant
         self.stats.ticks += 1
         self._since_command += 1
-        if self.enabled and self._since_command > self.watchdog_ticks:
+        moving = self.enabled or (p.stage_enabled and p.depth_mm < p.target_depth_mm)
+        if moving and self._since_command > self.watchdog_ticks:
             self.stats.watchdog_trips += 1
             self._fault(DriveFault.COMM_TIMEOUT)
+        if self._since_heartbeat is not None:
+            self._since_heartbeat += 1
+            if self._since_heartbeat > self.heartbeat_ticks:
+                self.stats.heartbeat_trips += 1
+                self._since_heartbeat = None  # latched once; monitoring resumes when heard
+                self._fault(DriveFault.HEARTBEAT_LOST)
         if self.enabled:
             p.drive_setpoint_mm = self.commanded_mm
         else:  # ramp to zero force
@@ -204,7 +237,7 @@ class SimNode:
         )
         stage_state = (
             3
-            if self.faults & DriveFault.ESTOP
+            if self.faults
             else 2
             if p.depth_mm >= p.target_depth_mm > 0
             else 1

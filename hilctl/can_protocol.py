@@ -1,4 +1,6 @@
-"""The CAN protocol of ``config/can/hilctl.dbc``: encode and decode through cantools only.
+"""The CAN protocol of the DBC (``hilctl/data/hilctl.dbc``, shipped in the package and read
+through :mod:`importlib.resources`; ``config/can/hilctl.dbc`` links to it): encode and decode
+through cantools only.
 
 Every frame carries AUTOSAR E2E Profile 2 protection: byte 0 is the CRC-8/AUTOSAR (poly
 0x2F, init 0xFF, xorout 0xFF) over bytes 1..7 and the message's data ID, byte 1's low nibble
@@ -7,7 +9,9 @@ same value ~8× faster (a test checks them against each other), which the 1 kHz 
 
 Receiving is :meth:`Codec.receive`: an unknown ID, a short payload, a wrong CRC, a value out
 of the DBC's range, a repeated counter or a counter that jumps too far is *counted* (by
-kind, in ``counters``) and returns None: such a frame never reaches a control input. The
+kind, in ``counters``) and returns None: such a frame never reaches a control input. So is
+a value that the DBC's value table for its signal does not list (a drive state this code
+does not know): every frame that passes is one the code can use. The
 first bad frame of a burst is reported through ``on_fault`` once; the burst ends at the next
 good frame.
 """
@@ -15,6 +19,8 @@ good frame.
 from __future__ import annotations
 
 import enum
+import functools
+import importlib.resources
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -27,7 +33,8 @@ from cantools.database.can import Database, Message
 
 from hilctl.errors import ConfigError
 
-DBC_PATH = Path(__file__).resolve().parents[1] / "config" / "can" / "hilctl.dbc"
+#: The DBC inside the installed package (a wheel has no config/ directory).
+DBC_RESOURCE = ("hilctl", "data/hilctl.dbc")
 
 #: E2E data ID per message (one byte, distinct so that a frame under the wrong ID fails).
 DATA_IDS: dict[str, int] = {
@@ -35,7 +42,7 @@ DATA_IDS: dict[str, int] = {
     "StageCommand": 0x55, "StageStatus": 0x66, "HeartbeatHilctl": 0x77, "HeartbeatFwsim": 0x88,
 }  # fmt: skip
 #: Bookkeeping signals a caller may leave out, with the value they then get.
-OPTIONAL_SIGNALS: dict[str, int] = {"FrameTick": 0, "Reset": 0}
+OPTIONAL_SIGNALS: dict[str, int] = {"FrameTick": 0, "Reset": 0, "FaultReset": 0}
 #: A counter may advance by at most this much (frames lost in between are tolerated).
 MAX_COUNTER_DELTA = 3
 
@@ -55,11 +62,43 @@ class DriveState(enum.IntEnum):
 
 
 class DriveFault(enum.IntFlag):
-    COMM_TIMEOUT = 1
+    COMM_TIMEOUT = 1  # no valid DriveCommand for the command timeout (CiA 402 abort)
     TRAVEL_LIMIT = 2
     OVER_FORCE = 4
     ESTOP = 8
     INVALID_COMMAND = 16
+    HEARTBEAT_LOST = 32  # hilctl's heartbeat silent for the heartbeat timeout (CiA 301)
+
+
+class HeartbeatState(enum.IntEnum):
+    """HeartbeatHilctl.State: what the controller is doing (STOPPED: a clean exit)."""
+
+    STARTING = 0
+    IDLE = 1
+    RUNNING = 2
+    STOPPED = 3
+
+
+def dbc_text() -> str:
+    """The DBC shipped inside the package."""
+    package, name = DBC_RESOURCE
+    return importlib.resources.files(package).joinpath(name).read_text(encoding="utf-8")
+
+
+@functools.cache
+def _shipped_database() -> Database:
+    db = cantools.database.load_string(dbc_text(), database_format="dbc")
+    assert isinstance(db, Database)
+    return db
+
+
+def signal_limits(message: str, signal: str) -> tuple[float, float]:
+    """The (minimum, maximum) the shipped DBC gives a signal: what config values that end up
+    in that signal are checked against."""
+    sig = _shipped_database().get_message_by_name(message).get_signal_by_name(signal)
+    lo = -math.inf if sig.minimum is None else float(sig.minimum)
+    hi = math.inf if sig.maximum is None else float(sig.maximum)
+    return lo, hi
 
 
 def _crc8_table() -> list[int]:
@@ -95,6 +134,7 @@ class RxCounters:
     out_of_range: int = 0
     repeated: int = 0
     stale: int = 0
+    unknown_value: int = 0  # a value the DBC's value table does not list
     lost: int = 0  # frames missed between two accepted ones (counter gaps)
     error_frames: int = 0
 
@@ -104,6 +144,7 @@ class RxCounters:
             + self.short
             + self.bad_crc
             + self.out_of_range
+            + self.unknown_value
             + self.repeated
             + self.stale
         )
@@ -123,6 +164,8 @@ class _Entry:
     #: a decoded frame has to be checked for.
     rx_ranges: tuple[tuple[str, float, float, float], ...]
     optional: tuple[str, ...]  # of OPTIONAL_SIGNALS, those this message has
+    #: (signal, the values its DBC value table lists): anything else is refused on receipt.
+    choices: tuple[tuple[str, frozenset[int]], ...]
 
 
 def _entry(msg: Message) -> _Entry:
@@ -143,7 +186,10 @@ def _entry(msg: Message) -> _Entry:
         if not (r[1] <= min(_field_span(sig)) and max(_field_span(sig)) <= r[2])
     )
     optional = tuple(n for n in OPTIONAL_SIGNALS if n in names)
-    return _Entry(msg, DATA_IDS[msg.name], names, ranges, own, rx, optional)
+    choices = tuple(
+        (sig.name, frozenset(int(v) for v in sig.choices)) for sig in msg.signals if sig.choices
+    )
+    return _Entry(msg, DATA_IDS[msg.name], names, ranges, own, rx, optional, choices)
 
 
 def _field_span(sig: Any) -> tuple[float, float]:
@@ -181,14 +227,19 @@ class Codec:
     @classmethod
     def load(
         cls,
-        path: str | Path = DBC_PATH,
+        path: str | Path | None = None,
         on_fault: Callable[[str, str], None] | None = None,
         strict: bool = True,
     ) -> Codec:
+        """The codec of the DBC at ``path``, or of the one shipped in the package (None)."""
         try:
-            db = cantools.database.load_file(str(path))
+            db = (
+                cantools.database.load_file(str(path))
+                if path is not None
+                else cantools.database.load_string(dbc_text(), database_format="dbc")
+            )
         except (OSError, cantools.database.UnsupportedDatabaseFormatError) as err:
-            raise ConfigError(f"{path}: cannot load the DBC: {err}") from None
+            raise ConfigError(f"{path or 'the shipped DBC'}: cannot load the DBC: {err}") from None
         assert isinstance(db, Database)
         return cls(db, on_fault, strict=strict)
 
@@ -268,6 +319,11 @@ class Codec:
             if not lo <= v <= hi:
                 c.out_of_range += 1
                 self._fault("out_of_range", f"{msg.name}.{sig} = {v} out of range")
+                return None
+        for sig, known in entry.choices:
+            if signals[sig] not in known:
+                c.unknown_value += 1
+                self._fault("unknown_value", f"{msg.name}.{sig} = {signals[sig]} is not in the DBC")
                 return None
         counter = int(signals["Counter"])
         last = self._rx_counter.get(msg.name)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import difflib
 import itertools
 import json
-import math
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any, Literal, get_args
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from hilctl.can_protocol import signal_limits
 from hilctl.core.fbg import FbgLayout
 from hilctl.core.identify import IdentifySettings
 from hilctl.core.needle import ForceProfile, NeedleParams, flexural_rigidity_n_mm2
@@ -32,7 +32,9 @@ CONTROLLER_NAMES: tuple[str, ...] = get_args(ControllerName)
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # No float key takes inf or NaN (TOML has both): `force_margin_n = inf` would silently
+    # turn a safety stop off.
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class NeedleConfig(_Section):
@@ -207,6 +209,7 @@ class CanConfig(_Section):
     bitrate: int = Field(1_000_000, gt=0)
     udp_port: int = Field(43113, ge=1, le=65535)
     status_timeout_ms: float = Field(20.0, gt=0)
+    heartbeat_period_ms: float = Field(100.0, gt=0)  # the daemon's HeartbeatHilctl
 
 
 class IdentifyConfig(_Section):
@@ -259,7 +262,8 @@ class LoopConfig(_Section):
     fbg_bad_frames_to_stop: int = Field(1, ge=1)
     force_margin_n: float = Field(1.0, ge=0)
     depth_margin_mm: float = Field(1.0, ge=0)
-    watchdog_ms: float = Field(20.0, gt=0)  # firmware_sim's drive watchdog
+    watchdog_ms: float = Field(20.0, gt=0)  # firmware_sim's command timeout
+    heartbeat_timeout_ms: float = Field(300.0, gt=0)  # firmware_sim's heartbeat consumer
 
 
 class ScenarioConfig(_Section):
@@ -427,6 +431,57 @@ def _cross_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
         out.append(("rl_apid.sigma_min", "must not exceed sigma_max"))
     if any(b <= a for a, b in zip(cfg.seeds.depths_mm, cfg.seeds.depths_mm[1:], strict=False)):
         out.append(("seeds.depths_mm", "depths must increase"))
+    if cfg.loop.heartbeat_timeout_ms < 2.0 * cfg.can.heartbeat_period_ms:
+        out.append(
+            (
+                "loop.heartbeat_timeout_ms",
+                f"{cfg.loop.heartbeat_timeout_ms:g} ms must be at least twice "
+                f"can.heartbeat_period_ms ({cfg.can.heartbeat_period_ms:g} ms)",
+            )
+        )
+    out += _dbc_checks(cfg)
+    return out
+
+
+def _dbc_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
+    """Every value that ends up in a CAN signal, against that signal's range in the DBC
+    (read from the DBC, so that the two cannot drift apart). Out of range, the encoder
+    would refuse the frame mid-run, or the end effector could not report the value that a
+    safety stop watches for. A limit on a sum (the depth and force stops) names the key
+    that alone is out of range, else the margin."""
+    ins, loop, plan = cfg.insertion, cfg.loop, cfg.plan
+    checks: tuple[tuple[tuple[tuple[str, float], ...], str, str, str], ...] = (
+        # ((key, value), ...) summed; message; signal; what the signal carries
+        ((("insertion.speed_mm_s", ins.speed_mm_s),), "StageCommand", "SpeedMmS", "stage speed"),
+        ((("insertion.depth_mm", ins.depth_mm),), "StageCommand", "TargetDepthMm", "target depth"),
+        (
+            (("insertion.depth_mm", ins.depth_mm), ("loop.depth_margin_mm", loop.depth_margin_mm)),
+            "StageStatus",
+            "DepthMm",
+            "reported depth; insertion.depth_mm + loop.depth_margin_mm is the depth stop",
+        ),
+        (
+            (("controller.command_limit_mm", cfg.controller.command_limit_mm),),
+            "DriveCommand",
+            "SetpointMm",
+            "pusher setpoint",
+        ),
+        (
+            (("plan.max_force_n", plan.max_force_n), ("loop.force_margin_n", loop.force_margin_n)),
+            "DriveStatus",
+            "ForceN",
+            "reported force; plan.max_force_n + loop.force_margin_n is the force stop",
+        ),
+    )
+    out = []
+    for terms, message, signal, what in checks:
+        lo, hi = signal_limits(message, signal)
+        value = sum(v for _, v in terms)
+        if lo <= value <= hi:
+            continue
+        key = next((k for k, v in terms if not lo <= v <= hi), terms[-1][0])
+        text = f"{value:g} is outside the DBC's {message}.{signal} range [{lo:g}, {hi:g}]"
+        out.append((key, f"{text} ({what})"))
     return out
 
 
@@ -480,10 +535,23 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> HilctlConfig
     if problems:
         path, msg = problems[0]
         raise ConfigError(f"{source}: {path}: {msg}")
-    for name in ("youngs_modulus_mpa", "outer_diameter_mm"):
-        if not math.isfinite(getattr(cfg.needle, name)):
-            raise ConfigError(f"{source}: needle.{name}: must be finite")
     return cfg
+
+
+#: Keys that name a file or directory: relative to the config file that names them.
+PATH_KEYS = (("demodulator", "replay_path"), ("daemon", "socket_path"), ("daemon", "out_dir"))
+
+
+def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
+    """A relative path in ``data`` made absolute against ``base`` (the file's directory), so
+    that a config means the same from any working directory."""
+    out = dict(data)
+    for section, key in PATH_KEYS:
+        sec = out.get(section)
+        value = sec.get(key) if isinstance(sec, dict) else None
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            out[section] = {**sec, key: str((base / value).resolve())}  # type: ignore[dict-item]
+    return out
 
 
 def load_config(path: str | Path) -> HilctlConfig:
@@ -505,4 +573,4 @@ def load_config(path: str | Path) -> HilctlConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{p}: TOML syntax: {err}") from None
-    return parse_config(data, str(p))
+    return parse_config(_resolve_paths(data, p.resolve().parent), str(p))

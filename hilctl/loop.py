@@ -3,7 +3,11 @@
 Lifecycle (style.md §4): :meth:`ControlLoop.configure` → :meth:`activate` → cycles
 (:meth:`on_bus` for CAN frames, :meth:`on_fbg` for each FBG frame, :meth:`on_tick` for time)
 → :meth:`deactivate`. Inside the loop a failure becomes a state (SAFE_STOP with a reason),
-never an exception; a safe stop is never left by itself.
+never an exception; a safe stop is never left by itself. That includes a failure of the
+code itself: an unexpected exception from any part of a cycle (status decode, estimator,
+reverse model, replan and identification, controller, encoder, recorder) is a safe stop
+with the reason ``internal error: <type>: <message>``, its traceback in the log
+(:meth:`internal_error`).
 
 A cycle: validate the frame → curvatures → tip estimate (with the measured corrective force)
 → the measured cut path → the reverse model's F* toward δ_e → the removal rules → the
@@ -21,7 +25,9 @@ from __future__ import annotations
 
 import enum
 import itertools
+import logging
 import math
+import traceback
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
@@ -29,7 +35,7 @@ import can
 import numpy as np
 from scipy.optimize import lsq_linear
 
-from hilctl.can_protocol import Codec, DriveFault, DriveState
+from hilctl.can_protocol import Codec, DriveFault, DriveState, EstopReason, signal_limits
 from hilctl.config import HilctlConfig
 from hilctl.core.fbg import CurvatureDecoder, TipEstimator, frame_fault
 from hilctl.core.frames import WavelengthFrame
@@ -50,6 +56,9 @@ def _segment_edges(depth_mm: float, stop_mm: float, segment_mm: float) -> list[f
 
 
 _CONSUMED = frozenset({"DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop"})
+#: EmergencyStop.Source of this controller.
+SOURCE_HILCTL = 1
+_log = logging.getLogger("hilctl.loop")
 
 
 class LoopState(enum.StrEnum):
@@ -123,26 +132,10 @@ class ControlLoop:
         self.seed_estimate_errors_mm: list[float] = []
         #: Called with every frame this loop sends or receives (a CAN trace), if set.
         self.trace: Callable[[can.Message], None] | None = None
-
-    # ------------------------------------------------------------------ lifecycle
-    def configure(self) -> None:
-        cfg = self.cfg
-        self.model = RitzModel(cfg.needle_params())
-        self.reverse = ReverseModel(
-            self.model, RemovalRules(cfg.plan.max_force_n, cfg.plan.force_stop_depth_mm)
-        )
-        layout = cfg.fbg.layout()
-        cal = cfg.fbg.calibration_per_mm
-        self.decoder = CurvatureDecoder(layout, None if cal is None else np.asarray(cal))
-        self.estimator = TipEstimator(
-            layout,
-            cfg.needle.flexural_rigidity_n_mm2,
-            cfg.geometry.guide_to_tissue_mm,
-            cfg.geometry.guide_to_force_mm,
-        )
-        self.layout = layout
-        self.l0 = cfg.geometry.guide_to_tissue_mm
-        self.cut = CutPath(self.l0, 0.0, capacity=4096)
+        self._depth_limits = signal_limits("StageCommand", "TargetDepthMm")
+        self._part = ""  # the part of the cycle running now, for an internal error's log
+        # The run's state, here rather than in configure, so that a failed configure still
+        # leaves a loop whose figures can be read.
         rate = cfg.drive.tick_hz
         cycles = int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * rate * 1.5) + 1000
         self.recorder = Recorder(cycles)
@@ -164,6 +157,36 @@ class ControlLoop:
         self._last_cycle_tick = 0
         self.counters = {"fbg_frames": 0, "fbg_bad": 0, "replans": 0, "removed": 0}
         tissue = cfg.tissue
+        self.tissue_estimate = TissueEstimate(tissue.stiffness_n_per_mm2, tissue.cutting_force_n, 0)
+
+    # ------------------------------------------------------------------ lifecycle
+    def configure(self) -> None:
+        """Build the models and warm every compiled kernel; INACTIVE after it. A failure is
+        a safe stop (an internal error), never an exception."""
+        try:
+            self._configure()
+        except Exception as err:
+            self.internal_error("configure", err)
+
+    def _configure(self) -> None:
+        cfg = self.cfg
+        self.model = RitzModel(cfg.needle_params())
+        self.reverse = ReverseModel(
+            self.model, RemovalRules(cfg.plan.max_force_n, cfg.plan.force_stop_depth_mm)
+        )
+        layout = cfg.fbg.layout()
+        cal = cfg.fbg.calibration_per_mm
+        self.decoder = CurvatureDecoder(layout, None if cal is None else np.asarray(cal))
+        self.estimator = TipEstimator(
+            layout,
+            cfg.needle.flexural_rigidity_n_mm2,
+            cfg.geometry.guide_to_tissue_mm,
+            cfg.geometry.guide_to_force_mm,
+        )
+        self.layout = layout
+        self.l0 = cfg.geometry.guide_to_tissue_mm
+        self.cut = CutPath(self.l0, 0.0, capacity=4096)
+        tissue = cfg.tissue
         self.identifier = (
             TissueIdentifier(
                 self.model,
@@ -174,7 +197,6 @@ class ControlLoop:
             if cfg.identify.enabled
             else None
         )
-        self.tissue_estimate = TissueEstimate(tissue.stiffness_n_per_mm2, tissue.cutting_force_n, 0)
         self._warm_up()
         # The first replan (from depth 0, ~13 model runs) here, where time does not count,
         # rather than in the first real-time cycle.
@@ -185,6 +207,9 @@ class ControlLoop:
         self.state = LoopState.INACTIVE
 
     def activate(self) -> None:
+        """Drive enabled, the stage started: ACTIVE. A loop that has stopped stays stopped."""
+        if self.state == LoopState.SAFE_STOP:
+            return
         if self.state != LoopState.INACTIVE:
             raise RuntimeError(f"activate() in state {self.state}")
         ins = self.cfg.insertion
@@ -229,10 +254,32 @@ class ControlLoop:
         self._send("DriveCommand", {"Enable": 0, "SetpointMm": 0.0})
         self._send(
             "StageCommand",
-            {"Enable": 0, "Reset": 0, "SpeedMmS": 0.0, "TargetDepthMm": min(self.depth_mm, 160.0)},
+            {"Enable": 0, "Reset": 0, "SpeedMmS": 0.0, "TargetDepthMm": self._hold_depth_mm()},
         )
-        self._send("EmergencyStop", {"Source": 1, "Reason": 2})
+        reason_code = EstopReason.SUPERVISOR
+        self._send("EmergencyStop", {"Source": SOURCE_HILCTL, "Reason": int(reason_code)})
         self._event("safe_stop", {"reason": reason, "depth_mm": self.depth_mm})
+
+    def internal_error(self, part: str, err: BaseException) -> None:
+        """An unexpected exception from ``part`` of the loop: its traceback to the log, then a
+        safe stop (``internal error: <type>: <message>``). Never raises."""
+        reason = f"internal error: {type(err).__name__}: {err}"
+        text = "".join(traceback.format_exception(err))
+        if self.on_event is not None:
+            self._event("internal_error", {"part": part, "error": reason, "traceback": text})
+        else:
+            _log.error("%s in %s\n%s", reason, part, text)
+        if self.state in (LoopState.ACTIVE, LoopState.INACTIVE, LoopState.UNCONFIGURED):
+            self.safe_stop(reason)
+        elif reason not in self.faults:
+            self.faults.append(reason)
+
+    def _hold_depth_mm(self) -> float:
+        """The stage's target when it stops: where it is, within the signal's range (a NaN
+        depth, which no valid status carries, becomes 0: stop at once either way)."""
+        lo, hi = self._depth_limits
+        d = self.depth_mm
+        return min(max(d, lo), hi) if math.isfinite(d) else lo
 
     # ------------------------------------------------------------------ inputs
     def on_bus(self) -> None:
@@ -243,12 +290,21 @@ class ControlLoop:
             except (can.CanError, OSError) as err:
                 self._guard(f"bus error: {err}")
                 return
+            except Exception as err:
+                self.internal_error("bus receive", err)
+                return
             if frame is None:
                 return
             self.handle_frame(frame)
 
     def handle_frame(self, frame: can.Message) -> None:
-        """One received CAN frame."""
+        """One received CAN frame (never raises)."""
+        try:
+            self._handle_frame(frame)
+        except Exception as err:
+            self.internal_error("status decode", err)
+
+    def _handle_frame(self, frame: can.Message) -> None:
         if frame.is_error_frame:
             self.codec.receive(frame)  # counted
             self._guard("bus error frame")
@@ -271,7 +327,7 @@ class ControlLoop:
         elif name == "StageStatus":
             self.stage_count += 1
             self.depth_mm = float(s["DepthMm"])
-        elif name == "EmergencyStop" and int(s["Source"]) != 1:
+        elif name == "EmergencyStop" and int(s["Source"]) != SOURCE_HILCTL:
             self._guard("emergency stop from the end effector")
 
     def set_clock(self, ticks: int) -> None:
@@ -279,10 +335,17 @@ class ControlLoop:
         self.ticks = max(self.ticks, ticks)
 
     def on_tick(self) -> None:
-        """Time has advanced one tick (lockstep: one Sync sent; real time: 1 ms)."""
+        """Time has advanced one tick (lockstep: one Sync sent; real time: 1 ms). Never
+        raises."""
         self.ticks += 1
         if self.state != LoopState.ACTIVE:
             return
+        try:
+            self._supervise()
+        except Exception as err:
+            self.internal_error("supervisor", err)
+
+    def _supervise(self) -> None:
         timeout_ticks = self.cfg.can.status_timeout_ms * self.cfg.drive.tick_hz / 1000.0
         if self.ticks - self._last_status_tick > timeout_ticks:
             self.safe_stop(f"no drive status for {self.cfg.can.status_timeout_ms:g} ms")
@@ -292,9 +355,16 @@ class ControlLoop:
             self.safe_stop(f"drive fault {DriveFault(self.drive_faults)!r}")
 
     def on_fbg(self, frame: WavelengthFrame) -> None:
-        """One control cycle."""
+        """One control cycle (never raises: a failure of any part is a safe stop)."""
         if self.state != LoopState.ACTIVE:
             return
+        self._part = "frame check"
+        try:
+            self._cycle(frame)
+        except Exception as err:
+            self.internal_error(self._part, err)
+
+    def _cycle(self, frame: WavelengthFrame) -> None:
         self._last_frame_tick = self.ticks
         self.counters["fbg_frames"] += 1
         why = frame_fault(frame.wavelengths_nm, self.layout, self.cfg.fbg.band_nm)
@@ -313,13 +383,16 @@ class ControlLoop:
         if abs(self.force_n) > cfg.plan.max_force_n + cfg.loop.force_margin_n:
             self.safe_stop(f"measured force {self.force_n:+.2f} N beyond the limit")
             return
+        self._part = "estimator"
         kx = self.decoder.curvature_x(frame.wavelengths_nm)
         tip = self.estimator.tip_x(self.l0 + d, kx, self.force_n)
         if self.l0 + d >= self.cut.last[0] + cfg.loop.cut_path_spacing_mm:
             self.cut.append(self.l0 + d, tip)
         if self._job is None and d >= self._replan_at:
+            self._part = "replan"
             self._replan_at = d + cfg.loop.replan_mm
             self._job = self._replan_job(d)
+        self._part = "reverse model"
         ahead = d + cfg.loop.lookahead_mm
         # δ_e: what the model predicts, from the measured state now, for the tip one
         # look-ahead on under the replanned force. Late in the insertion the tissue holds
@@ -343,9 +416,13 @@ class ControlLoop:
         else:
             most = cfg.loop.force_reference_slew_n_per_s * elapsed
             self._force_ref += min(max(ref.force_n - self._force_ref, -most), most)
+        self._part = "controller"
         u = self.controller.update(self._force_ref, self.force_n)
         tick = (frame.timestamp_ns // 1_000_000) & 0xFFFF
         self._send("DriveCommand", {"Enable": 1, "SetpointMm": u, "FrameTick": tick})
+        if self.state != LoopState.ACTIVE:
+            return  # the command could not be sent: stopped
+        self._part = "recorder"
         gains = (
             self.controller.gains
             if isinstance(self.controller, RlApid)
@@ -369,10 +446,12 @@ class ControlLoop:
             )
         )
         if self._job is not None:  # after the command: one model run of a replan
+            self._part = "replan"
             try:
                 next(self._job)
             except StopIteration:
                 self._job = None
+        self._part = "seeds"
         while self._seeds and d >= self._seeds[0] - 1e-9:
             self._seeds.pop(0)
             lateral = cfg.seeds.lateral_mm
@@ -464,7 +543,12 @@ class ControlLoop:
         self._replan_force = float(forces[0])
 
     def _send(self, name: str, signals: dict[str, float]) -> None:
-        msg = self.codec.encode(name, signals)
+        try:
+            msg = self.codec.encode(name, signals)
+        except Exception as err:
+            # A value the DBC cannot carry (a NaN command, a bug): the frame is not sent.
+            self.internal_error(f"encoder ({name})", err)
+            return
         try:
             self.bus.send(msg)
         except (can.CanError, OSError) as err:
@@ -483,5 +567,9 @@ class ControlLoop:
         self._event("can_fault", {"kind": kind, "detail": text})
 
     def _event(self, name: str, fields: dict[str, object]) -> None:
-        if self.on_event is not None:
+        if self.on_event is None:
+            return
+        try:
             self.on_event(name, fields)
+        except Exception:  # a failing log sink must not take the loop's safe state with it
+            _log.exception("event sink failed on %s", name)

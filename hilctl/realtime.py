@@ -52,10 +52,13 @@ def run_insertion(
     """Run one planned insertion in real time; returns figures (see :func:`_figures`).
 
     ``keep["loop"]`` receives the ControlLoop as soon as it exists, so that a caller can save
-    what was recorded whatever happens. Never raises for a device problem: it becomes the
-    loop's stop reason. ``codec``: a long-lived caller (the daemon) passes the same one to
-    every run, so that the alive counters run on; a fresh codec's first frames would look
-    like a counter jump to the end effector and be rejected.
+    what was recorded whatever happens. Never raises for a device problem, nor for an
+    exception from ``poll``, ``stop`` or the loop's parts: each becomes the loop's stop
+    reason (a safe stop). KeyboardInterrupt stops safely and is re-raised.
+
+    ``codec``: a long-lived caller (the daemon) passes the same one to every run, so that the
+    alive counters run on; a fresh codec's first frames would look like a counter jump to the
+    end effector and be rejected.
     """
     loop = ControlLoop(
         cfg, bus, make_controller(cfg, controller), plan, codec=codec, on_event=on_event
@@ -64,6 +67,8 @@ def run_insertion(
     if keep is not None:
         keep["loop"] = loop
     loop.configure()
+    if loop.state == LoopState.SAFE_STOP:
+        return _figures(loop, 0.0)
     sel = selectors.DefaultSelector()
     for f in (bus.fileno(), demod.fileno()):
         if f >= 0:
@@ -78,55 +83,74 @@ def run_insertion(
     t0 = time.monotonic()
     limit = max_seconds or (cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * 1.5 + 10.0)
     try:
-        reason = _fresh_track(cfg, loop, demod, sel, stop)
-        if reason:
-            loop.safe_stop(reason)
-        else:
-            loop.activate()
+        try:
+            reason = _fresh_track(cfg, loop, demod, sel, stop)
+            if reason:
+                loop.safe_stop(reason)
+            else:
+                loop.activate()
+        except Exception as err:
+            loop.internal_error("fresh track", err)
         t_run = time.monotonic()
         next_tick = t_run + period
         stopped_at: float | None = None
         polled = 0
         while True:
-            timeout = next_tick - time.monotonic()
-            if timeout > 0:
-                sel.select(timeout)
-            # The tick count is the elapsed time. It is set before this instant's inputs are
-            # handled and checked after them, so that a pause of this process (frames waiting
-            # in the socket meanwhile) is not taken for silence of the end effector.
-            now = time.monotonic()
-            elapsed = int((now - t_run) / period)
-            late_ticks += max(0, elapsed - loop.ticks - 1)
-            loop.set_clock(elapsed - 1)
             try:
-                frames = demod.read_available()
-            except DeviceLostError as err:
-                loop.safe_stop(f"demodulator: {err}")
-                frames = []
-            if frames:
-                # The newest frame is the cycle; older ones that piled up while this process
-                # was late are stale measurements (counted; missed cycles at the drive).
-                # The cycle runs before the bus is drained: the force and depth it uses are
-                # then up to one status period (1 ms) old, and the command goes out sooner.
-                skipped += len(frames) - 1
-                loop.on_fbg(frames[-1])
-            loop.on_bus()
-            if elapsed > loop.ticks:
-                loop.on_tick()
-            next_tick = t_run + (elapsed + 1) * period
-            why = stop()
-            if why:
-                loop.safe_stop(why)
-            if loop.state == LoopState.ACTIVE and now - t0 > limit:
-                loop.safe_stop(f"insertion did not finish within {limit:.0f} s")
-            if loop.state != LoopState.ACTIVE:
-                stopped_at = stopped_at or now
-                if now - stopped_at >= cfg.daemon.after_stop_ms / 1000.0:
+                timeout = next_tick - time.monotonic()
+                if timeout > 0:
+                    sel.select(timeout)
+                # The tick count is the elapsed time. It is set before this instant's inputs
+                # are handled and checked after them, so that a pause of this process (frames
+                # waiting in the socket meanwhile) is not taken for silence of the end
+                # effector.
+                now = time.monotonic()
+                elapsed = int((now - t_run) / period)
+                late_ticks += max(0, elapsed - loop.ticks - 1)
+                loop.set_clock(elapsed - 1)
+                try:
+                    frames = demod.read_available()
+                except DeviceLostError as err:
+                    loop.safe_stop(f"demodulator: {err}")
+                    frames = []
+                if frames:
+                    # The newest frame is the cycle; older ones that piled up while this
+                    # process was late are stale measurements (counted; missed cycles at the
+                    # drive). The cycle runs before the bus is drained: the force and depth it
+                    # uses are then up to one status period (1 ms) old, and the command goes
+                    # out sooner.
+                    skipped += len(frames) - 1
+                    loop.on_fbg(frames[-1])
+                loop.on_bus()
+                if elapsed > loop.ticks:
+                    loop.on_tick()
+                next_tick = t_run + (elapsed + 1) * period
+                why = stop()
+                if why:
+                    loop.safe_stop(why)
+                if loop.state == LoopState.ACTIVE and now - t0 > limit:
+                    loop.safe_stop(f"insertion did not finish within {limit:.0f} s")
+                if loop.state != LoopState.ACTIVE:
+                    stopped_at = stopped_at or now
+                    if now - stopped_at >= cfg.daemon.after_stop_ms / 1000.0:
+                        break
+                polled += 1
+                if poll is not None and polled >= POLL_TICKS:
+                    polled = 0
+                    poll()
+            except Exception as err:
+                # What the loop's own guards do not cover (the caller's poll or stop, the
+                # demodulator's read): a safe stop; a second one after it ends the run.
+                failed = loop.state == LoopState.SAFE_STOP and loop.stop_reason.startswith(
+                    "internal error"
+                )
+                loop.internal_error("real-time run (poll, demodulator read)", err)
+                if failed:
                     break
-            polled += 1
-            if poll is not None and polled >= POLL_TICKS:
-                polled = 0
-                poll()
+                stopped_at = stopped_at or time.monotonic()
+    except BaseException:  # KeyboardInterrupt, SystemExit: stop safely, then unwind
+        loop.safe_stop("interrupted")
+        raise
     finally:
         sel.close()
     out = _figures(loop, time.monotonic() - t0)

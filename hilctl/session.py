@@ -115,16 +115,34 @@ def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "-", text).strip("-").lower() or "group"
 
 
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    def handler(signum: int, frame: object) -> None:
+#: SIGTERM or SIGINT during a session: a flag, acted on at the running run's next poll
+#: (every ``simulate.POLL_TICKS`` ticks: it stops safely and is recorded as interrupted) or
+#: between runs. Never an exception raised wherever the signal lands: landing while a run's
+#: files were being written, it left the run without its meta.json.
+_stop_requested = False
+
+
+def _request_stop(signum: int, frame: object) -> None:
+    global _stop_requested
+    _stop_requested = True
+
+
+def _raise_if_stop_requested() -> None:
+    """A run's poll: the interrupt, raised where the run can stop safely."""
+    if _stop_requested:
         raise KeyboardInterrupt
 
-    old = signal.signal(signal.SIGTERM, handler)
+
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[None]:
+    global _stop_requested
+    _stop_requested = False
+    old = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def write_cycles(path: Path, loop: ControlLoop) -> int:
@@ -145,7 +163,9 @@ Runner = Callable[[HilctlConfig, str, int, Any, Any, dict[str, Any]], dict[str, 
 def lockstep_runner(
     cfg: HilctlConfig, controller: str, seed: int, plan: Any, trace: Any, keep: dict[str, Any]
 ) -> dict[str, Any]:
-    return simulate(cfg, controller, seed, plan, can_trace=trace, keep=keep)
+    return simulate(
+        cfg, controller, seed, plan, can_trace=trace, keep=keep, poll=_raise_if_stop_requested
+    )
 
 
 def create_session_dir(
@@ -195,35 +215,26 @@ def run_session(
     if jobs > 1:
         _run_parallel(session, cfg, root, jobs, progress)
         return root
-    with _sigterm_as_interrupt():
-        run_prepared(session, cfg, root, lockstep_runner, progress)
+    with _stop_on_signals():
+        run_prepared(session, cfg, root, lockstep_runner, progress, _stop_requested_now)
     return root
 
 
-_IN_RUN = False
+def _stop_requested_now() -> bool:
+    return _stop_requested
 
 
 def _worker_init() -> None:
     # A worker stops its run safely on SIGTERM (sent by the parent) or SIGINT (Ctrl-C
-    # reaches the whole process group) and records it as interrupted; between runs the
-    # signal is ignored and the pool's shutdown ends the worker.
-    signal.signal(signal.SIGTERM, _worker_signal)
-    signal.signal(signal.SIGINT, _worker_signal)
-
-
-def _worker_signal(signum: int, frame: object) -> None:
-    if _IN_RUN:
-        raise KeyboardInterrupt
+    # reaches the whole process group) and records it as interrupted; the pool's shutdown
+    # then ends the worker.
+    signal.signal(signal.SIGTERM, _request_stop)
+    signal.signal(signal.SIGINT, _request_stop)
 
 
 def _worker_run(job: tuple[Any, ...]) -> tuple[bool, bool]:
-    global _IN_RUN
     cfg, group, seed, rep, plan, run_dir, revision = job
-    _IN_RUN = True
-    try:
-        return _one_run(cfg, group, seed, rep, plan, Path(run_dir), revision, lockstep_runner)
-    finally:
-        _IN_RUN = False
+    return _one_run(cfg, group, seed, rep, plan, Path(run_dir), revision, lockstep_runner)
 
 
 def _run_parallel(
@@ -248,37 +259,36 @@ def _run_parallel(
             work.append((f"{group.name} {rep + 1}/{s.repetitions}", group, rep, run_dir))
     total = len(work)
     interrupted = False
-    pool = cf.ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init)
-
-    def on_term(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, on_term)
     futures: dict[cf.Future[tuple[bool, bool]], str] = {}
-    try:
-        for label, group, rep, run_dir in work:
-            run_dir.mkdir()
-            job = (cfg, group, s.seed + rep, rep, plan, str(run_dir), revision)
-            futures[pool.submit(_worker_run, job)] = label
-        if progress is not None:
-            progress(f"{jobs} runs at a time", 0, total)
-        for done, fut in enumerate(cf.as_completed(futures), start=1):
-            was_interrupted, ok = fut.result()
+    with _stop_on_signals():
+        pool = cf.ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init)
+        try:
+            for label, group, rep, run_dir in work:
+                run_dir.mkdir()
+                job = (cfg, group, s.seed + rep, rep, plan, str(run_dir), revision)
+                futures[pool.submit(_worker_run, job)] = label
             if progress is not None:
-                progress(futures[fut], done, total)
-            if was_interrupted or not ok:
-                interrupted = interrupted or was_interrupted
+                progress(f"{jobs} runs at a time", 0, total)
+            pending = set(futures)
+            done = 0
+            while pending and not _stop_requested:
+                finished, pending = cf.wait(pending, 0.2, cf.FIRST_COMPLETED)
+                for fut in finished:
+                    done += 1
+                    was_interrupted, ok = fut.result()
+                    if progress is not None:
+                        progress(futures[fut], done, total)
+                    if was_interrupted or not ok:
+                        interrupted = interrupted or was_interrupted
+                        _cancel_pending(futures, root)
+            if _stop_requested:
+                interrupted = True
                 _cancel_pending(futures, root)
-    except KeyboardInterrupt:
-        interrupted = True
-        _cancel_pending(futures, root)
-        for proc in list(getattr(pool, "_processes", {}).values()):
-            with contextlib.suppress(OSError):
-                proc.terminate()  # SIGTERM: the worker stops its run safely and records it
-    finally:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not break the flush
-        pool.shutdown(wait=True, cancel_futures=True)
-        signal.signal(signal.SIGTERM, old)
+                for proc in list(getattr(pool, "_processes", {}).values()):
+                    with contextlib.suppress(OSError):
+                        proc.terminate()  # SIGTERM: the worker stops its run and records it
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
     if progress is not None:
         progress("report", total, total)
     from hilctl.report import write_report
@@ -303,10 +313,12 @@ def run_prepared(
     root: Path,
     runner: Runner,
     progress: Callable[[str, int, int], None] | None = None,
+    stop_requested: Callable[[], bool] = lambda: False,
 ) -> bool:
     """The session's runs through ``runner``, then the report. A run that stops on a fault
     (or is interrupted) ends the session; returns True when every run completed. Re-raises
-    KeyboardInterrupt after the report when interrupted."""
+    KeyboardInterrupt after the report when interrupted (by the runner, or by
+    ``stop_requested`` between runs)."""
     s = session.session
     plan = nominal_plan(cfg)
     revision = _git_revision()
@@ -316,6 +328,9 @@ def run_prepared(
     complete = True
     for group in session.groups:
         for rep in range(s.repetitions):
+            if stop_requested():
+                interrupted = True
+                break
             run_dir = root / f"{_slug(group.name)}-{rep + 1:02d}"
             run_dir.mkdir()
             if progress is not None:

@@ -139,17 +139,22 @@ def simulate(
         )
         after = 0
         for tick in range(max_ticks):
-            ctl_bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
-            node.poll()
-            loop.on_bus()
-            loop.on_tick()
-            while frames:
-                loop.on_fbg(frames.popleft())
+            try:
+                ctl_bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
+                node.poll()
+                loop.on_bus()
+                loop.on_tick()
+                while frames:
+                    loop.on_fbg(frames.popleft())
+                if poll is not None and tick % POLL_TICKS == 0:
+                    poll()
+            except Exception as err:  # the loop's parts guard themselves; this is the rest
+                if loop.stop_reason.startswith("internal error"):
+                    break  # a second failure: no more ticks
+                loop.internal_error("simulation (poll, plant)", err)
             after = _countdown(loop, after)
             if after > AFTER_STOP_TICKS:
                 break
-            if poll is not None and tick % POLL_TICKS == 0:
-                poll()
         if loop.state == LoopState.ACTIVE:
             loop.safe_stop("insertion did not finish in time")
         final_true_tip = plant.true_tip_mm()

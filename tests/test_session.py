@@ -19,9 +19,10 @@ from hilctl.cli import main
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _scenario(tmp_path: Path, depth_mm: float) -> Path:
+def _scenario(tmp_path: Path, depth_mm: float, speed_mm_s: float = 5.0) -> Path:
     text = (ROOT / "config" / "nominal.toml").read_text(encoding="utf-8")
     text = text.replace("depth_mm = 80.0", f"depth_mm = {depth_mm}")
+    text = text.replace("speed_mm_s = 5.0", f"speed_mm_s = {speed_mm_s}")
     seeds = [depth_mm / 2, depth_mm]
     text = text.replace("depths_mm = [16.0, 32.0, 48.0, 64.0, 80.0]", f"depths_mm = {seeds}")
     text = text.replace("force_stop_depth_mm = 60.0", f"force_stop_depth_mm = {depth_mm - 2}")
@@ -30,8 +31,14 @@ def _scenario(tmp_path: Path, depth_mm: float) -> Path:
     return path
 
 
-def _session(tmp_path: Path, depth_mm: float = 10.0, reps: int = 2, extra: str = "") -> Path:
-    scenario = _scenario(tmp_path, depth_mm)
+def _session(
+    tmp_path: Path,
+    depth_mm: float = 10.0,
+    reps: int = 2,
+    extra: str = "",
+    speed_mm_s: float = 5.0,
+) -> Path:
+    scenario = _scenario(tmp_path, depth_mm, speed_mm_s)
     path = tmp_path / "session.toml"
     path.write_text(
         f'[session]\nname = "test run"\nconfig = "{scenario.name}"\nrepetitions = {reps}\n'
@@ -116,7 +123,8 @@ def test_bad_session_file_names_the_key(
 def test_sigterm_mid_run_leaves_a_marked_incomplete_recording_and_a_disabled_drive(
     tmp_path: Path, jobs: int
 ) -> None:
-    path = _session(tmp_path, depth_mm=60.0, reps=1)
+    # 60 mm at 2 mm/s: 30 000 cycles, several seconds even for the uncorrected run.
+    path = _session(tmp_path, depth_mm=60.0, reps=1, speed_mm_s=2.0)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "hilctl", "session", "run", str(path), "--out", str(out)]
     proc = subprocess.Popen(
@@ -137,7 +145,7 @@ def test_sigterm_mid_run_leaves_a_marked_incomplete_recording_and_a_disabled_dri
     run = root / "no-correction-01"
     assert "interrupted" in (run / "INCOMPLETE").read_text(encoding="utf-8")
     meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
-    assert not meta["complete"] and 500 < meta["rows"] < 12_000
+    assert not meta["complete"] and 500 < meta["rows"] < 30_000
     data = np.genfromtxt(run / "cycles.csv", delimiter=",", names=True)
     assert data.size == meta["rows"]  # everything recorded up to the stop is on disk
     codec = Codec.load()
