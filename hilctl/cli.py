@@ -276,7 +276,7 @@ def cmd_session_client(args: argparse.Namespace) -> int:
     """``session submit|status|abort``: one request to the daemon's socket."""
     import os
 
-    from hilctl.daemon import request
+    from hilctl.control_socket import request
 
     if args.session_command == "submit":
         req = {"cmd": "submit", "session": os.path.abspath(args.session)}
@@ -293,6 +293,42 @@ def cmd_session_client(args: argparse.Namespace) -> int:
         print(f"hilctl: error: {reply.get('error', 'refused')}", file=sys.stderr)
         return 1
     return 0
+
+
+def cmd_fault_reset(args: argparse.Namespace) -> int:
+    """``fault-reset``: ask the daemon to clear the end effector's latched faults, then wait
+    (up to 3 s) until the end effector reports none."""
+    import time
+
+    from hilctl.control_socket import request
+
+    sock = _socket_path(args)
+    reply = request(sock, {"cmd": "fault_reset"})
+    if not reply.get("ok"):
+        print(f"hilctl: error: {reply.get('error', 'refused')}", file=sys.stderr)
+        return 1
+    was = reply.get("latched_faults") or []
+    end = time.monotonic() + 3.0
+    latched: list[str] = list(was)
+    while time.monotonic() < end:
+        ee = request(sock, {"cmd": "status"}).get("end_effector") or {}
+        latched = list(ee.get("latched_faults") or [])
+        if ee.get("seen") and not latched:
+            break
+        time.sleep(0.1)
+    out = {"ok": not latched, "cleared": was, "latched_faults": latched}
+    if args.json:
+        _print_json(out)
+    elif latched:
+        print(
+            f"hilctl: error: still latched after the reset: {', '.join(latched)}", file=sys.stderr
+        )
+    else:
+        print(
+            "fault reset: the end effector reports no latched faults"
+            + (f" (cleared {', '.join(was)})" if was else "")
+        )
+    return 0 if not latched else 1
 
 
 def cmd_daemon(args: argparse.Namespace) -> int:
@@ -394,6 +430,15 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--config", metavar="CONFIG", help="the daemon's config file")
         q.add_argument("--json", action="store_true", help="print the daemon's JSON reply")
         q.set_defaults(func=cmd_session_client)
+
+    p = sub.add_parser(
+        "fault-reset",
+        help="clear the end effector's latched faults (e-stop, timeouts) through the daemon",
+    )
+    p.add_argument("--socket", help="the daemon's socket (default: from --config)")
+    p.add_argument("--config", metavar="CONFIG", help="the daemon's config file")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_fault_reset)
 
     p = sub.add_parser("daemon", help="the service: sessions over a UNIX socket, sd_notify")
     p.add_argument("--config", required=True, metavar="CONFIG")

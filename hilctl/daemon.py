@@ -1,27 +1,35 @@
 """``hilctl daemon --config C``: the service on the lab PC.
 
-One thread, one event loop (selectors) on: the control socket and its clients, the CAN bus,
-the demodulator, and a self-pipe for signals. States::
+The main thread runs one event loop (selectors) on the CAN bus, the demodulator and a
+self-pipe for signals, and runs the sessions. Two small threads beside it never touch the
+loop: the control socket (:mod:`hilctl.control_socket`) and the CAN heartbeat
+(:mod:`hilctl.heartbeat`). States::
 
     starting → waiting (bus up, no demodulator yet) → idle ⇄ running → stopping
 
 * READY=1 once the bus and the demodulator are up; STATUS= on every state change;
-  WATCHDOG=1 at half of ``$WATCHDOG_USEC`` from this loop (and from inside a run, every
-  10 ms, never from a thread); STOPPING=1 on the way out. See :mod:`hilctl.notify`.
+  WATCHDOG=1 at half of ``$WATCHDOG_USEC`` from the main thread (and from inside a run,
+  every 10 ms); STOPPING=1 on the way out. See :mod:`hilctl.notify`.
 * Requests arrive on a UNIX stream socket (``[daemon] socket_path``, mode 0660), one JSON
-  object per line, one JSON reply per line (``hilctl session submit|status|abort``)::
+  object per line, one JSON reply per line (``hilctl session submit|status|abort``,
+  ``hilctl fault-reset``)::
 
       {"cmd": "submit", "session": "/abs/path.toml", "out": "/abs/dir"}  (out optional)
       {"cmd": "status"}
       {"cmd": "abort"}
+      {"cmd": "fault_reset"}
 
   A malformed request gets ``{"ok": false, "error": "..."}`` and the connection stays usable.
   There is no TCP listener.
+* The end effector's DriveStatus is followed while idle: ``status`` reports it, and a
+  realtime session is not started on an end effector with latched faults (an e-stop, a
+  command timeout, a lost heartbeat). Only the operator's ``fault_reset`` clears them.
 * SIGTERM / SIGINT: a running insertion stops safely at once (zero force, drive disabled, e-stop
   raised), what it recorded is written and marked incomplete, then the daemon exits 0.
 * SIGHUP: the config file is read again, between sessions only (a bad file is logged and the
-  old config kept).
-* A fault ends the running session (recorded, marked incomplete), never the daemon.
+  old config kept). ``[can]`` and ``daemon.socket_path`` apply at the next start.
+* A fault, or an internal error, ends the running session (recorded, marked incomplete),
+  never the daemon.
 * Either start order with firmware_sim: the demodulator is retried every
   ``[daemon] demodulator_retry_ms`` until it answers, and again whenever it goes away.
 """
@@ -38,7 +46,9 @@ import os
 import selectors
 import signal
 import socket
+import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,15 +56,51 @@ import can
 
 from hilctl import logs
 from hilctl.bus import make_bus
-from hilctl.can_protocol import Codec
+from hilctl.can_protocol import Codec, DriveFault, DriveState, HeartbeatState
 from hilctl.config import HilctlConfig, load_config
+from hilctl.control_socket import ControlServer
 from hilctl.demodulators import _StreamDemodulator, make_demodulator
 from hilctl.errors import ConfigError, DeviceLostError, HilctlError
+from hilctl.heartbeat import HeartbeatProducer
 from hilctl.notify import Notifier
 
-MAX_REQUEST_BYTES = 65536
-#: A client that sends no complete line within this is answered with an error and dropped.
-CLIENT_TIMEOUT_S = 2.0
+#: A DriveStatus older than this: the end effector is silent (not ready for a realtime run).
+END_EFFECTOR_SILENT_S = 1.0
+
+
+@dataclass
+class EndEffectorView:
+    """What the end effector last reported while the daemon was idle."""
+
+    drive_state: int | None = None
+    faults: int = 0
+    depth_mm: float | None = None
+    seen_at: float | None = None  # time.monotonic() of the last DriveStatus
+
+    def update(self, name: str, signals: dict[str, Any], now: float) -> None:
+        if name == "DriveStatus":
+            self.drive_state = int(signals["State"])
+            self.faults = int(signals["Faults"])
+            self.seen_at = now
+        elif name == "StageStatus":
+            self.depth_mm = float(signals["DepthMm"])
+
+    def silent(self, now: float) -> bool:
+        return self.seen_at is None or now - self.seen_at > END_EFFECTOR_SILENT_S
+
+    def latched(self) -> list[str]:
+        """The names of the latched faults (empty: none)."""
+        return [f.name or str(int(f)) for f in DriveFault if self.faults & f]
+
+    def as_dict(self, now: float) -> dict[str, Any]:
+        return {
+            "seen": not self.silent(now),
+            "drive_state": DriveState(self.drive_state).name.lower()
+            if self.drive_state is not None
+            else None,
+            "latched_faults": self.latched(),
+            "depth_mm": self.depth_mm,
+        }
 
 
 class Daemon:
@@ -66,8 +112,8 @@ class Daemon:
         self.state = "starting"
         self.detail = ""
         self.sel = selectors.DefaultSelector()
-        self.listener: socket.socket | None = None
-        self.clients: dict[int, _Client] = {}
+        self.control: ControlServer | None = None
+        self.heartbeat: HeartbeatProducer | None = None
         self.bus: can.BusABC | None = None
         self.demod: _StreamDemodulator | None = None
         self._next_demod_try = 0.0
@@ -75,18 +121,23 @@ class Daemon:
         self._terminate = ""
         self._reload = False
         self._abort = ""
+        self._fault_reset = False
+        #: Guards what the control thread and the main thread both change (_pending).
+        self._lock = threading.Lock()
         self._pending: tuple[Any, HilctlConfig, Path] | None = None
         self.session_dir: Path | None = None
         self.run_label = ""
         self.last_session: dict[str, Any] = {}
         self.privileges: dict[str, str] = {}
+        self.end_effector = EndEffectorView()
         #: One codec for every run: the alive counters run on from run to run.
         self.codec = Codec.load()
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         self._install_signals()
-        self._open_socket()
+        self.control = ControlServer(self.cfg.daemon.socket_path, self.handle_request, self.log)
+        self.control.start()
         self._open_bus()
         self._set_state("waiting", "for the demodulator")
         self.privileges = _realtime_privileges(self.cfg, self.log)
@@ -96,15 +147,26 @@ class Daemon:
         try:
             self.start()
             while not self._terminate:
-                self._service(0.1)
-                self._keep_demodulator()
-                if self._pending is not None and self._can_run(self._pending[0]):
-                    self._run_pending()
-                if self._reload and self.state in ("idle", "waiting"):
-                    self._do_reload()
+                try:
+                    self._turn()
+                except Exception:  # a bug must not take the service down: log, go on
+                    self.log.exception("internal error in the daemon's loop")
+                    time.sleep(0.1)
         finally:
             self.shutdown()
         return 0
+
+    def _turn(self) -> None:
+        self._service(0.1)
+        self._keep_demodulator()
+        if self._fault_reset:
+            self._send_fault_reset()
+        with self._lock:
+            pending = self._pending
+        if pending is not None and self._can_run(pending[0]):
+            self._run_pending()
+        if self._reload and self.state in ("idle", "waiting"):
+            self._do_reload()
 
     def _can_run(self, session: Any) -> bool:
         """A lockstep session needs no end effector; a realtime one waits until it is up."""
@@ -115,19 +177,17 @@ class Daemon:
     def shutdown(self) -> None:
         self.notifier.stopping(f"stopping: {self._terminate or 'shutdown'}")
         self._set_state("stopping", self._terminate)
-        for c in list(self.clients.values()):
-            self._drop(c)
-        if self.listener is not None:
-            with contextlib.suppress(OSError):
-                self.sel.unregister(self.listener)
-            self.listener.close()
-            self.listener = None
-            with contextlib.suppress(OSError):
-                os.unlink(self.cfg.daemon.socket_path)
+        if self.control is not None:
+            self.control.close()  # unlinks the socket it bound, whatever a reload changed
+            self.control = None
+        if self.heartbeat is not None:
+            self.heartbeat.close()  # a last heartbeat STOPPED: a clean exit
+            self.heartbeat = None
         if self.demod is not None:
             self.demod.close()
         if self.bus is not None:
             self.bus.shutdown()
+            self.bus = None
         self.sel.close()
         self.log.info("stopped", reason=self._terminate or "shutdown")
 
@@ -146,34 +206,19 @@ class Daemon:
         signal.signal(signal.SIGTERM, on_term)
         signal.signal(signal.SIGINT, on_term)
         signal.signal(signal.SIGHUP, on_hup)
-        self.sel.register(self._signal_r, selectors.EVENT_READ, ("signal", None))
-
-    def _open_socket(self) -> None:
-        path = Path(self.cfg.daemon.socket_path)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            if path.exists() or path.is_symlink():
-                _refuse_if_live(path)
-                path.unlink()
-            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
-            old = os.umask(0o117)  # the socket is created 0660
-            try:
-                sock.bind(str(path))
-            finally:
-                os.umask(old)
-            os.chmod(path, 0o660)
-            sock.listen(8)
-            sock.setblocking(False)
-        except OSError as err:
-            raise HilctlError(f"daemon.socket_path: cannot listen on {path}: {err}") from None
-        self.listener = sock
-        self.sel.register(sock, selectors.EVENT_READ, ("listen", None))
-        self.log.info("listening", socket=str(path))
+        self.sel.register(self._signal_r, selectors.EVENT_READ, "signal")
 
     def _open_bus(self) -> None:
         self.bus = make_bus(self.cfg.can)
-        self.sel.register(self.bus.fileno(), selectors.EVENT_READ, ("bus", None))
+        self.sel.register(self.bus.fileno(), selectors.EVENT_READ, "bus")
         self.log.info("bus up", interface=self.cfg.can.interface, channel=self.cfg.can.channel)
+        self.heartbeat = HeartbeatProducer(
+            self.bus, self.codec, self.cfg.can.heartbeat_period_ms / 1000.0, self._heartbeat_state
+        )
+        self.heartbeat.start()
+
+    def _heartbeat_state(self) -> HeartbeatState:
+        return HeartbeatState.RUNNING if self.state == "running" else HeartbeatState.IDLE
 
     def _keep_demodulator(self) -> None:
         """Connect the demodulator when it is away, at most every retry period."""
@@ -189,7 +234,7 @@ class Daemon:
             return
         self.demod = demod
         if demod.fileno() >= 0:
-            self.sel.register(demod.fileno(), selectors.EVENT_READ, ("demod", None))
+            self.sel.register(demod.fileno(), selectors.EVENT_READ, "demod")
         self.log.info("demodulator up", kind=self.cfg.demodulator.kind)
         self._set_state("idle", "")
         self.notifier.ready("idle")
@@ -220,39 +265,38 @@ class Daemon:
             return
         if cfg.daemon.socket_path != self.cfg.daemon.socket_path or cfg.can != self.cfg.can:
             self.log.warning("reload: [can] and daemon.socket_path apply at the next start")
-        self.cfg = cfg.model_copy(update={"can": self.cfg.can, "daemon": cfg.daemon})
+        daemon = cfg.daemon.model_copy(update={"socket_path": self.cfg.daemon.socket_path})
+        self.cfg = cfg.model_copy(update={"can": self.cfg.can, "daemon": daemon})
         if self.demod is not None:
             self._lose_demodulator("reconnecting with the reloaded config")
         self.log.info("reloaded", config=str(self.config_path))
 
     # ------------------------------------------------------------------ event loop
     def _service(self, timeout: float) -> None:
-        """One turn of the idle loop (also called from inside a run with timeout 0)."""
+        """One turn of the idle loop."""
         self.notifier.watchdog()
         for key, _ in self.sel.select(timeout):
-            kind, client = key.data
-            if kind == "signal":
+            if key.data == "signal":
                 with contextlib.suppress(OSError):
                     self._signal_r.recv(64)
-            elif kind == "listen":
-                self._accept()
-            elif kind == "client":
-                self._read_client(client)
-            elif kind == "bus" and self.state != "running":
+            elif key.data == "bus":
                 self._drain_bus()
-            elif kind == "demod" and self.state != "running":
+            elif key.data == "demod":
                 self._drain_demod()
-        now = time.monotonic()
-        for c in list(self.clients.values()):
-            if c.buf and now - c.since > CLIENT_TIMEOUT_S:
-                self._reply(c, {"ok": False, "error": "incomplete request (no newline)"})
-                self._drop(c)
 
     def _drain_bus(self) -> None:
+        """Follow the end effector's statuses (through the runs' codec, so that its alive
+        counters stay in step); everything else on the bus is dropped."""
         assert self.bus is not None
+        now = time.monotonic()
         try:
-            while self.bus.recv(0.0) is not None:
-                pass
+            while (frame := self.bus.recv(0.0)) is not None:
+                name = self.codec.name_of(frame.arbitration_id)
+                if name not in ("DriveStatus", "StageStatus"):
+                    continue  # our own frames looped back, heartbeats, ...
+                decoded = self.codec.receive(frame)
+                if decoded is not None:
+                    self.end_effector.update(*decoded, now)
         except (can.CanError, OSError) as err:
             self.log.error("bus error while idle", error=str(err))
 
@@ -263,56 +307,24 @@ class Daemon:
         except DeviceLostError as err:
             self._lose_demodulator(str(err))
 
-    def _accept(self) -> None:
-        assert self.listener is not None
+    def _send_fault_reset(self) -> None:
+        """The operator's fault reset: DriveCommand with Enable 0 and FaultReset 1."""
+        self._fault_reset = False
+        if self.bus is None:
+            return
+        frame = self.codec.encode("DriveCommand", {"Enable": 0, "FaultReset": 1, "SetpointMm": 0})
         try:
-            conn, _ = self.listener.accept()
-        except (BlockingIOError, InterruptedError):
+            self.bus.send(frame)
+        except (can.CanError, OSError) as err:
+            self.log.error("fault reset not sent", error=str(err))
             return
-        conn.setblocking(False)
-        c = _Client(conn)
-        self.clients[conn.fileno()] = c
-        self.sel.register(conn, selectors.EVENT_READ, ("client", c))
-
-    def _drop(self, c: _Client) -> None:
-        self.clients.pop(c.sock.fileno(), None)
-        with contextlib.suppress(KeyError, ValueError, OSError):
-            self.sel.unregister(c.sock)
-        c.sock.close()
-
-    def _read_client(self, c: _Client) -> None:
-        try:
-            data = c.sock.recv(4096)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            self._drop(c)
-            return
-        if not data:
-            self._drop(c)
-            return
-        if not c.buf:
-            c.since = time.monotonic()
-        c.buf += data
-        while b"\n" in c.buf:
-            line, c.buf = c.buf.split(b"\n", 1)
-            self._reply(c, self.handle_request(line))
-        if len(c.buf) > MAX_REQUEST_BYTES:
-            self._reply(c, {"ok": False, "error": f"request longer than {MAX_REQUEST_BYTES} bytes"})
-            self._drop(c)
-
-    def _reply(self, c: _Client, obj: dict[str, Any]) -> None:
-        try:
-            c.sock.setblocking(True)
-            c.sock.settimeout(1.0)
-            c.sock.sendall((json.dumps(obj, default=str) + "\n").encode())
-            c.sock.setblocking(False)
-        except OSError:
-            self._drop(c)
+        self.log.warning(
+            "fault reset sent on the operator's request", was=self.end_effector.latched()
+        )
 
     # ------------------------------------------------------------------ requests
     def handle_request(self, line: bytes) -> dict[str, Any]:
-        """One request line → one reply (never raises)."""
+        """One request line → one reply (never raises). Runs in the control thread."""
         try:
             req = json.loads(line.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as err:
@@ -329,9 +341,14 @@ class Daemon:
             return {"ok": True, "aborting": str(self.session_dir)}
         if cmd == "submit":
             return self._submit(req)
+        if cmd == "fault_reset":
+            if self.state == "running":
+                return {"ok": False, "error": "a session is running: abort it first"}
+            self._fault_reset = True
+            return {"ok": True, "latched_faults": self.end_effector.latched()}
         return {
             "ok": False,
-            "error": f"unknown cmd {cmd!r}: expected one of submit, status, abort",
+            "error": f"unknown cmd {cmd!r}: expected one of submit, status, abort, fault_reset",
         }
 
     def _submit(self, req: dict[str, Any]) -> dict[str, Any]:
@@ -344,17 +361,34 @@ class Daemon:
             return {"ok": False, "error": '"out" must be a directory path'}
         if not os.path.isabs(path):
             return {"ok": False, "error": f"session path {path!r} must be absolute"}
-        if self.state == "running" or self._pending is not None:
-            return {"ok": False, "error": f"busy: a session is running ({self.session_dir})"}
-        if self.state != "idle" and _session_clock(path) == "realtime":
-            return {"ok": False, "error": f"not ready: {self.state} {self.detail}"}
-        try:
-            session, cfg, root = create_session_dir(path, out)
-        except HilctlError as err:
-            return {"ok": False, "error": str(err)}
-        self._pending = (session, cfg, root)
+        with self._lock:
+            if self.state == "running" or self._pending is not None:
+                return {"ok": False, "error": f"busy: a session is running ({self.session_dir})"}
+            if _session_clock(path) == "realtime":
+                why = self._not_ready_for_realtime()
+                if why:
+                    return {"ok": False, "error": why}
+            try:
+                session, cfg, root = create_session_dir(path, out)
+            except HilctlError as err:
+                return {"ok": False, "error": str(err)}
+            self._pending = (session, cfg, root)
         self.log.info("session accepted", session=path, dir=str(root))
         return {"ok": True, "dir": str(root)}
+
+    def _not_ready_for_realtime(self) -> str:
+        """Why a realtime run cannot start now ("" if it can)."""
+        if self.state != "idle":
+            return f"not ready: {self.state} {self.detail}".strip()
+        ee = self.end_effector
+        if ee.silent(time.monotonic()):
+            return "not ready: no DriveStatus from the end effector (is it on the bus?)"
+        if ee.latched():
+            return (
+                f"the end effector has latched faults ({', '.join(ee.latched())}): check the "
+                "rig, then hilctl fault-reset"
+            )
+        return ""
 
     def status(self) -> dict[str, Any]:
         return {
@@ -363,6 +397,7 @@ class Daemon:
             "session_dir": str(self.session_dir) if self.session_dir else None,
             "run": self.run_label,
             "last_session": self.last_session,
+            "end_effector": self.end_effector.as_dict(time.monotonic()),
             "privileges": self.privileges,
             "pid": os.getpid(),
         }
@@ -371,13 +406,21 @@ class Daemon:
     def _run_pending(self) -> None:
         from hilctl.session import run_prepared
 
-        assert self._pending is not None
-        session, cfg, root = self._pending
-        self._pending = None
-        self.session_dir = root
-        self._abort = ""
-        clock = session.session.clock
-        self._set_state("running", f"{session.session.name} ({clock})")
+        with self._lock:
+            assert self._pending is not None
+            session, cfg, root = self._pending
+            self._pending = None
+            self.session_dir = root
+            self._abort = ""
+            clock = session.session.clock
+            why = self._not_ready_for_realtime() if clock == "realtime" else ""
+            if not why:
+                self._set_state("running", f"{session.session.name} ({clock})")
+        if why:
+            self.last_session = {"dir": str(root), "result": f"not started: {why}"}
+            self.log.error("session not started", dir=str(root), reason=why)
+            self.session_dir = None
+            return
         self.log.info("session started", dir=str(root), clock=clock)
         runner = self._realtime_runner if clock == "realtime" else self._lockstep_runner
 
@@ -394,6 +437,9 @@ class Daemon:
             result = f"interrupted: {self._terminate or self._abort}"
         except HilctlError as err:
             result = f"failed: {err}"
+        except Exception as err:  # a bug: the session ends, the daemon stays up
+            self.log.exception("internal error in a session", dir=str(root))
+            result = f"failed: internal error: {type(err).__name__}: {err}"
         self.last_session = {"dir": str(root), "result": result}
         self.log.info("session ended", dir=str(root), result=result)
         self.session_dir = None
@@ -406,7 +452,9 @@ class Daemon:
         return self._abort
 
     def _poll_in_run(self) -> None:
-        self._service(0.0)
+        """From inside a run (every 10 ms): systemd's watchdog. The control socket and the
+        heartbeat have threads of their own."""
+        self.notifier.watchdog()
 
     def _lockstep_runner(
         self, cfg: HilctlConfig, controller: str, seed: int, plan: Any, trace: Any, keep: Any
@@ -438,6 +486,8 @@ class Daemon:
         def on_event(name: str, fields: dict[str, object]) -> None:
             if name == "can_fault":
                 limited.warning(str(fields.get("kind")), "can fault", **fields)
+            elif name == "internal_error":
+                self.log.error(name, **fields)
             else:
                 self.log.info(name, **fields)
 
@@ -461,21 +511,19 @@ class Daemon:
                 codec=self.codec,
             )
         finally:
-            self.sel.register(self.bus.fileno(), selectors.EVENT_READ, ("bus", None))
+            self.sel.register(self.bus.fileno(), selectors.EVENT_READ, "bus")
             if self.demod is not None and self.demod.fileno() >= 0:
-                self.sel.register(self.demod.fileno(), selectors.EVENT_READ, ("demod", None))
+                self.sel.register(self.demod.fileno(), selectors.EVENT_READ, "demod")
+        # The run's last DriveStatus is what the end effector is now (a safe stop latched it).
+        loop = keep.get("loop")
+        if loop is not None:
+            self.end_effector.drive_state = int(loop.drive_state)
+            self.end_effector.faults = int(loop.drive_faults)
         if self.demod is not None and not self.demod._open:
             self._lose_demodulator(out.get("stop_reason", "closed"))
         if self._stop_reason():
             raise KeyboardInterrupt
         return out
-
-
-class _Client:
-    def __init__(self, sock: socket.socket) -> None:
-        self.sock = sock
-        self.buf = b""
-        self.since = time.monotonic()
 
 
 def _session_clock(path: str) -> str:
@@ -485,19 +533,6 @@ def _session_clock(path: str) -> str:
         return load_session(path)[0].session.clock
     except HilctlError:
         return ""
-
-
-def _refuse_if_live(path: Path) -> None:
-    """A socket file left by a crashed daemon is removed; a live daemon's is not."""
-    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    try:
-        probe.settimeout(0.5)
-        probe.connect(str(path))
-    except OSError:
-        return
-    finally:
-        probe.close()
-    raise HilctlError(f"{path}: another hilctl daemon is listening there")
 
 
 def _realtime_privileges(cfg: HilctlConfig, log: Any) -> dict[str, str]:
@@ -529,36 +564,3 @@ def _realtime_privileges(cfg: HilctlConfig, log: Any) -> dict[str, str]:
     else:
         log.info("real-time privileges", **out)
     return out
-
-
-# ----------------------------------------------------------------------------- client
-def request(socket_path: str, obj: dict[str, Any], timeout_s: float = 5.0) -> dict[str, Any]:
-    """Send one request to a daemon and return its reply; HilctlError if there is none."""
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    sock.settimeout(timeout_s)
-    try:
-        sock.connect(socket_path)
-        sock.sendall((json.dumps(obj) + "\n").encode())
-        buf = b""
-        while b"\n" not in buf:
-            chunk = sock.recv(65536)
-            if not chunk:
-                break
-            buf += chunk
-    except FileNotFoundError:
-        raise HilctlError(f"{socket_path}: no daemon socket (is hilctl daemon running?)") from None
-    except PermissionError:
-        raise HilctlError(
-            f"{socket_path}: permission denied (the socket is 0660: join the daemon's group)"
-        ) from None
-    except OSError as err:
-        raise HilctlError(f"{socket_path}: {err.strerror or err}") from None
-    finally:
-        sock.close()
-    try:
-        reply = json.loads(buf.decode())
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise HilctlError(f"{socket_path}: no valid reply from the daemon") from None
-    if not isinstance(reply, dict):
-        raise HilctlError(f"{socket_path}: no valid reply from the daemon")
-    return reply

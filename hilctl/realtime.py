@@ -27,6 +27,7 @@ from hilctl.controllers import make_controller
 from hilctl.core.planner import Plan
 from hilctl.demodulators import _StreamDemodulator
 from hilctl.errors import DeviceLostError
+from hilctl.figures import run_figures
 from hilctl.loop import ControlLoop, LoopState
 
 #: How often (ticks) the caller's ``poll`` runs during an insertion: its control socket and
@@ -49,7 +50,7 @@ def run_insertion(
     max_seconds: float | None = None,
     codec: Codec | None = None,
 ) -> dict[str, Any]:
-    """Run one planned insertion in real time; returns figures (see :func:`_figures`).
+    """Run one planned insertion in real time; returns its figures (:func:`run_figures`).
 
     ``keep["loop"]`` receives the ControlLoop as soon as it exists, so that a caller can save
     what was recorded whatever happens. Never raises for a device problem, nor for an
@@ -68,7 +69,7 @@ def run_insertion(
         keep["loop"] = loop
     loop.configure()
     if loop.state == LoopState.SAFE_STOP:
-        return _figures(loop, 0.0)
+        return run_figures(loop, 0.0)
     sel = selectors.DefaultSelector()
     for f in (bus.fileno(), demod.fileno()):
         if f >= 0:
@@ -153,7 +154,7 @@ def run_insertion(
         raise
     finally:
         sel.close()
-    out = _figures(loop, time.monotonic() - t0)
+    out = run_figures(loop, time.monotonic() - t0)
     out["late_ticks"] = late_ticks
     out["stale_frames_skipped"] = skipped
     return out
@@ -191,17 +192,3 @@ def _fresh_track(
         f"the end effector did not report a fresh track at depth 0 within "
         f"{cfg.daemon.reset_timeout_ms:g} ms (is firmware_sim / the rig running?)"
     )
-
-
-def _figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
-    return {
-        "state": str(loop.state),
-        "stop_reason": loop.stop_reason,
-        "faults": list(loop.faults),
-        "cycles": loop.recorder.n,
-        "depth_final_mm": loop.depth_mm,
-        "seed_estimate_errors_mm": list(loop.seed_estimate_errors_mm),
-        "can_rejected_frames": loop.codec.counters.rejected(),
-        "fbg_bad_frames": loop.counters["fbg_bad"],
-        "wall_s": wall_s,
-    }

@@ -5,6 +5,11 @@ model's force against the applied force), Fig 16 (tip tracking error), Fig 17 (R
 adaptive gains); and a Table-2 style seed table: the error of each seed (distance between
 the planned and the true seed position) per group, mean and standard error over the
 repetitions. Incomplete runs are listed and left out of the statistics.
+
+A lockstep run carries the simulator's truth (the true tip, the true seed positions); a real
+run does not. Its tip is then the FBG estimate, its seed errors the estimate's distance from
+plan at each seed depth, its force the load cell's, and the report says so: the summary's
+``tip_source`` is ``"simulator truth"`` or ``"FBG estimate"``, and the truth keys are null.
 """
 
 from __future__ import annotations
@@ -51,6 +56,36 @@ def _mean_se(values: list[float]) -> tuple[float, float]:
     return float(a.mean()), float(a.std(ddof=1) / math.sqrt(a.size)) if a.size > 1 else 0.0
 
 
+TRUTH, ESTIMATE = "simulator truth", "FBG estimate"
+
+
+def _has_truth(run: dict[str, Any]) -> bool:
+    v = run["result"].get("tip_deflection_final_mm")
+    return isinstance(v, int | float) and math.isfinite(v)
+
+
+def _final_tip(run: dict[str, Any]) -> float:
+    """The run's final tip: the truth where it has one, else the FBG estimate."""
+    res = run["result"]
+    key = "tip_deflection_final_mm" if _has_truth(run) else "tip_estimate_final_mm"
+    v = res.get(key)
+    return float(v) if isinstance(v, int | float) else math.nan
+
+
+def _seed_errors(run: dict[str, Any]) -> list[float]:
+    res = run["result"]
+    key = "seed_errors_mm" if _has_truth(run) else "seed_estimate_errors_mm"
+    return [float(x) for x in res.get(key) or [] if x is not None]
+
+
+def _tip_column(cycles: Any) -> tuple[np.ndarray, str]:
+    """The per-cycle tip to plot: true where recorded, else the estimate."""
+    true = cycles["tip_true_mm"]
+    if np.isfinite(true).any():
+        return true, "true tip"
+    return cycles["tip_estimate_mm"], "FBG tip estimate"
+
+
 def write_report(root: str | Path) -> Path:
     """Write report.md, summary.json and the PNGs into ``root``; returns report.md."""
     import matplotlib
@@ -63,11 +98,7 @@ def write_report(root: str | Path) -> Path:
     groups = list(dict.fromkeys(r["group"] for r in runs))
     done = [r for r in runs if r["complete"]]
     seed_depths = _seed_depths(runs)
-    base = {
-        r["repetition"]: r["result"]["tip_deflection_final_mm"]
-        for r in done
-        if r["controller"] == "none"
-    }
+    base = {r["repetition"]: _final_tip(r) for r in done if r["controller"] == "none"}
 
     summary: dict[str, Any] = {
         "runs": len(runs),
@@ -77,20 +108,31 @@ def write_report(root: str | Path) -> Path:
     }
     for g in groups:
         rs = [r for r in done if r["group"] == g]
-        tips = [r["result"]["tip_deflection_final_mm"] for r in rs]
-        errs = [r["result"]["seed_errors_mm"] for r in rs]
+        truth = bool(rs) and all(_has_truth(r) for r in rs)
+        tips = [_final_tip(r) for r in rs]
+        errs = [_seed_errors(r) for r in rs]
         per_seed = [_mean_se([e[k] for e in errs if len(e) > k]) for k in range(len(seed_depths))]
         all_errs = [v for e in errs for v in e]
         red = [
-            100 * (1 - abs(r["result"]["tip_deflection_final_mm"]) / abs(base[r["repetition"]]))
+            100 * (1 - abs(_final_tip(r)) / abs(base[r["repetition"]]))
             for r in rs
             if r["repetition"] in base and base[r["repetition"]]
         ]
+
+        def mean_of(key: str, runs: list[dict[str, Any]] = rs) -> float:
+            return _mean_se([r["result"].get(key, math.nan) for r in runs])[0]
+
         summary["groups"][g] = {
             "controller": rs[0]["controller"] if rs else None,
             "runs": len(rs),
-            "tip_deflection_final_mm_mean": _mean_se(tips)[0],
-            "tip_deflection_final_mm_se": _mean_se(tips)[1],
+            # What the tip and seed figures below are: the simulator's truth, or (a real
+            # run) the FBG estimate. The truth-only keys are null for a real run.
+            "tip_source": TRUTH if truth else ESTIMATE,
+            "tip_final_mm_mean": _mean_se(tips)[0],
+            "tip_final_mm_se": _mean_se(tips)[1],
+            "tip_deflection_final_mm_mean": _mean_se(tips)[0] if truth else None,
+            "tip_deflection_final_mm_se": _mean_se(tips)[1] if truth else None,
+            "tip_estimate_final_mm_mean": mean_of("tip_estimate_final_mm"),
             "reduction_vs_none_pct_mean": _mean_se(red)[0] if red else None,
             "seed_error_mm_mean": _mean_se(all_errs)[0],
             "seed_error_mm_se": _mean_se(all_errs)[1],
@@ -98,15 +140,11 @@ def write_report(root: str | Path) -> Path:
                 {"depth_mm": d, "mean": m, "se": s}
                 for d, (m, s) in zip(seed_depths, per_seed, strict=True)
             ],
-            "tip_estimate_rms_error_mm_mean": _mean_se(
-                [r["result"]["tip_estimate_rms_error_mm"] for r in rs]
-            )[0],
-            "force_overshoot_pct_mean": _mean_se([r["result"]["force_overshoot_pct"] for r in rs])[
-                0
-            ],
-            "command_total_variation_mean": _mean_se(
-                [r["result"]["command_total_variation"] for r in rs]
-            )[0],
+            "tip_estimate_rms_error_mm_mean": mean_of("tip_estimate_rms_error_mm")
+            if truth
+            else None,
+            "force_overshoot_pct_mean": mean_of("force_overshoot_pct"),
+            "command_total_variation_mean": mean_of("command_total_variation"),
         }
     (root / "summary.json").write_text(json.dumps(_clean(summary), indent=1), encoding="utf-8")
 
@@ -116,9 +154,11 @@ def write_report(root: str | Path) -> Path:
         1, len(groups), figsize=(4.2 * len(groups), 3.8), sharey=True, squeeze=False
     )
     for ax, g in zip(axes[0], groups, strict=True):
+        tip_label = "true tip"
         for r in [r for r in runs if r["group"] == g and r["cycles"] is not None]:
             c = r["cycles"]
-            ax.plot(c["depth_mm"], c["tip_true_mm"], lw=0.9, ls="-" if r["complete"] else ":")
+            tip, tip_label = _tip_column(c)
+            ax.plot(c["depth_mm"], tip, lw=0.9, ls="-" if r["complete"] else ":")
         planned = next((r["cycles"] for r in runs if r["cycles"] is not None), None)
         if planned is not None:
             ax.plot(
@@ -132,7 +172,7 @@ def write_report(root: str | Path) -> Path:
         ax.axhline(0.0, color="grey", lw=0.6)
         ax.set(title=g, xlabel="insertion depth (mm)")
         ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("true tip deflection (mm)")
+    axes[0][0].set_ylabel(f"{tip_label} deflection (mm)")
     fig.suptitle("Tip trajectories per group (cf. paper Fig 14)")
     fig.tight_layout()
     figs.append(_save(fig, root / "fig14_tip_trajectories.png", plt))
@@ -178,7 +218,7 @@ def write_report(root: str | Path) -> Path:
                 np.interp(
                     grid,
                     r["cycles"]["depth_mm"],
-                    r["cycles"]["tip_true_mm"] - r["cycles"]["tip_planned_mm"],
+                    _tip_column(r["cycles"])[0] - r["cycles"]["tip_planned_mm"],
                 )
                 for r in rs
             ]
@@ -191,7 +231,7 @@ def write_report(root: str | Path) -> Path:
     ax.axhline(0.0, color="grey", lw=0.6)
     ax.set(
         xlabel="insertion depth (mm)",
-        ylabel="true tip − plan (mm)",
+        ylabel="tip − plan (mm)",
         title="Tip tracking error, mean ± SE (cf. paper Fig 16)",
     )
     ax.legend(fontsize=8)
@@ -259,23 +299,25 @@ def _markdown(
         "",
         "## Final tip deflection and seed placement",
         "",
-        "| group | controller | runs | final true tip (mm) | reduction vs none | "
-        "seed error (mm) | tip estimate RMS (mm) |",
-        "|---|---|---|---|---|---|---|",
+        "| group | controller | runs | tip and seeds from | final tip (mm) | reduction vs none | "
+        "seed error (mm) | tip estimate RMS error (mm) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for g in groups:
         s = summary["groups"][g]
         red = s["reduction_vs_none_pct_mean"]
         lines.append(
-            f"| {g} | {s['controller']} | {s['runs']} | "
-            f"{_fmt(s['tip_deflection_final_mm_mean'], s['tip_deflection_final_mm_se'], 3)} | "
+            f"| {g} | {s['controller']} | {s['runs']} | {s['tip_source']} | "
+            f"{_fmt(s['tip_final_mm_mean'], s['tip_final_mm_se'], 3)} | "
             f"{_fmt(red, None, 1) + ' %' if red is not None else '—'} | "
             f"{_fmt(s['seed_error_mm_mean'], s['seed_error_mm_se'])} | "
             f"{_fmt(s['tip_estimate_rms_error_mm_mean'], None, 3)} |"
         )
     lines += [
         "",
-        "Values are mean ± standard error over the repetitions.",
+        "Values are mean ± standard error over the repetitions. A real run has no ground "
+        "truth: its tip and seed errors are the FBG estimate's (against the plan), and the "
+        "estimate's own error cannot be measured (—).",
         "",
         "## Seed placement error by seed (cf. paper Table 2), mm, mean ± SE",
         "",

@@ -26,9 +26,9 @@ from firmware_sim.plant import EndEffectorPlant, PlantParams
 from hilctl.config import HilctlConfig
 from hilctl.controllers import make_controller
 from hilctl.core.frames import WavelengthFrame
-from hilctl.core.metrics import run_metrics
 from hilctl.core.needle import RitzModel
 from hilctl.core.planner import Plan, make_plan
+from hilctl.figures import rms, run_figures
 from hilctl.fwsim_process import TIMEOUT_SCALE, FirmwareSim
 from hilctl.lockstep_bus import lockstep_pair
 from hilctl.loop import ControlLoop, LoopState
@@ -249,42 +249,26 @@ def _summary(
     final_true_tip: float,
     wall_s: float,
 ) -> dict[str, Any]:
+    """What every run has (:func:`run_figures`), and the simulator's truth beside it."""
     rec = loop.recorder
-    t = rec.column("time_s")
     est, true, planned = (
         rec.column(c) for c in ("tip_estimate_mm", "tip_true_mm", "tip_planned_mm")
     )
-    f_ref, f_meas, cmd = (
-        rec.column(c) for c in ("force_reference_n", "force_measured_n", "command_mm")
-    )
-    m = run_metrics(t, f_ref, f_meas, cmd) if t.size > 2 else None
-    counters = loop.codec.counters
+    figures = run_figures(loop, wall_s)
     return {
         "controller": name,
         "seed": seed,
         "tip_deflection_final_mm": float(final_true_tip),
-        "tip_estimate_rms_error_mm": _rms(est - true),
-        "tip_tracking_rms_mm": _rms(true - planned),
-        "force_overshoot_pct": _peak_overshoot_pct(f_ref, f_meas),
-        "force_tracking_rms_n": m.tracking_rms_n if m else math.nan,
-        "command_total_variation": m.total_variation if m else math.nan,
+        "tip_estimate_rms_error_mm": rms(est - true),
+        "tip_tracking_rms_mm": rms(true - planned),
         "seed_errors_mm": loop.seed_errors_mm,
         "seed_error_mean_mm": float(np.mean(loop.seed_errors_mm))
         if loop.seed_errors_mm
         else math.nan,
-        "cycles": rec.n,
-        "faults": loop.faults,
-        "state": str(loop.state),
-        "depth_final_mm": loop.depth_mm,
+        **figures,
         "plan_force_n": plan.force_n,
         "plan_start_depth_mm": plan.start_depth_mm,
-        "can_rejected_frames": counters.rejected(),
-        "fbg_bad_frames": loop.counters["fbg_bad"],
-        "replans": loop.counters["replans"],
-        "stiffness_estimate_n_per_mm2": loop.tissue_estimate.stiffness_n_per_mm2,
-        "cutting_force_estimate_n": loop.tissue_estimate.cutting_force_n,
         "sim_watchdog_trips": node.stats.watchdog_trips if node is not None else None,
-        "wall_s": wall_s,
     }
 
 
@@ -292,22 +276,6 @@ def _countdown(loop: ControlLoop, after: int) -> int:
     """Ticks since the loop left ACTIVE (0 while it is active): the simulation runs on for
     AFTER_STOP_TICKS after a stop, so that the drive's ramp to zero is recorded."""
     return after + 1 if loop.state != LoopState.ACTIVE else 0
-
-
-def _rms(x: np.ndarray) -> float:
-    """RMS of the finite values; NaN where there are none (no truth in process mode)."""
-    x = x[np.isfinite(x)]
-    return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
-
-
-def _peak_overshoot_pct(reference: np.ndarray, measured: np.ndarray) -> float:
-    """How far the measured force's peak exceeds the reference's, in % of the reference's
-    peak. (Per-step overshoot means little when the reverse model moves the reference every
-    cycle.)"""
-    if reference.size == 0 or not np.any(reference):
-        return math.nan
-    peak_ref = float(np.max(np.abs(reference)))
-    return max(0.0, float(np.max(np.abs(measured))) - peak_ref) / peak_ref * 100.0
 
 
 def with_overrides(cfg: HilctlConfig, **sections: dict[str, Any]) -> HilctlConfig:

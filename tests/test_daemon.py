@@ -21,7 +21,8 @@ from pathlib import Path
 
 import pytest
 
-from hilctl.daemon import Daemon, request
+from hilctl.control_socket import request
+from hilctl.daemon import Daemon
 from hilctl.fwsim_process import wait_ready
 from hilctl.notify import Notifier
 

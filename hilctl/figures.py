@@ -1,0 +1,65 @@
+"""The figures of one run from what it recorded: what every run has, lockstep or real time.
+
+A real run has no ground truth: its tip is the FBG estimate, its force the load cell's, its
+seeds the estimate at each seed depth. ``hilctl simulate`` adds the simulator's truth beside
+these (``tip_deflection_final_mm``, ``seed_errors_mm``, ...); a report uses the truth where a
+run carries it, else the estimate, and says which (:mod:`hilctl.report`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from hilctl.core.metrics import run_metrics
+from hilctl.loop import ControlLoop
+
+
+def run_figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
+    """The run's figures without truth; units in the key names."""
+    rec = loop.recorder
+    t = rec.column("time_s")
+    est, planned = rec.column("tip_estimate_mm"), rec.column("tip_planned_mm")
+    f_ref, f_meas, cmd = (
+        rec.column(c) for c in ("force_reference_n", "force_measured_n", "command_mm")
+    )
+    m = run_metrics(t, f_ref, f_meas, cmd) if t.size > 2 else None
+    seeds = list(loop.seed_estimate_errors_mm)
+    return {
+        "state": str(loop.state),
+        "stop_reason": loop.stop_reason,
+        "faults": list(loop.faults),
+        "cycles": rec.n,
+        "depth_final_mm": loop.depth_mm,
+        "tip_estimate_final_mm": float(est[-1]) if est.size else math.nan,
+        "tip_estimate_tracking_rms_mm": rms(est - planned),
+        "seed_estimate_errors_mm": seeds,
+        "seed_estimate_error_mean_mm": float(np.mean(seeds)) if seeds else math.nan,
+        "force_overshoot_pct": peak_overshoot_pct(f_ref, f_meas),
+        "force_tracking_rms_n": m.tracking_rms_n if m else math.nan,
+        "command_total_variation": m.total_variation if m else math.nan,
+        "can_rejected_frames": loop.codec.counters.rejected(),
+        "fbg_bad_frames": loop.counters["fbg_bad"],
+        "replans": loop.counters["replans"],
+        "stiffness_estimate_n_per_mm2": loop.tissue_estimate.stiffness_n_per_mm2,
+        "cutting_force_estimate_n": loop.tissue_estimate.cutting_force_n,
+        "wall_s": wall_s,
+    }
+
+
+def rms(x: np.ndarray) -> float:
+    """RMS of the finite values; NaN where there are none (no truth in a real run)."""
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
+
+
+def peak_overshoot_pct(reference: np.ndarray, measured: np.ndarray) -> float:
+    """How far the measured force's peak exceeds the reference's, in % of the reference's
+    peak. (Per-step overshoot means little when the reverse model moves the reference every
+    cycle.)"""
+    if reference.size == 0 or not np.any(reference):
+        return math.nan
+    peak_ref = float(np.max(np.abs(reference)))
+    return max(0.0, float(np.max(np.abs(measured))) - peak_ref) / peak_ref * 100.0
