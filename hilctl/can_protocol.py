@@ -246,6 +246,11 @@ class Codec:
     def message(self, name: str) -> Message:
         return self.db.get_message_by_name(name)
 
+    def expected_counter(self, name: str) -> int:
+        """The alive counter that the next ``name`` frame received should carry (any, before
+        the first): what a peer, or a test, puts in a frame this codec takes as in order."""
+        return (self._rx_counter.get(name, -1) + 1) & 0xF
+
     def name_of(self, frame_id: int) -> str:
         """The DBC name of a frame ID; "" when the DBC has none."""
         entry = self._by_id.get(frame_id)

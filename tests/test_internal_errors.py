@@ -1,0 +1,170 @@
+"""Every failure inside the loop is a safe stop (issue 12): an exception injected into each
+part of a cycle stops the run safely, with the reason ``internal error: <type>: <message>``,
+the traceback in the log, the drive disabled (the trace's last DriveCommand has Enable 0),
+the stage stopped and the e-stop raised; what was recorded is kept."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+
+import hilctl.loop as loop_module
+from hilctl.can_protocol import Codec
+from hilctl.config import load_config
+from hilctl.core.fbg import TipEstimator
+from hilctl.core.identify import TissueIdentifier
+from hilctl.core.needle import RitzModel
+from hilctl.core.rl_apid import RlApid
+from hilctl.loop import ControlLoop, Recorder
+from hilctl.simulate import simulate, with_overrides
+
+NOMINAL = Path(__file__).resolve().parents[1] / "config" / "nominal.toml"
+#: 6 mm at 5 mm/s: 1 200 cycles; a replan (with identification) at 2 and 4 mm.
+CFG = with_overrides(
+    load_config(NOMINAL),
+    insertion={"depth_mm": 6.0},
+    seeds={"depths_mm": [3.0, 6.0]},
+    plan={"force_stop_depth_mm": 5.0},
+)
+#: Calls of the patched function after activation before it raises (~0.3 s into the run).
+AFTER_CALLS = 300
+
+
+class _Trace(can.Listener):
+    def __init__(self) -> None:
+        self.frames: list[can.Message] = []
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.frames.append(msg)
+
+
+@pytest.fixture
+def armed(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
+    """``state["on"]`` becomes True when the loop activates: injections wait for it, so
+    that configure's warm-up (which calls every kernel once) is not what fails."""
+    state: dict[str, Any] = {"on": False, "calls": 0}
+    activate = ControlLoop.activate
+
+    def arming(self: ControlLoop) -> None:
+        activate(self)
+        state["on"] = True
+
+    monkeypatch.setattr(ControlLoop, "activate", arming)
+    return state
+
+
+def _inject(
+    monkeypatch: pytest.MonkeyPatch,
+    state: dict[str, Any],
+    owner: Any,
+    name: str,
+    after: int = AFTER_CALLS,
+    when: Callable[..., bool] = lambda *a, **k: True,
+) -> None:
+    original = getattr(owner, name)
+
+    def failing(*args: Any, **kwargs: Any) -> Any:
+        if state["on"] and when(*args, **kwargs):
+            state["calls"] += 1
+            if state["calls"] >= after:
+                raise RuntimeError(f"injected into {name}")
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(owner, name, failing)
+
+
+def _strict(codec: Codec, *args: Any, **kwargs: Any) -> bool:
+    return codec.strict  # hilctl's codec; firmware_sim's clips and is not strict
+
+
+def _enabled_drive_command(codec: Codec, name: str, signals: dict[str, Any]) -> bool:
+    return codec.strict and name == "DriveCommand" and signals.get("Enable") == 1
+
+
+PARTS: dict[str, tuple[Any, str, int, Callable[..., bool]]] = {
+    "status decode": (Codec, "receive", AFTER_CALLS, _strict),
+    "estimator": (TipEstimator, "tip_x", AFTER_CALLS, lambda *a, **k: True),
+    "reverse model": (RitzModel, "predict_and_reverse", AFTER_CALLS, lambda *a, **k: True),
+    # The replan's model runs: the loop module's insert_from (the first replan after the
+    # activation, at 2 mm).
+    "replan": (loop_module, "insert_from", 1, lambda *a, **k: True),
+    "identification": (TissueIdentifier, "add_window", 1, lambda *a, **k: True),
+    "controller": (RlApid, "update", AFTER_CALLS, lambda *a, **k: True),
+    "encoder": (Codec, "encode", AFTER_CALLS, _enabled_drive_command),
+    "recorder": (Recorder, "add", AFTER_CALLS, lambda *a, **k: True),
+}
+
+
+def _last(trace: _Trace, name: str) -> dict[str, Any]:
+    """The last frame of message ``name`` in the trace, decoded."""
+    msg = Codec.load().message(name)
+    frames = [f for f in trace.frames if f.arbitration_id == msg.frame_id]
+    assert frames, f"no {name} in the trace"
+    return dict(msg.decode(bytes(frames[-1].data), decode_choices=False))  # type: ignore[arg-type]
+
+
+def _check_safe_state(out: dict[str, Any], trace: _Trace, what: str) -> None:
+    assert out["state"] == "safe_stop", out
+    assert out["stop_reason"] == f"internal error: RuntimeError: injected into {what}", out
+    last = _last(trace, "DriveCommand")
+    assert last["Enable"] == 0 and last["SetpointMm"] == 0.0
+    stage = _last(trace, "StageCommand")
+    assert stage["Enable"] == 0 and stage["SpeedMmS"] == 0.0
+    assert _last(trace, "EmergencyStop")["Source"] == 1  # raised by hilctl
+    assert 0 < out["cycles"] < 1200  # recorded up to the stop, not to the end
+
+
+@pytest.mark.parametrize("part", sorted(PARTS))
+def test_an_exception_in_each_part_is_a_safe_stop(
+    part: str,
+    armed: dict[str, Any],
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    owner, name, after, when = PARTS[part]
+    _inject(monkeypatch, armed, owner, name, after, when)
+    trace = _Trace()
+    keep: dict[str, Any] = {}
+    with caplog.at_level(logging.ERROR, logger="hilctl.loop"):
+        out = simulate(CFG, "rl-apid", seed=0, can_trace=trace, keep=keep)
+    _check_safe_state(out, trace, name)
+    logged = "\n".join(r.getMessage() for r in caplog.records)
+    assert "Traceback" in logged and f"injected into {name}" in logged
+    assert keep["loop"].recorder.n == out["cycles"]
+
+
+def test_an_exception_from_the_poll_inside_a_run_is_a_safe_stop() -> None:
+    calls = {"n": 0}
+
+    def poll() -> None:
+        calls["n"] += 1
+        if calls["n"] == 20:
+            raise RuntimeError("injected into poll")
+
+    trace = _Trace()
+    out = simulate(CFG, "rl-apid", seed=0, can_trace=trace, poll=poll)
+    _check_safe_state(out, trace, "poll")
+
+
+def test_a_nan_command_is_refused_by_the_encoder_and_stops_safely(
+    armed: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Not an injected raise: the controller returns NaN, which the DBC cannot carry."""
+    update = RlApid.update
+
+    def nan_after(self: RlApid, reference: float, measured: float) -> float:
+        u = update(self, reference, measured)
+        armed["calls"] += armed["on"]
+        return float("nan") if armed["calls"] > AFTER_CALLS else u
+
+    monkeypatch.setattr(RlApid, "update", nan_after)
+    trace = _Trace()
+    out = simulate(CFG, "rl-apid", seed=0, can_trace=trace)
+    assert out["state"] == "safe_stop"
+    assert out["stop_reason"].startswith("internal error: EncodeError:"), out
+    assert _last(trace, "DriveCommand")["Enable"] == 0
