@@ -166,3 +166,61 @@ def test_bad_fbg_config(
 def test_bench_fbg_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "fbg", "--frames", "500", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["decode_frames_per_s"] > 0
+
+
+#: Each value the DBC cannot carry, or that would hide a safety stop: (TOML, the key named,
+#: what the message says).
+REFUSED = [
+    ("[insertion]\nspeed_mm_s = 60\n", "insertion.speed_mm_s", "StageCommand.SpeedMmS range"),
+    ("[controller]\ncommand_limit_mm = 90\n", "controller.command_limit_mm", "[-80, 80]"),
+    (
+        "[needle]\nlength_mm = 400\n[insertion]\ndepth_mm = 170\n",
+        "insertion.depth_mm",
+        "TargetDepthMm",
+    ),
+    ("[insertion]\ndepth_mm = 159.5\n[needle]\nlength_mm = 300\n", "loop.depth_margin_mm", "160"),
+    ("[plan]\nmax_force_n = 40\n", "plan.max_force_n", "DriveStatus.ForceN"),
+    ("[loop]\nforce_margin_n = 29\n", "loop.force_margin_n", "DriveStatus.ForceN"),
+    ("[loop]\nforce_margin_n = inf\n", "loop.force_margin_n", "finite number"),
+    ("[tissue]\ncutting_force_n = nan\n", "tissue.cutting_force_n", "finite number"),
+    ("[controller]\nsimc_tau_c_ms = inf\n", "controller.simc_tau_c_ms", "finite number"),
+    (
+        "[fbg]\ncenter_wavelengths_nm = [[1530.0, 1535.0, 1540.0, 1545.0, 1550.0, -inf]]\n",
+        "fbg.center_wavelengths_nm[0][5]",
+        "finite number",
+    ),
+    ("[loop]\nheartbeat_timeout_ms = 150\n", "loop.heartbeat_timeout_ms", "twice"),
+]
+
+
+@pytest.mark.parametrize("command", ["plan", "simulate"])
+@pytest.mark.parametrize(("text", "key", "says"), REFUSED)
+def test_values_outside_the_dbc_or_not_finite_are_refused_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str, text: str, key: str, says: str
+) -> None:
+    path = _write(tmp_path, text)
+    assert main([command, str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"hilctl: error: {path}: {key}: "), err
+    assert says in err, err
+
+
+def test_the_dbc_limits_are_read_from_the_dbc() -> None:
+    from hilctl.can_protocol import Codec, signal_limits
+
+    sig = Codec.load().message("StageCommand").get_signal_by_name("SpeedMmS")
+    assert signal_limits("StageCommand", "SpeedMmS") == (sig.minimum, sig.maximum) == (0, 50)
+
+
+def test_a_relative_path_in_a_config_resolves_against_the_file(tmp_path: Path) -> None:
+    from hilctl.config import load_config
+
+    sub = tmp_path / "etc"
+    sub.mkdir()
+    path = _write(sub, '[daemon]\nsocket_path = "run/d.sock"\nout_dir = "../runs"\n'
+                       '[demodulator]\nreplay_path = "frames.bin"\n')  # fmt: skip
+    cfg = load_config(path)
+    assert cfg.daemon.socket_path == str(sub / "run" / "d.sock")
+    assert cfg.daemon.out_dir == str(tmp_path / "runs")
+    assert cfg.demodulator.replay_path == str(sub / "frames.bin")
+    assert load_config(_write(sub, '[daemon]\nout_dir = "/abs"\n')).daemon.out_dir == "/abs"

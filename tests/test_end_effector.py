@@ -1,0 +1,152 @@
+"""The end effector protects itself (issue 12), as a real device does: the command timeout
+(CiA 402 abort connection) stops the stage as well as the drive, hilctl's heartbeat is
+consumed (CiA 301), and every fault latches until the operator's FaultReset: neither a
+Disable nor a track Reset clears one. firmware_sim's node in lockstep (tier c)."""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from firmware_sim.node import SimNode
+from firmware_sim.plant import EndEffectorPlant
+from hilctl.can_protocol import Codec, DriveFault, HeartbeatState
+from hilctl.config import load_config
+from hilctl.core.frames import WavelengthFrame
+from hilctl.lockstep_bus import lockstep_pair
+from hilctl.simulate import plant_params
+
+CFG = load_config(Path(__file__).resolve().parents[1] / "config" / "nominal.toml")
+WATCHDOG_MS = 20.0
+HEARTBEAT_TIMEOUT_MS = 300.0
+
+
+class _Rig:
+    """A node on a lockstep bus, and hilctl's end of it."""
+
+    def __init__(self) -> None:
+        self.bus, sim_bus = lockstep_pair()
+        self.codec = Codec.load()
+        self.frames: deque[WavelengthFrame] = deque()
+        params, layout = plant_params(CFG), CFG.fbg.layout()
+        self.node = SimNode(
+            sim_bus,
+            EndEffectorPlant(params, layout, seed=1),
+            self.frames.append,
+            watchdog_ms=WATCHDOG_MS,
+            heartbeat_timeout_ms=HEARTBEAT_TIMEOUT_MS,
+            plant_factory=lambda n: EndEffectorPlant(params, layout, seed=1 + n),
+        )
+        self.tick_no = 0
+
+    def send(self, name: str, **signals: float) -> None:
+        self.bus.send(self.codec.encode(name, signals))
+        self.node.poll()
+
+    def ticks(self, n: int, command: bool = False, setpoint_mm: float = 0.5) -> None:
+        """``n`` ticks; a DriveCommand before each if ``command``."""
+        for _ in range(n):
+            if command:
+                self.bus.send(
+                    self.codec.encode("DriveCommand", {"Enable": 1, "SetpointMm": setpoint_mm})
+                )
+            self.bus.send(self.codec.encode("Sync", {"Tick": self.tick_no}))
+            self.tick_no += 1
+            self.node.poll()
+        while self.bus.recv(0.0) is not None:
+            pass
+
+    def start_insertion(self) -> None:
+        self.send("StageCommand", Enable=1, Reset=0, SpeedMmS=5.0, TargetDepthMm=80.0)
+
+
+@pytest.fixture
+def rig() -> Iterator[_Rig]:
+    r = _Rig()
+    yield r
+    r.node.close()
+    r.bus.shutdown()
+
+
+def test_an_estop_latches_through_disable_and_track_reset_until_fault_reset(rig: _Rig) -> None:
+    rig.start_insertion()
+    rig.ticks(100, command=True)
+    assert rig.node.enabled and rig.node.plant.depth_mm > 0.4
+    rig.send("EmergencyStop", Source=1, Reason=2)
+    assert rig.node.faults & DriveFault.ESTOP and not rig.node.enabled
+    assert not rig.node.plant.stage_enabled  # the stage stopped
+    rig.send("DriveCommand", Enable=0, SetpointMm=0.0)  # a Disable: still latched
+    assert rig.node.faults & DriveFault.ESTOP
+    rig.send("StageCommand", Enable=0, Reset=1, SpeedMmS=0.0, TargetDepthMm=0.0)
+    assert rig.node.stats.resets == 1 and rig.node.plant.depth_mm == 0.0  # a fresh track...
+    assert rig.node.faults & DriveFault.ESTOP  # ...but the fault stays
+    rig.ticks(5, command=True)  # an Enable is refused while latched
+    rig.start_insertion()
+    rig.ticks(50)
+    assert not rig.node.enabled and rig.node.plant.depth_mm == 0.0
+    rig.send("DriveCommand", Enable=0, FaultReset=1, SetpointMm=0.0)
+    assert rig.node.faults == DriveFault(0) and rig.node.stats.fault_resets == 1
+    rig.start_insertion()
+    rig.ticks(10, command=True)
+    assert rig.node.enabled and rig.node.plant.depth_mm > 0.0
+
+
+def test_the_command_timeout_stops_the_stage_and_the_drive(rig: _Rig) -> None:
+    rig.start_insertion()
+    rig.ticks(200, command=True)
+    assert rig.node.plant.drive_setpoint_mm == 0.5
+    depth = rig.node.plant.depth_mm
+    rig.ticks(500)  # hilctl has gone silent
+    assert rig.node.stats.watchdog_trips == 1 and rig.node.faults & DriveFault.COMM_TIMEOUT
+    held = rig.node.plant.depth_mm
+    # The stage ran on for the command timeout and no longer: 5 mm/s × 20 ms, ± a tick.
+    assert held - depth == pytest.approx(5.0 * WATCHDOG_MS / 1000.0, abs=0.0075)
+    assert rig.node.plant.drive_setpoint_mm == 0.0  # ramped to zero (20 mm/s: 25 ms)
+    rig.ticks(100)
+    assert rig.node.plant.depth_mm == held  # and holds
+
+
+def test_a_moving_stage_alone_is_watched_too(rig: _Rig) -> None:
+    """The drive never enabled, the stage moving: silence still stops it."""
+    rig.start_insertion()
+    rig.ticks(100)
+    assert rig.node.faults & DriveFault.COMM_TIMEOUT
+    assert rig.node.plant.depth_mm < 5.0 * 0.022 + 1e-9
+
+
+def test_the_heartbeat_is_consumed_from_the_first_one_heard(rig: _Rig) -> None:
+    rig.ticks(1000)  # nothing heard yet, nothing moving: no monitoring, no fault
+    assert rig.node.faults == DriveFault(0)
+    rig.send("HeartbeatHilctl", State=int(HeartbeatState.IDLE))
+    for _ in range(5):  # a heartbeat every 100 ms keeps it quiet
+        rig.ticks(100)
+        rig.send("HeartbeatHilctl", State=int(HeartbeatState.IDLE))
+    assert rig.node.faults == DriveFault(0) and rig.node.stats.heartbeats == 6
+    rig.ticks(int(HEARTBEAT_TIMEOUT_MS) + 5)  # hilctl died while idle
+    assert rig.node.faults & DriveFault.HEARTBEAT_LOST and rig.node.stats.heartbeat_trips == 1
+    rig.send("DriveCommand", Enable=0, FaultReset=1, SetpointMm=0.0)
+    assert rig.node.faults == DriveFault(0)
+
+
+def test_a_stopped_heartbeat_ends_the_monitoring(rig: _Rig) -> None:
+    rig.send("HeartbeatHilctl", State=int(HeartbeatState.IDLE))
+    rig.ticks(50)
+    rig.send("HeartbeatHilctl", State=int(HeartbeatState.STOPPED))  # a clean exit
+    rig.ticks(2000)
+    assert rig.node.faults == DriveFault(0) and rig.node.stats.heartbeat_trips == 0
+
+
+def test_a_latched_end_effector_reports_it(rig: _Rig) -> None:
+    rig.send("EmergencyStop", Source=1, Reason=2)
+    rig.bus.send(rig.codec.encode("Sync", {"Tick": 0}))
+    rig.node.poll()
+    got = {}
+    while (frame := rig.bus.recv(0.0)) is not None:
+        decoded = rig.codec.receive(frame)
+        if decoded is not None:
+            got[decoded[0]] = decoded[1]
+    assert got["DriveStatus"]["State"] == 2 and got["DriveStatus"]["Faults"] & DriveFault.ESTOP
+    assert got["StageStatus"]["State"] == 3
