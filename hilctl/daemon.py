@@ -398,6 +398,10 @@ class Daemon:
             "run": self.run_label,
             "last_session": self.last_session,
             "end_effector": self.end_effector.as_dict(time.monotonic()),
+            "control_socket": {
+                "clients": self.control.clients if self.control else 0,
+                "dropped": self.control.dropped if self.control else 0,
+            },
             "privileges": self.privileges,
             "pid": os.getpid(),
         }

@@ -348,3 +348,191 @@ def test_abort_and_a_fault_end_the_session_never_the_daemon(lab: dict) -> None: 
     assert "interrupted" in (first / "INCOMPLETE").read_text(encoding="utf-8")
     assert daemon.poll() is None
     assert _stop(daemon)[0] == 0
+
+
+def _wait_file(path: Path, timeout_s: float) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not path.exists():
+        time.sleep(0.1)
+    assert path.exists(), f"{path} did not appear within {timeout_s} s"
+
+
+def _wait_session_end(sock: str, root: Path, timeout_s: float) -> dict:  # type: ignore[type-arg]
+    end = time.monotonic() + timeout_s
+    status: dict = {}  # type: ignore[type-arg]
+    while time.monotonic() < end:
+        status = request(sock, {"cmd": "status"})
+        if status["last_session"].get("dir") == str(root):
+            return status
+        time.sleep(0.1)
+    raise AssertionError(f"the session in {root} did not end; last status {status}")
+
+
+def test_a_realtime_session_completes_with_its_report_and_the_daemon_goes_on(lab: dict) -> None:  # type: ignore[type-arg]
+    """The lab's use, end to end: firmware_sim in real time, the daemon, a one-run realtime
+    session to its end; the report is built from what a real run has (the FBG estimate);
+    a latched end effector is refused until the operator's fault reset; the next session
+    is taken; SIGTERM exits 0."""
+    cfg = _write_config(lab["tmp"], depth_mm=4.0, speed_mm_s=2.0, stall_tolerant=True)
+    sim = _start_sim(cfg)
+    lab["procs"].append(sim)
+    daemon = _start_daemon(cfg)
+    lab["procs"].append(daemon)
+    _wait_state(lab["sock"], "idle", 60.0)
+    session = _session(lab["tmp"], cfg)
+    reply = request(lab["sock"], {"cmd": "submit", "session": str(session)})
+    assert reply["ok"], reply
+    root = Path(reply["dir"])
+    status = _wait_session_end(lab["sock"], root, 60.0)
+    assert status["last_session"]["result"] == "complete", status
+    run = root / "rl-apid-01"
+    assert not (run / "INCOMPLETE").exists()
+    meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
+    assert meta["complete"] and meta["result"]["state"] == "done"
+    assert meta["result"]["depth_final_mm"] == pytest.approx(4.0, abs=0.01)
+    summary = json.loads((root / "summary.json").read_text(encoding="utf-8"))
+    group = summary["groups"]["RL-APID"]
+    assert group["tip_source"] == "FBG estimate" and group["runs"] == 1
+    assert group["tip_deflection_final_mm_mean"] is None  # no truth on a real run
+    assert group["tip_final_mm_mean"] == pytest.approx(meta["result"]["tip_estimate_final_mm"])
+    assert len(group["seed_error_mm_by_depth"]) == 2 and group["seed_error_mm_mean"] is not None
+    assert "FBG estimate" in (root / "report.md").read_text(encoding="utf-8")
+    assert (root / "fig14_tip_trajectories.png").stat().st_size > 0
+    # `hilctl report` on that directory gives the same, with no traceback.
+    out = subprocess.run(
+        [sys.executable, "-m", "hilctl", "report", str(root)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
+
+    # The end effector is e-stopped from outside: latched, so no realtime run starts on it.
+    from hilctl.bus import make_bus
+    from hilctl.can_protocol import Codec
+    from hilctl.config import load_config
+
+    bus = make_bus(load_config(cfg).can)
+    try:
+        bus.send(Codec.load().encode("EmergencyStop", {"Source": 2, "Reason": 1}))
+    finally:
+        bus.shutdown()
+    end = time.monotonic() + 10
+    while time.monotonic() < end:
+        ee = request(lab["sock"], {"cmd": "status"})["end_effector"]
+        if "ESTOP" in ee["latched_faults"]:
+            break
+        time.sleep(0.05)
+    assert ee["latched_faults"] == ["ESTOP"], ee
+    refused = request(lab["sock"], {"cmd": "submit", "session": str(session)})
+    assert not refused["ok"] and "latched faults (ESTOP)" in refused["error"], refused
+    reset = subprocess.run(
+        [sys.executable, "-m", "hilctl", "fault-reset", "--socket", lab["sock"], "--json"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert reset.returncode == 0, reset.stderr
+    assert json.loads(reset.stdout) == {"ok": True, "cleared": ["ESTOP"], "latched_faults": []}
+    reply = request(lab["sock"], {"cmd": "submit", "session": str(session)})
+    assert reply["ok"], reply
+    status = _wait_session_end(lab["sock"], Path(reply["dir"]), 60.0)
+    assert status["last_session"]["result"] == "complete", status
+    rc, _, err = _stop(daemon)
+    assert rc == 0, err
+    sim.send_signal(signal.SIGTERM)
+    out_text, _ = sim.communicate(timeout=20)
+    fw = json.loads([ln for ln in out_text.splitlines() if ln.startswith("{")][-1])
+    assert fw["fault_resets"] == 1 and fw["heartbeats"] > 0
+    assert fw["heartbeat_trips"] == 0  # the daemon's clean exit said STOPPED
+
+
+def _timed_status(sock: str) -> float:
+    t = time.monotonic()
+    reply = request(sock, {"cmd": "status"}, timeout_s=1.0)
+    assert reply["ok"]
+    return time.monotonic() - t
+
+
+def test_status_answers_within_a_second_through_a_session_start(lab: dict) -> None:  # type: ignore[type-arg]
+    daemon = _start_daemon(lab["cfg"])
+    lab["procs"].append(daemon)
+    _wait_state(lab["sock"], "waiting", 60.0)
+    session = _session(lab["tmp"], lab["cfg"], clock="lockstep", reps=2)
+    reply = request(lab["sock"], {"cmd": "submit", "session": str(session)})
+    assert reply["ok"], reply
+    root = Path(reply["dir"])
+    # The start (plan, warm-up of every kernel, the first replan) blocks the main thread
+    # for a while; the control thread answers meanwhile. request() raises past 1 s.
+    worst, replies = 0.0, 0
+    end = time.monotonic() + 60
+    while time.monotonic() < end:
+        worst = max(worst, _timed_status(lab["sock"]))
+        replies += 1
+        if request(lab["sock"], {"cmd": "status"})["last_session"].get("dir") == str(root):
+            break
+        time.sleep(0.02)
+    print(f"status during a session start: {replies} replies, slowest {worst * 1e3:.0f} ms")
+    assert replies > 10 and worst < 1.0
+    assert _stop(daemon)[0] == 0
+
+
+def test_control_socket_abuse_is_dropped_and_the_daemon_answers_on(lab: dict) -> None:  # type: ignore[type-arg]
+    """A client that never reads, one that sends a 10 MB line, and more connections than
+    the limit: each is dropped; well-behaved clients are answered throughout."""
+    daemon = _start_daemon(lab["cfg"])
+    lab["procs"].append(daemon)
+    _wait_state(lab["sock"], "waiting", 60.0)
+    sock = lab["sock"]
+    # A client that sends requests and never reads the replies (~1 MB of them).
+    deaf = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    deaf.connect(sock)
+    deaf.sendall(b'{"cmd": "status"}\n' * 4000)
+    # A client that sends one 10 MB line: dropped before the line ends.
+    big = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    big.connect(sock)
+    big.settimeout(10.0)
+    with pytest.raises(OSError):  # EPIPE / ECONNRESET once the daemon has dropped it
+        big.sendall(b"x" * 10_000_000)
+    # More connections than the limit (16): the extra ones are refused and closed.
+    crowd = []
+    for _ in range(40):
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.connect(sock)
+        crowd.append(c)
+    time.sleep(0.5)
+    refused = 0
+    for c in crowd:
+        c.settimeout(0.2)
+        with contextlib.suppress(TimeoutError, OSError):
+            if b"too many connections" in c.recv(4096):
+                refused += 1
+    assert refused >= 40 - 16, refused
+    for c in crowd:
+        c.close()
+    time.sleep(0.3)
+    assert _timed_status(sock) < 1.0  # answered after all of it
+    status = request(sock, {"cmd": "status"})
+    assert status["control_socket"]["dropped"] >= 2 + refused, status["control_socket"]
+    # The deaf client was dropped: it finds the end of the stream (or a reset: the daemon
+    # closed it with requests unread), not 4000 replies.
+    deaf.settimeout(5.0)
+    received = b""
+    with contextlib.suppress(ConnectionResetError):
+        while chunk := deaf.recv(1 << 20):
+            received += chunk
+    assert received.count(b"\n") < 4000
+    deaf.close()
+    big.close()
+    assert _stop(daemon)[0] == 0
+
+
+def test_sighup_with_a_new_socket_path_keeps_the_old_one_until_exit(lab: dict) -> None:  # type: ignore[type-arg]
+    daemon = _start_daemon(lab["cfg"])
+    lab["procs"].append(daemon)
+    _wait_state(lab["sock"], "waiting", 60.0)
+    moved = lab["tmp"] / "moved.sock"
+    text = lab["cfg"].read_text(encoding="utf-8")
+    lab["cfg"].write_text(text.replace(lab["sock"], str(moved)), encoding="utf-8")
+    daemon.send_signal(signal.SIGHUP)
+    time.sleep(1.0)
+    assert request(lab["sock"], {"cmd": "status"})["ok"]  # still served where it was bound
+    assert not moved.exists()
+    assert _stop(daemon)[0] == 0
+    assert not os.path.exists(lab["sock"]) and not moved.exists()  # nothing left behind
