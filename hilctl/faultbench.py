@@ -11,9 +11,11 @@ safe stop). Used by ``tests/test_faults.py`` and ``tools/fault_table.py``.
 
 from __future__ import annotations
 
+import math
 import random
 import socket
 import time
+from pathlib import Path
 from typing import Any
 
 from hilctl.config import FAULT_KINDS, HilctlConfig
@@ -26,8 +28,11 @@ AT_DEPTH_MM = 0.5
 
 
 def fault_config(
-    kind: str, can_interface: str = "udp_multicast", channel: str = ""
+    kind: str, can_interface: str = "udp_multicast", channel: str = "", tolerant: bool = False
 ) -> HilctlConfig:
+    """The fault run's config. ``tolerant``: every silence timeout at 100–200 ms, both ends,
+    for a run that must last to its end through this VM's stalls (a fault that is *not* to
+    stop the run: the temperature step)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         tcp_port = int(s.getsockname()[1])
@@ -43,6 +48,9 @@ def fault_config(
     data["daemon"].update(realtime_priority=0, lock_memory=False)
     if kind != "sigkill":
         data["faults"].update(kind=kind, at_depth_mm=AT_DEPTH_MM)
+    if tolerant:
+        data["loop"].update(fbg_silence_cycles=100, watchdog_ms=200.0)
+        data["can"].update(status_timeout_ms=200.0)
     return HilctlConfig.model_validate(data)
 
 
@@ -61,7 +69,9 @@ def run_fault_retrying(
     return out
 
 
-def run_fault(kind: str, can_interface: str = "udp_multicast", channel: str = "") -> dict[str, Any]:
+def run_fault(
+    kind: str, can_interface: str = "udp_multicast", channel: str = "", tolerant: bool = False
+) -> dict[str, Any]:
     """Run one insertion with ``kind`` injected; returns the figures (see the module doc)."""
     from hilctl.bus import make_bus
     from hilctl.demodulators import make_demodulator
@@ -69,7 +79,7 @@ def run_fault(kind: str, can_interface: str = "udp_multicast", channel: str = ""
     from hilctl.realtime import run_insertion
     from hilctl.simulate import nominal_plan
 
-    cfg = fault_config(kind, can_interface, channel)
+    cfg = fault_config(kind, can_interface, channel, tolerant)
     plan = nominal_plan(cfg)
     events: list[tuple[float, str, dict[str, object]]] = []
     keep: dict[str, Any] = {}
@@ -137,3 +147,147 @@ def run_fault(kind: str, can_interface: str = "udp_multicast", channel: str = ""
         "tip_estimate_final_mm": float(rec.column("tip_estimate_mm")[-1]) if rec.n else None,
         "result": result,
     }
+
+
+#: The SIGKILL-the-controller run: a 30 mm insertion at 5 mm/s, killed once past this depth
+#: with a corrective force of at least KILL_FORCE_N applied (so that "force back to zero" is
+#: a change to see). Force within FORCE_ZERO_N of zero counts as zero (the load cell's
+#: offset is 0.05 N, its noise 0.02 N).
+KILL_DEPTH_MM = 8.0
+KILL_FORCE_N = 0.5
+FORCE_ZERO_N = 0.2
+
+
+def run_controller_kill(work_dir: str | Path, observe_s: float = 1.5) -> dict[str, Any]:
+    """SIGKILL ``hilctl daemon`` mid-insertion (a realtime session against ``python -m
+    firmware_sim --clock realtime``, separate processes), and time, on the bus, what the end
+    effector does on its own: when its reported depth stops rising, and when its reported
+    force is back within FORCE_ZERO_N of zero for good. Both from the kill, on
+    CLOCK_MONOTONIC (this process stamps the kill and each frame as it arrives)."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import threading
+
+    from hilctl.bus import make_bus
+    from hilctl.can_protocol import Codec, DriveFault
+    from hilctl.control_socket import request
+    from hilctl.fwsim_process import FirmwareSim
+
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    base = fault_config("sigkill").model_dump()
+    base["insertion"].update(depth_mm=30.0, speed_mm_s=5.0)
+    base["seeds"].update(depths_mm=[15.0, 30.0])
+    base["plan"].update(force_stop_depth_mm=25.0)
+    # hilctl's own supervisor tolerates this VM's stalls, so that the run is still going
+    # when the kill comes; the end effector's timeouts, which are measured, are the defaults.
+    base["loop"].update(fbg_silence_cycles=100)
+    base["can"].update(status_timeout_ms=200.0)
+    sock = str(work / "hilctl.sock")
+    base["daemon"].update(socket_path=sock, out_dir=str(work / "runs"))
+    cfg = HilctlConfig.model_validate(base)
+    cfg_path = work / "daemon.json"
+    cfg_path.write_text(cfg.model_dump_json(), encoding="utf-8")
+    session = work / "session.toml"
+    session.write_text(
+        f'[session]\nname = "kill"\nconfig = "{cfg_path}"\nrepetitions = 1\n'
+        'clock = "realtime"\n[[groups]]\nname = "RL-APID"\ncontroller = "rl-apid"\n',
+        encoding="utf-8",
+    )
+    codec = Codec.load()
+    names = {codec.message(n).frame_id: n for n in ("DriveStatus", "StageStatus")}
+    seen: list[tuple[float, str, dict[str, Any]]] = []
+    stop = threading.Event()
+    listener = make_bus(cfg.can)
+
+    def listen() -> None:
+        while not stop.is_set():
+            msg = listener.recv(0.05)
+            if msg is not None and msg.arbitration_id in names:
+                name = names[msg.arbitration_id]
+                signals = codec.message(name).decode(bytes(msg.data), decode_choices=False)
+                seen.append((time.monotonic(), name, dict(signals)))  # type: ignore[arg-type]
+
+    thread = threading.Thread(target=listen, daemon=True)
+    thread.start()
+    daemon: subprocess.Popen[str] | None = None
+    killed_at: float | None = None
+    try:
+        with FirmwareSim(cfg, "realtime") as sim:
+            daemon = subprocess.Popen(
+                [sys.executable, "-m", "hilctl", "daemon", "--config", str(cfg_path)],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            _wait(lambda: _status(request, sock).get("state") == "idle", 60.0, "daemon idle")
+            reply = request(sock, {"cmd": "submit", "session": str(session)})
+            if not reply.get("ok"):
+                raise RuntimeError(f"submit refused: {reply}")
+
+            def under_force() -> bool:
+                stage = [s for _, n, s in seen[-50:] if n == "StageStatus"]
+                drive = [s for _, n, s in seen[-50:] if n == "DriveStatus"]
+                return bool(
+                    stage
+                    and drive
+                    and stage[-1]["DepthMm"] >= KILL_DEPTH_MM
+                    and abs(drive[-1]["ForceN"]) >= KILL_FORCE_N
+                    and drive[-1]["State"] == 1
+                )
+
+            _wait(under_force, 30.0, "the insertion under force")
+            os.kill(daemon.pid, signal.SIGKILL)
+            killed_at = time.monotonic()
+            daemon.wait(timeout=10)
+            time.sleep(observe_s)
+        fw = sim.report
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        listener.shutdown()
+        if daemon is not None and daemon.poll() is None:
+            daemon.kill()
+            daemon.wait(timeout=10)
+    after = [(t, n, s) for t, n, s in seen if killed_at is not None and t >= killed_at]
+    stage = [(t, s["DepthMm"]) for t, n, s in after if n == "StageStatus"]
+    drive = [(t, s) for t, n, s in after if n == "DriveStatus"]
+    depth_at_kill = stage[0][1] if stage else None
+    top = max((d for _, d in stage), default=math.nan)
+    rising = [t for t, d in stage if d >= top - 1e-9]
+    not_zero = [t for t, s in drive if abs(s["ForceN"]) > FORCE_ZERO_N]
+    faults = drive[-1][1]["Faults"] if drive else 0
+    if killed_at is None:  # unreachable: the wait above raises first
+        raise RuntimeError("the controller was not killed")
+    return {
+        "depth_at_kill_mm": depth_at_kill,
+        "depth_held_mm": top,
+        "force_at_kill_n": drive[0][1]["ForceN"] if drive else None,
+        "stage_stopped_ms": (rising[0] - killed_at) * 1e3 if rising else None,
+        "force_zero_ms": ((not_zero[-1] if not_zero else killed_at) - killed_at) * 1e3,
+        "frames_after_kill": len(after),
+        "latched_faults": [f.name for f in DriveFault if faults & f],
+        "firmware_sim_watchdog_trips": fw.get("watchdog_trips"),
+        "firmware_sim_heartbeat_trips": fw.get("heartbeat_trips"),
+        "firmware_sim_max_tick_late_ms": fw.get("max_tick_late_ms"),
+        "firmware_sim": json.loads(json.dumps(fw)),
+    }
+
+
+def _status(request: Any, sock: str) -> dict[str, Any]:
+    try:
+        return dict(request(sock, {"cmd": "status"}, timeout_s=1.0))
+    except Exception:
+        return {}
+
+
+def _wait(cond: Any, timeout_s: float, what: str) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(0.02)
+    raise RuntimeError(f"timed out waiting for {what}")

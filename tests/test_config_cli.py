@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -104,13 +105,16 @@ def test_human_readable_output(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_bench_model_json(capsys: pytest.CaptureFixture[str]) -> None:
+    t0 = time.perf_counter()
     assert main(["bench", "model", "--solves", "500", "--json"]) == 0
+    wall_us = (time.perf_counter() - t0) * 1e6
     out = json.loads(capsys.readouterr().out)
-    assert (
-        out["reverse_solve_us_p50"] > 0
-        and out["reverse_solve_us_p99"] >= out["reverse_solve_us_p50"]
-    )
-    assert out["insertion_ms_median"] > 0
+    assert out["solves"] == 500 and out["n_modes"] == 8 and out["insertion_depth_mm"] == 80.0
+    # Against a clock of its own: 500 timed solves and 21 insertions fit in the call's wall
+    # time (a bench that mis-scaled its units, or timed nothing, fails this).
+    assert 0 < out["reverse_solve_us_p50"] <= out["reverse_solve_us_p99"]
+    assert out["reverse_solve_us_p99"] <= out["reverse_solve_us_max"] < wall_us
+    assert 500 * out["reverse_solve_us_p50"] + 20e3 * out["insertion_ms_median"] < wall_us
 
 
 def test_empty_config_is_the_nominal_scenario(
@@ -124,10 +128,16 @@ def test_empty_config_is_the_nominal_scenario(
 
 
 def test_bench_controller_json(capsys: pytest.CaptureFixture[str]) -> None:
+    t0 = time.perf_counter()
     assert main(["bench", "controller", "--cycles", "2000", "--json"]) == 0
+    wall_us = (time.perf_counter() - t0) * 1e6
     out = json.loads(capsys.readouterr().out)
-    assert out["rl_apid_update_us_p99"] >= out["rl_apid_update_us_p50"] > 0
-    assert out["pid_update_us_p50"] > 0
+    assert out["cycles"] == 2000
+    for key in ("pid", "rl_apid"):
+        assert 0 < out[f"{key}_update_us_p50"] <= out[f"{key}_update_us_p99"]
+        assert out[f"{key}_update_us_max"] < wall_us
+    # 2000 timed updates of each controller fit in the call's wall time.
+    assert 2000 * (out["pid_update_us_p50"] + out["rl_apid_update_us_p50"]) < wall_us
 
 
 def test_unknown_controller_name_in_config(

@@ -6,10 +6,18 @@ data complete up to the stop. The figures table: ``python tools/fault_table.py``
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
 
-from hilctl.faultbench import AT_DEPTH_MM, SUITE, run_fault_retrying
+from hilctl.faultbench import (
+    AT_DEPTH_MM,
+    FORCE_ZERO_N,
+    SUITE,
+    run_controller_kill,
+    run_fault,
+    run_fault_retrying,
+)
 
 EXPECTED = {
     "can_loss": r"no drive status",
@@ -50,10 +58,30 @@ def test_fault_reaches_the_safe_state_quickly_with_the_data_kept(kind: str) -> N
 
 
 def test_temperature_step_is_compensated_not_a_stop() -> None:
-    for _ in range(6):  # the run must last to the end: repeated if a VM stall stopped it
-        r = run_fault_retrying("temperature_step")
-        if r["state"] == "done":
-            break
+    # One run, which must last to its end: the silence timeouts at 100-200 ms so that a
+    # stall of this VM does not stop it (it would, rightly, at the defaults).
+    r = run_fault("temperature_step", tolerant=True)
     assert r["injected"] and r["state"] == "done", r
     # 15 K is 150 pm of common mode on every grating: the curvature decoder removes it.
     assert abs(r["tip_estimate_final_mm"] - r["true_tip_final_mm"]) < 0.1, r
+
+
+def test_sigkill_of_the_controller_mid_insertion_the_end_effector_stops_itself(
+    tmp_path: Path,
+) -> None:
+    """The daemon SIGKILLed mid-insertion under force: on the bus, the stage's depth stops
+    rising within 100 ms and the drive's force is within 0.2 N of zero within 600 ms,
+    with the command-timeout (and later heartbeat) fault latched. docs/faults.md has the
+    figures (python tools/fault_table.py)."""
+    r = run_controller_kill(tmp_path)
+    print(
+        f"SIGKILL of hilctl: stage stopped after {r['stage_stopped_ms']:.1f} ms, force within "
+        f"{FORCE_ZERO_N} N of zero after {r['force_zero_ms']:.1f} ms ({r['force_at_kill_n']} N "
+        f"at the kill)"
+    )
+    assert abs(r["force_at_kill_n"]) >= 0.5  # under force: the zero is a change
+    assert r["frames_after_kill"] > 1000  # the end effector reported throughout
+    assert r["stage_stopped_ms"] is not None and r["stage_stopped_ms"] <= 100.0, r
+    assert r["force_zero_ms"] <= 600.0, r
+    assert r["depth_held_mm"] - r["depth_at_kill_mm"] < 0.5
+    assert "COMM_TIMEOUT" in r["latched_faults"], r

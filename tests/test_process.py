@@ -19,7 +19,7 @@ from hilctl.can_protocol import Codec, DriveFault
 from hilctl.config import CanConfig, load_config
 from hilctl.errors import ConfigError
 from hilctl.fwsim_process import wait_ready
-from hilctl.simulate import simulate
+from hilctl.simulate import simulate, with_overrides
 
 
 def _free_tcp_port() -> int:
@@ -152,11 +152,18 @@ def test_drive_watchdog_fires_across_processes(
 
 
 def test_lockstep_insertion_over_udp_multicast(udp_config: Path) -> None:
-    out = simulate(load_config(udp_config), "rl-apid", seed=2)
+    cfg = load_config(udp_config)
+    out = simulate(cfg, "rl-apid", seed=2)
     assert out["state"] == "done" and out["faults"] == []
     assert out["cycles"] == 600 and len(out["seed_errors_mm"]) == 2
     assert out["firmware_sim"]["rx"]["bad_crc"] == 0
-    assert abs(out["tip_deflection_final_mm"]) < 1.0
+    # firmware_sim in its own process, over the bus and its Hyperion stream, gives what the
+    # same plant gives in this process: bit for bit, the lockstep contract.
+    alone = simulate(with_overrides(cfg, can={"interface": "virtual"}), "rl-apid", seed=2)
+    for key in ("tip_deflection_final_mm", "seed_errors_mm", "tip_estimate_final_mm",
+                "force_overshoot_pct", "command_total_variation", "cycles"):  # fmt: skip
+        assert out[key] == alone[key], key
+    assert out["tip_deflection_final_mm"] != 0.0
 
 
 def test_udp_multicast_refuses_groups_that_leave_the_host() -> None:
