@@ -8,7 +8,12 @@ client is dropped when it
 * sends a line longer than ``max_request_bytes`` (the line is not read to its end),
 * lets more than ``max_reply_bytes`` of replies pile up unread,
 * sends part of a line and nothing more for ``client_timeout_s``, or
-* connects while ``max_clients`` are connected already (closed at once).
+* is the longest idle of ``max_clients`` connections when another one arrives (a crowd of
+  idle connections evicts itself, not a client with a request under way; a new connection
+  is refused only when none is idle).
+
+A new connection's request is read as it is accepted, so that a client that connects and
+asks at once is answered even while a crowd of connections churns.
 
 Limits are per connection, so one misbehaving client cannot hold another's reply back, and
 nothing here waits on a client. The socket file is created 0660; :meth:`close` unlinks the
@@ -45,7 +50,11 @@ class _Client:
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.since = time.monotonic()
+        self.active = self.since  # the last request or reply
         self.closing = False  # drop once the output is flushed
+
+    def idle(self) -> bool:
+        return not self.inbuf and not self.outbuf and not self.closing
 
 
 class ControlServer:
@@ -176,14 +185,19 @@ class ControlServer:
                 return
             conn.setblocking(False)
             if len(self._clients) >= self.max_clients:
+                idle = [c for c in self._clients.values() if c.idle()]
+                if not idle:
+                    self.dropped += 1
+                    with contextlib.suppress(OSError):
+                        conn.send(_line({"ok": False, "error": "too many connections"}))
+                    conn.close()
+                    continue
                 self.dropped += 1
-                with contextlib.suppress(OSError):
-                    conn.send(_line({"ok": False, "error": "too many connections"}))
-                conn.close()
-                continue
+                self._drop(min(idle, key=lambda c: c.active))
             c = _Client(conn)
             self._clients[conn.fileno()] = c
             self._sel.register(conn, selectors.EVENT_READ, c)
+            self._read(c)  # a request sent with the connect is answered now
 
     def _read(self, c: _Client) -> None:
         try:
@@ -203,6 +217,7 @@ class ControlServer:
             line, _, rest = bytes(c.inbuf).partition(b"\n")
             c.inbuf = bytearray(rest)
             c.since = time.monotonic()
+            c.active = time.monotonic()
             try:
                 reply = self.handler(line)
             except Exception as err:  # a bug in a request's handling: that request fails
@@ -272,8 +287,26 @@ def _refuse_if_live(path: Path) -> None:
     raise HilctlError(f"{path}: another hilctl daemon is listening there")
 
 
+#: A connection refused for the client limit is tried again this often, this far apart (s).
+BUSY_RETRIES, BUSY_BACKOFF_S = 10, 0.1
+
+
 def request(socket_path: str, obj: dict[str, Any], timeout_s: float = 5.0) -> dict[str, Any]:
-    """Send one request to a daemon and return its reply; HilctlError if there is none."""
+    """Send one request to a daemon and return its reply; HilctlError if there is none. A
+    connection turned away because the daemon has its ``MAX_CLIENTS`` is tried again, up to
+    ``BUSY_RETRIES`` times."""
+    for _ in range(BUSY_RETRIES):
+        try:
+            reply = _request_once(socket_path, obj, timeout_s)
+        except (BrokenPipeError, ConnectionResetError):
+            reply = {"ok": False, "error": "too many connections"}
+        if reply.get("error") != "too many connections":
+            return reply
+        time.sleep(BUSY_BACKOFF_S)
+    raise HilctlError(f"{socket_path}: the daemon has too many connections; try again")
+
+
+def _request_once(socket_path: str, obj: dict[str, Any], timeout_s: float) -> dict[str, Any]:
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     sock.settimeout(timeout_s)
     try:
@@ -291,6 +324,8 @@ def request(socket_path: str, obj: dict[str, Any], timeout_s: float = 5.0) -> di
         raise HilctlError(
             f"{socket_path}: permission denied (the socket is 0660: join the daemon's group)"
         ) from None
+    except (BrokenPipeError, ConnectionResetError):
+        raise  # turned away (the client limit): request() tries again
     except TimeoutError:
         raise HilctlError(
             f"{socket_path}: the daemon did not answer within {timeout_s:g} s"

@@ -490,26 +490,31 @@ def test_control_socket_abuse_is_dropped_and_the_daemon_answers_on(lab: dict) ->
     big.settimeout(10.0)
     with pytest.raises(OSError):  # EPIPE / ECONNRESET once the daemon has dropped it
         big.sendall(b"x" * 10_000_000)
-    # More connections than the limit (16): the extra ones are refused and closed.
+    # More connections than the limit (16), all idle: the crowd evicts its own oldest, and
+    # a client that asks at once is answered meanwhile.
     crowd = []
     for _ in range(40):
         c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         c.connect(sock)
         crowd.append(c)
+    assert _timed_status(sock) < 1.0
     time.sleep(0.5)
-    refused = 0
+    closed = 0
     for c in crowd:
         c.settimeout(0.2)
-        with contextlib.suppress(TimeoutError, OSError):
-            if b"too many connections" in c.recv(4096):
-                refused += 1
-    assert refused >= 40 - 16, refused
+        with contextlib.suppress(TimeoutError):
+            try:
+                data = c.recv(4096)
+            except ConnectionResetError:
+                data = b""
+            closed += data == b"" or b"too many connections" in data
+    assert closed >= 40 - 16 - 1, closed  # at most the limit stays (the status took one)
     for c in crowd:
         c.close()
     time.sleep(0.3)
     assert _timed_status(sock) < 1.0  # answered after all of it
     status = request(sock, {"cmd": "status"})
-    assert status["control_socket"]["dropped"] >= 2 + refused, status["control_socket"]
+    assert status["control_socket"]["dropped"] >= 2 + closed, status["control_socket"]
     # The deaf client was dropped: it finds the end of the stream (or a reset: the daemon
     # closed it with requests unread), not 4000 replies.
     deaf.settimeout(5.0)
