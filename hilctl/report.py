@@ -234,7 +234,8 @@ def write_report(root: str | Path) -> Path:
         ylabel="tip − plan (mm)",
         title="Tip tracking error, mean ± SE (cf. paper Fig 16)",
     )
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # no complete run: nothing to label
+        ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     figs.append(_save(fig, root / "fig16_tracking_error.png", plt))

@@ -375,6 +375,14 @@ def _one_run(
         result = runner(cfg, group.controller, seed, plan, writer, keep)
     except KeyboardInterrupt:
         interrupted = True
+    except HilctlError:
+        raise  # not ready, a device refused: the session says so
+    except Exception as err:  # a bug outside the loop's own guards: this run ends safely
+        reason = f"internal error: {type(err).__name__}: {err}"
+        loop = keep.get("loop")
+        if loop is not None:
+            loop.internal_error("session runner", err)  # logged, and stopped if it was not
+        result = {"state": "safe_stop", "stop_reason": reason, "faults": [reason]}
     finally:
         writer.stop()
         loop = keep.get("loop")

@@ -168,3 +168,101 @@ def test_a_nan_command_is_refused_by_the_encoder_and_stops_safely(
     assert out["state"] == "safe_stop"
     assert out["stop_reason"].startswith("internal error: EncodeError:"), out
     assert _last(trace, "DriveCommand")["Enable"] == 0
+
+
+def test_a_runner_that_raises_ends_its_run_recorded_and_the_session(tmp_path: Path) -> None:
+    """An exception out of a run (outside the loop's own guards) is that run's internal
+    error: meta.json and INCOMPLETE say so, the report is written, the session ends."""
+    from hilctl.session import create_session_dir, run_prepared
+
+    session_file = tmp_path / "s.toml"
+    scenario = tmp_path / "c.toml"
+    scenario.write_text(
+        "[insertion]\ndepth_mm = 6.0\n[seeds]\ndepths_mm = [3.0, 6.0]\n"
+        "[plan]\nforce_stop_depth_mm = 5.0\n",
+        encoding="utf-8",
+    )
+    session_file.write_text(
+        '[session]\nname = "x"\nconfig = "c.toml"\nrepetitions = 2\n'
+        '[[groups]]\nname = "RL"\ncontroller = "rl-apid"\n',
+        encoding="utf-8",
+    )
+    session, cfg, root = create_session_dir(session_file, tmp_path / "out")
+
+    def runner(cfg: Any, controller: str, seed: int, plan: Any, trace: Any, keep: Any) -> Any:
+        simulate(cfg, controller, seed, plan, can_trace=trace, keep=keep)
+        raise RuntimeError("injected after the run")
+
+    assert run_prepared(session, cfg, root, runner) is False
+    run = root / "rl-01"
+    assert "internal error: RuntimeError: injected after the run" in (run / "INCOMPLETE").read_text(
+        encoding="utf-8"
+    )
+    import json
+
+    meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
+    assert meta["complete"] is False and meta["rows"] > 0
+    assert not (root / "rl-02").exists()  # the session ended there
+    assert (root / "report.md").exists()
+
+
+def test_the_daemon_survives_an_internal_error_in_a_session(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import hilctl.session
+    from hilctl.daemon import Daemon
+    from hilctl.session import create_session_dir
+
+    cfg_path = tmp_path / "d.toml"
+    cfg_path.write_text(f'[daemon]\nsocket_path = "{tmp_path}/d.sock"\n', encoding="utf-8")
+    (tmp_path / "s.toml").write_text(
+        '[session]\nname = "x"\nconfig = "d.toml"\nrepetitions = 1\n'
+        '[[groups]]\nname = "RL"\ncontroller = "rl-apid"\n',
+        encoding="utf-8",
+    )
+    daemon = Daemon(cfg_path)
+    daemon.state = "idle"
+    daemon._pending = create_session_dir(tmp_path / "s.toml", tmp_path / "out")
+
+    def broken(*args: Any, **kwargs: Any) -> bool:
+        raise ZeroDivisionError("injected into the session")
+
+    monkeypatch.setattr(hilctl.session, "run_prepared", broken)
+    daemon._run_pending()
+    result = daemon.last_session["result"]
+    assert result == "failed: internal error: ZeroDivisionError: injected into the session"
+    assert daemon.state in ("idle", "waiting") and daemon._pending is None
+
+
+def test_an_exception_from_the_poll_of_a_realtime_run_is_a_safe_stop() -> None:
+    """The daemon's poll inside a real-time run, against firmware_sim in its own process."""
+    from hilctl.bus import make_bus
+    from hilctl.demodulators import make_demodulator
+    from hilctl.faultbench import fault_config
+    from hilctl.fwsim_process import FirmwareSim
+    from hilctl.realtime import run_insertion
+    from hilctl.simulate import nominal_plan
+
+    cfg = fault_config("sigkill", tolerant=True)  # no fault injected at firmware_sim
+    calls = {"n": 0}
+
+    def poll() -> None:
+        calls["n"] += 1
+        if calls["n"] == 30:  # ~0.3 s into the run
+            raise RuntimeError("injected into poll")
+
+    trace = _Trace()
+    with FirmwareSim(cfg, "realtime") as sim:
+        bus = make_bus(cfg.can)
+        demod = make_demodulator(cfg)
+        demod.open()
+        try:
+            out = run_insertion(
+                cfg, bus, demod, "rl-apid", nominal_plan(cfg), poll=poll,
+                trace=trace.on_message_received,
+            )  # fmt: skip
+        finally:
+            demod.close()
+            bus.shutdown()
+    _check_safe_state(out, trace, "poll")
+    assert sim.report["enabled"] is False and sim.report["estops"] == 1
