@@ -515,6 +515,7 @@ class Daemon:
                 codec=self.codec,
             )
         finally:
+            self.codec.on_fault = None  # the run's loop reported its CAN faults; it is over
             self.sel.register(self.bus.fileno(), selectors.EVENT_READ, "bus")
             if self.demod is not None and self.demod.fileno() >= 0:
                 self.sel.register(self.demod.fileno(), selectors.EVENT_READ, "demod")
