@@ -107,6 +107,16 @@ def _start_sim(cfg: Path) -> subprocess.Popen[str]:
     return proc
 
 
+def _lab_up(lab: dict, cfg: Path) -> tuple[subprocess.Popen[str], subprocess.Popen[str]]:  # type: ignore[type-arg]
+    """firmware_sim in real time, then the daemon, both on ``cfg``; once the daemon is idle."""
+    sim = _start_sim(cfg)
+    lab["procs"].append(sim)
+    daemon = _start_daemon(cfg)
+    lab["procs"].append(daemon)
+    _wait_state(lab["sock"], "idle", 60.0)
+    return sim, daemon
+
+
 def _wait_state(sock: str, state: str, timeout_s: float) -> dict:  # type: ignore[type-arg]
     end = time.monotonic() + timeout_s
     last: dict = {}  # type: ignore[type-arg]
@@ -257,11 +267,7 @@ def test_lockstep_session_through_the_daemon_and_sighup_reload(lab: dict) -> Non
 
 def test_sigterm_mid_insertion_stops_safely_and_keeps_the_recording(lab: dict) -> None:  # type: ignore[type-arg]
     cfg = _write_config(lab["tmp"], depth_mm=8.0, speed_mm_s=1.0, stall_tolerant=True)
-    sim = _start_sim(cfg)
-    lab["procs"].append(sim)
-    daemon = _start_daemon(cfg)
-    lab["procs"].append(daemon)
-    _wait_state(lab["sock"], "idle", 60.0)
+    sim, daemon = _lab_up(lab, cfg)
     reply = request(lab["sock"], {"cmd": "submit", "session": str(_session(lab["tmp"], cfg))})
     assert reply["ok"], reply
     run = Path(reply["dir"]) / "rl-apid-01"
@@ -374,11 +380,7 @@ def test_a_realtime_session_completes_with_its_report_and_the_daemon_goes_on(lab
     a latched end effector is refused until the operator's fault reset; the next session
     is taken; SIGTERM exits 0."""
     cfg = _write_config(lab["tmp"], depth_mm=4.0, speed_mm_s=2.0, stall_tolerant=True)
-    sim = _start_sim(cfg)
-    lab["procs"].append(sim)
-    daemon = _start_daemon(cfg)
-    lab["procs"].append(daemon)
-    _wait_state(lab["sock"], "idle", 60.0)
+    sim, daemon = _lab_up(lab, cfg)
     session = _session(lab["tmp"], cfg)
     reply = request(lab["sock"], {"cmd": "submit", "session": str(session)})
     assert reply["ok"], reply

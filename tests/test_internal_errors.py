@@ -15,22 +15,15 @@ import pytest
 
 import hilctl.loop as loop_module
 from hilctl.can_protocol import Codec
-from hilctl.config import load_config
+from hilctl.config import HilctlConfig
 from hilctl.core.fbg import TipEstimator
 from hilctl.core.identify import TissueIdentifier
 from hilctl.core.needle import RitzModel
 from hilctl.core.rl_apid import RlApid
 from hilctl.loop import ControlLoop, Recorder
-from hilctl.simulate import simulate, with_overrides
+from hilctl.simulate import simulate
 
-NOMINAL = Path(__file__).resolve().parents[1] / "config" / "nominal.toml"
-#: 6 mm at 5 mm/s: 1 200 cycles; a replan (with identification) at 2 and 4 mm.
-CFG = with_overrides(
-    load_config(NOMINAL),
-    insertion={"depth_mm": 6.0},
-    seeds={"depths_mm": [3.0, 6.0]},
-    plan={"force_stop_depth_mm": 5.0},
-)
+#: The runs are conftest's short_cfg: 6 mm, 1 200 cycles, replans at 2 and 4 mm.
 #: Calls of the patched function after activation before it raises (~0.3 s into the run).
 AFTER_CALLS = 300
 
@@ -121,6 +114,7 @@ def _check_safe_state(out: dict[str, Any], trace: _Trace, what: str) -> None:
 
 @pytest.mark.parametrize("part", sorted(PARTS))
 def test_an_exception_in_each_part_is_a_safe_stop(
+    short_cfg: HilctlConfig,
     part: str,
     armed: dict[str, Any],
     monkeypatch: pytest.MonkeyPatch,
@@ -131,14 +125,14 @@ def test_an_exception_in_each_part_is_a_safe_stop(
     trace = _Trace()
     keep: dict[str, Any] = {}
     with caplog.at_level(logging.ERROR, logger="hilctl.loop"):
-        out = simulate(CFG, "rl-apid", seed=0, can_trace=trace, keep=keep)
+        out = simulate(short_cfg, "rl-apid", seed=0, can_trace=trace, keep=keep)
     _check_safe_state(out, trace, name)
     logged = "\n".join(r.getMessage() for r in caplog.records)
     assert "Traceback" in logged and f"injected into {name}" in logged
     assert keep["loop"].recorder.n == out["cycles"]
 
 
-def test_an_exception_from_the_poll_inside_a_run_is_a_safe_stop() -> None:
+def test_an_exception_from_the_poll_inside_a_run_is_a_safe_stop(short_cfg: HilctlConfig) -> None:
     calls = {"n": 0}
 
     def poll() -> None:
@@ -147,12 +141,12 @@ def test_an_exception_from_the_poll_inside_a_run_is_a_safe_stop() -> None:
             raise RuntimeError("injected into poll")
 
     trace = _Trace()
-    out = simulate(CFG, "rl-apid", seed=0, can_trace=trace, poll=poll)
+    out = simulate(short_cfg, "rl-apid", seed=0, can_trace=trace, poll=poll)
     _check_safe_state(out, trace, "poll")
 
 
 def test_a_nan_command_is_refused_by_the_encoder_and_stops_safely(
-    armed: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+    short_cfg: HilctlConfig, armed: dict[str, Any], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Not an injected raise: the controller returns NaN, which the DBC cannot carry."""
     update = RlApid.update
@@ -164,7 +158,7 @@ def test_a_nan_command_is_refused_by_the_encoder_and_stops_safely(
 
     monkeypatch.setattr(RlApid, "update", nan_after)
     trace = _Trace()
-    out = simulate(CFG, "rl-apid", seed=0, can_trace=trace)
+    out = simulate(short_cfg, "rl-apid", seed=0, can_trace=trace)
     assert out["state"] == "safe_stop"
     assert out["stop_reason"].startswith("internal error: EncodeError:"), out
     assert _last(trace, "DriveCommand")["Enable"] == 0

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterator
-from pathlib import Path
 from typing import ClassVar
 
 import can
@@ -18,21 +17,14 @@ from hypothesis import strategies as st
 from firmware_sim.node import SimNode
 from firmware_sim.plant import EndEffectorPlant
 from hilctl.can_protocol import DATA_IDS, Codec, profile2_crc
-from hilctl.config import load_config
+from hilctl.config import HilctlConfig
 from hilctl.controllers import make_controller
 from hilctl.core.frames import WavelengthFrame
 from hilctl.daemon import EndEffectorView
 from hilctl.lockstep_bus import lockstep_pair
 from hilctl.loop import ControlLoop, LoopState
-from hilctl.simulate import nominal_plan, plant_params, with_overrides
+from hilctl.simulate import nominal_plan, plant_params
 
-NOMINAL = Path(__file__).resolve().parents[1] / "config" / "nominal.toml"
-CFG = with_overrides(
-    load_config(NOMINAL),
-    insertion={"depth_mm": 6.0},
-    seeds={"depths_mm": [3.0, 6.0]},
-    plan={"force_stop_depth_mm": 5.0},
-)
 HILCTL_CONSUMES = ("DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop")
 FWSIM_CONSUMES = ("DriveCommand", "StageCommand", "EmergencyStop", "Sync", "HeartbeatHilctl")
 
@@ -53,11 +45,11 @@ class _Loop:
     buses: ClassVar[list[can.BusABC]] = []
 
     @classmethod
-    def get(cls) -> ControlLoop:
+    def get(cls, cfg: HilctlConfig) -> ControlLoop:
         if cls.loop is None or cls.loop.state != LoopState.ACTIVE:
             bus, other = lockstep_pair()
             cls.buses += [bus, other]
-            loop = ControlLoop(CFG, bus, make_controller(CFG, "rl-apid"), nominal_plan(CFG))
+            loop = ControlLoop(cfg, bus, make_controller(cfg, "rl-apid"), nominal_plan(cfg))
             loop.configure()
             loop.activate()
             cls.loop = loop
@@ -81,8 +73,10 @@ def _counted(codec: Codec) -> tuple[int, int]:
 @example(name="StageStatus", body=bytes([0xF0, 0, 0, 0, 0, 0, 0]))
 @settings(max_examples=400, deadline=None)
 @given(name=st.sampled_from(HILCTL_CONSUMES), body=st.binary(min_size=7, max_size=7))
-def test_hilctl_uses_or_counts_every_valid_crc_frame(name: str, body: bytes) -> None:
-    loop = _Loop.get()
+def test_hilctl_uses_or_counts_every_valid_crc_frame(
+    short_cfg: HilctlConfig, name: str, body: bytes
+) -> None:
+    loop = _Loop.get(short_cfg)
     frame = _protected(loop.codec, name, body)
     before = _counted(loop.codec)
     loop.handle_frame(frame)
@@ -99,10 +93,10 @@ def test_hilctl_uses_or_counts_every_valid_crc_frame(name: str, body: bytes) -> 
 
 
 @pytest.fixture(scope="module")
-def node() -> Iterator[SimNode]:
+def node(short_cfg: HilctlConfig) -> Iterator[SimNode]:
     ctl_bus, sim_bus = lockstep_pair()
     frames: deque[WavelengthFrame] = deque()
-    plant = EndEffectorPlant(plant_params(CFG), CFG.fbg.layout(), seed=1)
+    plant = EndEffectorPlant(plant_params(short_cfg), short_cfg.fbg.layout(), seed=1)
     node = SimNode(sim_bus, plant, frames.append, lockstep=True)
     yield node
     node.close()
