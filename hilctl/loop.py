@@ -33,7 +33,6 @@ from dataclasses import dataclass, field
 
 import can
 import numpy as np
-from scipy.optimize import lsq_linear
 
 from hilctl.can_protocol import Codec, DriveFault, DriveState, EstopReason, signal_limits
 from hilctl.config import HilctlConfig
@@ -43,17 +42,10 @@ from hilctl.core.identify import TissueEstimate, TissueIdentifier
 from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from
 from hilctl.core.pid import ForceController
 from hilctl.core.planner import Plan
+from hilctl.core.replan import goal_weights, segment_edges, segment_forces
 from hilctl.core.reverse import RemovalRules, ReverseModel
 from hilctl.core.rl_apid import RlApid
-
-
-def _segment_edges(depth_mm: float, stop_mm: float, segment_mm: float) -> list[float]:
-    """From ``depth_mm`` to d_l2 at the multiples of ``segment_mm``; a first piece shorter
-    than half a segment joins the next, so that the force applied now has room."""
-    inner = np.arange(segment_mm, stop_mm, segment_mm)
-    inner = inner[inner > depth_mm + 0.5 * segment_mm]
-    return [depth_mm, *(float(x) for x in inner), stop_mm]
-
+from hilctl.core.supervisor import Inputs, Limits, Supervision, next_state
 
 _CONSUMED = frozenset({"DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop"})
 #: EmergencyStop.Source of this controller.
@@ -134,6 +126,14 @@ class ControlLoop:
         self.trace: Callable[[can.Message], None] | None = None
         self._depth_limits = signal_limits("StageCommand", "TargetDepthMm")
         self._part = ""  # the part of the cycle running now, for an internal error's log
+        self.limits = Limits(
+            status_timeout_ms=cfg.can.status_timeout_ms,
+            status_timeout_ticks=cfg.can.status_timeout_ms * cfg.drive.tick_hz / 1000.0,
+            fbg_silence_cycles=cfg.loop.fbg_silence_cycles,
+            bad_frames_to_stop=cfg.loop.fbg_bad_frames_to_stop,
+            depth_limit_mm=cfg.insertion.depth_mm + cfg.loop.depth_margin_mm,
+            force_limit_n=cfg.plan.max_force_n + cfg.loop.force_margin_n,
+        )
         # The run's state, here rather than in configure, so that a failed configure still
         # leaves a loop whose figures can be read.
         rate = cfg.drive.tick_hz
@@ -346,13 +346,13 @@ class ControlLoop:
             self.internal_error("supervisor", err)
 
     def _supervise(self) -> None:
-        timeout_ticks = self.cfg.can.status_timeout_ms * self.cfg.drive.tick_hz / 1000.0
-        if self.ticks - self._last_status_tick > timeout_ticks:
-            self.safe_stop(f"no drive status for {self.cfg.can.status_timeout_ms:g} ms")
-        elif self.ticks - self._last_frame_tick > self.cfg.loop.fbg_silence_cycles:
-            self.safe_stop(f"no FBG frame for {self.cfg.loop.fbg_silence_cycles} cycles")
-        elif self.drive_state == DriveState.FAULT:
-            self.safe_stop(f"drive fault {DriveFault(self.drive_faults)!r}")
+        fault = f"{DriveFault(self.drive_faults)!r}" if self.drive_state == DriveState.FAULT else ""
+        inputs = Inputs(
+            "tick", self.ticks - self._last_status_tick, self.ticks - self._last_frame_tick, fault
+        )
+        _, reason = next_state(Supervision.RUNNING, inputs, self.limits)
+        if reason:
+            self.safe_stop(reason)
 
     def on_fbg(self, frame: WavelengthFrame) -> None:
         """One control cycle (never raises: a failure of any part is a safe stop)."""
@@ -371,18 +371,23 @@ class ControlLoop:
         if why:
             self.counters["fbg_bad"] += 1
             self._bad_frames_in_row += 1
-            if self._bad_frames_in_row >= self.cfg.loop.fbg_bad_frames_to_stop:
-                self.safe_stop(f"FBG frame {frame.sequence}: {why}")
-            return
-        self._bad_frames_in_row = 0
+        else:
+            self._bad_frames_in_row = 0
         cfg = self.cfg
         d = self.depth_mm
-        if d > cfg.insertion.depth_mm + cfg.loop.depth_margin_mm:
-            self.safe_stop(f"depth {d:.2f} mm beyond the limit")
-            return
-        if abs(self.force_n) > cfg.plan.max_force_n + cfg.loop.force_margin_n:
-            self.safe_stop(f"measured force {self.force_n:+.2f} N beyond the limit")
-            return
+        inputs = Inputs(
+            "frame",
+            frame_fault=why,
+            frame_sequence=frame.sequence,
+            bad_frames_in_row=self._bad_frames_in_row,
+            depth_mm=d,
+            force_n=self.force_n,
+        )
+        _, reason = next_state(Supervision.RUNNING, inputs, self.limits)
+        if reason:
+            self.safe_stop(reason)
+        if reason or why:
+            return  # a bad frame is no control input, stop or not
         self._part = "estimator"
         kx = self.decoder.curvature_x(frame.wavelengths_nm)
         tip = self.estimator.tip_x(self.l0 + d, kx, self.force_n)
@@ -513,33 +518,29 @@ class ControlLoop:
         step = lp.replan_step_mm
         base = insert_from(model, cut, d, final, step, ForceProfile(0.0, d, stop), goals)
         yield
-        edges = _segment_edges(d, stop, lp.replan_segment_mm)
+        edges = segment_edges(d, stop, lp.replan_segment_mm)
         slopes = np.empty((goals.size, len(edges) - 1))
         for j, (a, b) in enumerate(itertools.pairwise(edges)):
             slopes[:, j] = insert_from(model, cut, d, final, step, ForceProfile(1.0, a, b), goals)
             slopes[:, j] -= base
             yield
-        if not (np.isfinite(base).all() and np.isfinite(slopes).all()):
+        try:
+            forces = segment_forces(
+                base,
+                slopes,
+                goal_weights(goals, final, lp.final_tip_weight),
+                cfg.seeds.lateral_mm,
+                lp.replan_regularization_mm2_per_n2,
+                lp.replan_smoothing_mm2_per_n2,
+                self._replan_force,
+                lp.replan_force_fraction * cfg.plan.max_force_n,
+            )
+        except ValueError:
             # A model that has failed (a singular system): no force, as the removal rule
             # does for a non-finite F*.
             self.counters["removed"] += 1
             self._replan_force = 0.0
             return
-        m = slopes.shape[1]
-        lateral = cfg.seeds.lateral_mm
-        weight = np.where(goals >= final - 1e-9, np.sqrt(lp.final_tip_weight), 1.0)
-        # Rows: the weighted goals; Tikhonov (late in the insertion a force before d_l2
-        # hardly moves the final tip, and unregularised the solution flips between ±limit);
-        # smoothness between segments and against the force applied now.
-        lam = math.sqrt(lp.replan_regularization_mm2_per_n2)
-        mu = math.sqrt(lp.replan_smoothing_mm2_per_n2)
-        diff = mu * (np.eye(m) - np.eye(m, k=-1))
-        a_mat = np.vstack([weight[:, None] * slopes, lam * np.eye(m), diff])
-        rhs = np.concatenate(
-            [-weight * (base - lateral), np.zeros(m), [mu * self._replan_force], np.zeros(m - 1)]
-        )
-        limit = lp.replan_force_fraction * cfg.plan.max_force_n
-        forces = lsq_linear(a_mat, rhs, bounds=(-limit, limit), method="bvls").x
         self._replan_force = float(forces[0])
 
     def _send(self, name: str, signals: dict[str, float]) -> None:

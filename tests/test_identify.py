@@ -13,7 +13,6 @@ from hilctl.config import load_config
 from hilctl.core.identify import IdentifySettings, TissueIdentifier
 from hilctl.core.needle import CutPath, NeedleParams, RitzModel
 from hilctl.errors import ConfigError
-from hilctl.loop import _segment_edges
 from hilctl.simulate import simulate, with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -105,14 +104,6 @@ def test_stiffness_grid_must_increase(tmp_path: Path) -> None:
     bad.write_text("[identify]\nstiffness_factors = [1.0, 0.8]\n", encoding="utf-8")
     with pytest.raises(ConfigError, match=r"identify\.stiffness_factors"):
         load_config(bad)
-
-
-def test_segment_edges() -> None:
-    assert _segment_edges(0.0, 60.0, 5.0) == [0.0, *range(5, 60, 5), 60.0]
-    # A first piece shorter than half a segment joins the next one.
-    assert _segment_edges(52.6, 60.0, 5.0) == [52.6, 60.0]
-    assert _segment_edges(51.0, 60.0, 5.0) == [51.0, 55.0, 60.0]
-    assert _segment_edges(58.0, 60.0, 10.0) == [58.0, 60.0]
 
 
 def test_the_force_reference_slews_and_the_removal_acts_at_once() -> None:

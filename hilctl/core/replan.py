@@ -1,0 +1,91 @@
+"""The replan's optimiser (spec §8: replan the rest of the path from the measured state):
+pure numerics, no model runs and no I/O.
+
+The loop (:mod:`hilctl.loop`) runs the model once without force and once per force segment
+from the measured state; the tip at the goals (the remaining seeds and the final depth) is
+affine in the segment forces F::
+
+    tip(F) = base + S F        (base: no force; S[:, j]: the tip per newton on segment j)
+
+and :func:`segment_forces` picks F, within ±limit, minimising
+
+    Σ_g w_g² (tip_g(F) − τ)²  +  λ² ‖F‖²  +  μ² (Σ_j (F_j − F_{j−1})² + (F_0 − F_now)²)
+
+with w_g = √final_tip_weight at the final depth and 1 at a seed: a small bounded linear
+least squares (``scipy.optimize.lsq_linear``, BVLS). λ keeps the forces finite where the
+final tip hardly answers a force before d_l2 (late in the insertion); μ smooths the steps
+between segments and from the force applied now.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import lsq_linear
+
+FloatArray = NDArray[np.float64]
+
+
+def segment_edges(depth_mm: float, stop_mm: float, segment_mm: float) -> list[float]:
+    """From ``depth_mm`` to d_l2 at the multiples of ``segment_mm``; a first piece shorter
+    than half a segment joins the next, so that the force applied now has room."""
+    inner = np.arange(segment_mm, stop_mm, segment_mm)
+    inner = inner[inner > depth_mm + 0.5 * segment_mm]
+    return [depth_mm, *(float(x) for x in inner), stop_mm]
+
+
+def goal_weights(goals_mm: FloatArray, final_mm: float, final_tip_weight: float) -> FloatArray:
+    """w_g: √final_tip_weight for the goal at the final depth, 1 for a seed."""
+    return np.where(goals_mm >= final_mm - 1e-9, np.sqrt(final_tip_weight), 1.0)
+
+
+def least_squares_system(
+    base_mm: FloatArray,
+    slopes_mm_per_n: FloatArray,
+    weights: FloatArray,
+    target_mm: float,
+    regularization_mm2_per_n2: float,
+    smoothing_mm2_per_n2: float,
+    force_now_n: float,
+) -> tuple[FloatArray, FloatArray]:
+    """(A, b) of the objective above as ‖A F − b‖²: rows for the weighted goals, the
+    Tikhonov term, the step from the force now, and the steps between segments."""
+    m = slopes_mm_per_n.shape[1]
+    lam = math.sqrt(regularization_mm2_per_n2)
+    mu = math.sqrt(smoothing_mm2_per_n2)
+    diff = mu * (np.eye(m) - np.eye(m, k=-1))
+    a_mat = np.vstack([weights[:, None] * slopes_mm_per_n, lam * np.eye(m), diff])
+    rhs = np.concatenate(
+        [-weights * (base_mm - target_mm), np.zeros(m), [mu * force_now_n], np.zeros(m - 1)]
+    )
+    return a_mat, rhs
+
+
+def segment_forces(
+    base_mm: FloatArray,
+    slopes_mm_per_n: FloatArray,
+    weights: FloatArray,
+    target_mm: float,
+    regularization_mm2_per_n2: float,
+    smoothing_mm2_per_n2: float,
+    force_now_n: float,
+    limit_n: float,
+) -> FloatArray:
+    """The segment forces (N) minimising the objective within ±``limit_n``.
+
+    ``base_mm`` (G,) and ``slopes_mm_per_n`` (G, M) from the model runs; ``weights`` (G,).
+    Raises ValueError for non-finite inputs (the caller removes the force instead)."""
+    if not (np.isfinite(base_mm).all() and np.isfinite(slopes_mm_per_n).all()):
+        raise ValueError("model runs are not finite")
+    a_mat, rhs = least_squares_system(
+        base_mm,
+        slopes_mm_per_n,
+        weights,
+        target_mm,
+        regularization_mm2_per_n2,
+        smoothing_mm2_per_n2,
+        force_now_n,
+    )
+    return np.asarray(lsq_linear(a_mat, rhs, bounds=(-limit_n, limit_n), method="bvls").x)

@@ -1,0 +1,72 @@
+"""The replan's optimiser (hilctl/core/replan.py), tier (a): against closed forms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hilctl.core.replan import goal_weights, least_squares_system, segment_edges, segment_forces
+
+
+def test_segment_edges() -> None:
+    assert segment_edges(0.0, 60.0, 5.0) == [0.0, *range(5, 60, 5), 60.0]
+    assert segment_edges(52.6, 60.0, 5.0) == [52.6, 60.0]  # a first piece < half joins
+    assert segment_edges(51.0, 60.0, 5.0) == [51.0, 55.0, 60.0]
+    assert segment_edges(58.0, 60.0, 10.0) == [58.0, 60.0]
+
+
+def test_goal_weights_weight_the_final_tip() -> None:
+    w = goal_weights(np.array([48.0, 64.0, 80.0]), 80.0, 100.0)
+    assert w.tolist() == [1.0, 1.0, 10.0]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    goals=st.integers(1, 6),
+    segments=st.integers(1, 8),
+    lam2=st.floats(1e-4, 1e-1),
+    mu2=st.floats(0.0, 1e-1),
+    force_now=st.floats(-4.0, 4.0),
+)
+def test_unbounded_it_is_the_normal_equations_solution(
+    seed: int, goals: int, segments: int, lam2: float, mu2: float, force_now: float
+) -> None:
+    """With bounds that do not bind, the forces are the closed form of the regularised
+    least squares, (SᵀW²S + λ²I + μ²DᵀD) F = Sᵀ W² (τ − base) + μ² F_now e₀, written out
+    term by term (not from least_squares_system)."""
+    rng = np.random.default_rng(seed)
+    base = rng.normal(0.0, 1.0, goals)
+    slopes = rng.normal(0.0, 0.3, (goals, segments))
+    w = rng.uniform(0.5, 10.0, goals)
+    target = 0.1
+    d = np.eye(segments) - np.eye(segments, k=-1)  # row 0: F_0 (against F_now), then steps
+    e0 = np.zeros(segments)
+    e0[0] = 1.0
+    lhs = slopes.T @ np.diag(w**2) @ slopes + lam2 * np.eye(segments) + mu2 * d.T @ d
+    rhs = slopes.T @ (w**2 * (target - base)) + mu2 * force_now * e0
+    closed = np.linalg.solve(lhs, rhs)
+    got = segment_forces(base, slopes, w, target, lam2, mu2, force_now, limit_n=1e9)
+    np.testing.assert_allclose(got, closed, rtol=1e-6, atol=1e-8)
+
+
+def test_a_binding_bound_clips_a_single_segment() -> None:
+    """One segment, one goal: the optimum is a scalar; bounded, it is that scalar clipped."""
+    base, slope = np.array([2.0]), np.array([[0.5]])
+    free = segment_forces(base, slope, np.ones(1), 0.0, 1e-6, 0.0, 0.0, limit_n=100.0)
+    assert free[0] == pytest.approx(-2.0 / 0.5, rel=1e-4)
+    clipped = segment_forces(base, slope, np.ones(1), 0.0, 1e-6, 0.0, 0.0, limit_n=3.0)
+    assert clipped[0] == pytest.approx(-3.0)
+
+
+def test_the_system_has_a_row_per_term() -> None:
+    a, b = least_squares_system(np.zeros(3), np.ones((3, 4)), np.ones(3), 0.0, 1.0, 1.0, 2.0)
+    assert a.shape == (3 + 4 + 4, 4) and b.shape == (11,)
+    assert b[3 + 4] == pytest.approx(2.0)  # μ F_now, against the first segment
+
+
+def test_non_finite_model_runs_are_refused() -> None:
+    with pytest.raises(ValueError, match="not finite"):
+        segment_forces(np.array([np.nan]), np.ones((1, 1)), np.ones(1), 0.0, 1.0, 1.0, 0.0, 4.0)
