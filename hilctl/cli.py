@@ -17,9 +17,10 @@ import numpy as np
 
 from hilctl import __version__
 from hilctl.config import CONTROLLER_NAMES
-from hilctl.errors import HilctlError
+from hilctl.errors import HilctlError, SessionInterrupted
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130  # SIGINT or SIGTERM: stopped safely, what was recorded is kept
 
 
 def _print_json(obj: dict[str, Any]) -> None:
@@ -130,6 +131,30 @@ def cmd_model_insert(args: argparse.Namespace) -> int:
             (float(ins.depth_mm[i]), float(ins.tip_deflection_mm[i]), float(ins.force_n[i]))
             for i in idx
         ],
+    )
+    return 0
+
+
+def cmd_config_show(args: argparse.Namespace) -> int:
+    """``config show FILE``: the resolved config, every default included, as TOML (JSON with
+    ``--json``). Keys without a value (None) are left out: TOML has no null."""
+    import tomli_w
+
+    from hilctl.config import load_config
+
+    data = load_config(args.config).model_dump(mode="json")
+    if args.json:
+        _print_json(data)
+        return 0
+
+    def drop_none(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: drop_none(x) for k, x in v.items() if x is not None}
+        return v
+
+    sys.stdout.write(
+        f"# {args.config} resolved: every key, the defaults included (hilctl {__version__})\n"
+        + tomli_w.dumps(drop_none(data))
     )
     return 0
 
@@ -375,6 +400,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--json", action="store_true", help="one JSON object on stdout")
     q.set_defaults(func=cmd_model_insert)
 
+    p = sub.add_parser("config", help="configuration files")
+    csub = p.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    q = csub.add_parser("show", help="the resolved config, with every default, as TOML")
+    q.add_argument("config", metavar="CONFIG")
+    q.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    q.set_defaults(func=cmd_config_show)
+
     p = sub.add_parser("bench", help="benchmarks that print figures")
     bsub = p.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
 
@@ -484,12 +516,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)
+    except (KeyboardInterrupt, SessionInterrupted):
+        print("hilctl: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except HilctlError as err:
         print(f"hilctl: error: {err}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("hilctl: interrupted", file=sys.stderr)
-        return 130
     except BrokenPipeError:
         return 0
 

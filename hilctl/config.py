@@ -491,7 +491,7 @@ def first_error(errors: list[Any]) -> Any:
     return next((e for e in errors if e.get("type") == "extra_forbidden"), errors[0])
 
 
-def _describe(err: Mapping[str, Any], model: type[BaseModel]) -> tuple[str, str]:
+def describe_error(err: Mapping[str, Any], model: type[BaseModel]) -> tuple[str, str]:
     loc = err.get("loc", ())
     path = ""
     for part in loc:
@@ -527,7 +527,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> HilctlConfig
     try:
         cfg = HilctlConfig.model_validate(data)
     except ValidationError as err:
-        path, msg = _describe(first_error(err.errors()), HilctlConfig)
+        path, msg = describe_error(first_error(err.errors()), HilctlConfig)
         more = len(err.errors()) - 1
         extra = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
         raise ConfigError(f"{source}: {path}: {msg}{extra}") from None

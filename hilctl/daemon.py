@@ -59,8 +59,9 @@ from hilctl.bus import make_bus
 from hilctl.can_protocol import Codec, DriveFault, DriveState, HeartbeatState
 from hilctl.config import HilctlConfig, load_config
 from hilctl.control_socket import ControlServer
-from hilctl.demodulators import _StreamDemodulator, make_demodulator
-from hilctl.errors import ConfigError, DeviceLostError, HilctlError
+from hilctl.demodulators import Demodulator, make_demodulator
+from hilctl.drive_link import DriveLink
+from hilctl.errors import ConfigError, DeviceLostError, HilctlError, SessionInterrupted
 from hilctl.heartbeat import HeartbeatProducer
 from hilctl.notify import Notifier
 
@@ -115,7 +116,7 @@ class Daemon:
         self.control: ControlServer | None = None
         self.heartbeat: HeartbeatProducer | None = None
         self.bus: can.BusABC | None = None
-        self.demod: _StreamDemodulator | None = None
+        self.demod: Demodulator | None = None
         self._next_demod_try = 0.0
         self._signal_r, self._signal_w = socket.socketpair()
         self._terminate = ""
@@ -312,7 +313,7 @@ class Daemon:
         self._fault_reset = False
         if self.bus is None:
             return
-        frame = self.codec.encode("DriveCommand", {"Enable": 0, "FaultReset": 1, "SetpointMm": 0})
+        frame = self.codec.encode(*DriveLink().fault_reset())
         try:
             self.bus.send(frame)
         except (can.CanError, OSError) as err:
@@ -437,7 +438,7 @@ class Daemon:
         try:
             ok = run_prepared(session, cfg, root, runner, progress)
             result = "complete" if ok else "ended by a fault (see the runs' INCOMPLETE)"
-        except KeyboardInterrupt:
+        except SessionInterrupted:
             result = f"interrupted: {self._terminate or self._abort}"
         except HilctlError as err:
             result = f"failed: {err}"
@@ -468,7 +469,7 @@ class Daemon:
         def poll() -> None:
             self._poll_in_run()
             if self._stop_reason():
-                raise KeyboardInterrupt
+                raise SessionInterrupted(self._stop_reason())
 
         lock = cfg.model_copy(update={"can": cfg.can.model_copy(update={"interface": "virtual"})})
         return simulate(lock, controller, seed, plan, can_trace=trace, keep=keep, poll=poll)
@@ -524,10 +525,10 @@ class Daemon:
         if loop is not None:
             self.end_effector.drive_state = int(loop.drive_state)
             self.end_effector.faults = int(loop.drive_faults)
-        if self.demod is not None and not self.demod._open:
+        if self.demod is not None and not self.demod.is_open:
             self._lose_demodulator(out.get("stop_reason", "closed"))
         if self._stop_reason():
-            raise KeyboardInterrupt
+            raise SessionInterrupted(self._stop_reason())
         return out
 
 

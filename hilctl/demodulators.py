@@ -35,11 +35,23 @@ _CHUNK = 65536
 
 
 class Demodulator(Protocol):
+    """An FBG interrogator adapter: what the daemon, the real-time loop and ``fbg record``
+    use of it. ``read_frame`` waits (LinkTimeoutError on silence); ``read_available``
+    never does; both raise DeviceLostError when the device is gone; ``fileno`` is the
+    descriptor to wait on in an event loop (-1: none, poll it)."""
+
     counters: StreamCounters
 
     def open(self) -> None: ...
 
     def read_frame(self, timeout_s: float | None = None) -> WavelengthFrame: ...
+
+    def read_available(self) -> list[WavelengthFrame]: ...
+
+    def fileno(self) -> int: ...
+
+    @property
+    def is_open(self) -> bool: ...
 
     def close(self) -> None: ...
 
@@ -83,6 +95,11 @@ class _StreamDemodulator:
     def fileno(self) -> int:
         """The descriptor to wait on in an event loop (-1 when there is none)."""
         return -1
+
+    @property
+    def is_open(self) -> bool:
+        """False before open(), after close(), and once the device is found gone."""
+        return self._open
 
     def _read_now(self) -> bytes:
         """The bytes already waiting, without blocking (b"" if none)."""
@@ -330,7 +347,7 @@ class ReplayDemodulator(_StreamDemodulator):
         return self._all.popleft()
 
 
-def make_demodulator(cfg: HilctlConfig) -> _StreamDemodulator:
+def make_demodulator(cfg: HilctlConfig) -> Demodulator:
     """The adapter named by ``[demodulator] kind`` (not yet opened)."""
     d = cfg.demodulator
     timeout = d.timeout_ms / 1000.0

@@ -38,5 +38,11 @@ class SafetyStop(HilctlError):
         self.reason = reason
 
 
+class SessionInterrupted(HilctlError):
+    """A session or run was asked to stop (SIGTERM, SIGINT, the operator's abort): raised
+    where the run can stop safely, and caught by the session, which records the run as
+    interrupted. The CLI exits 130 on it."""
+
+
 class DeviceLostError(HilctlError):
     """A device vanished (port closed, peer gone, end of a recording). Reconnect explicitly."""

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from hilctl.can_protocol import Codec, DriveFault, DriveState, EstopReason, signal_limits
+from hilctl.can_protocol import Codec, DriveFault, DriveState, EstopReason
 from hilctl.config import HilctlConfig
 from hilctl.core.fbg import CurvatureDecoder, TipEstimator, frame_fault
 from hilctl.core.frames import WavelengthFrame
@@ -46,10 +46,9 @@ from hilctl.core.replan import goal_weights, segment_edges, segment_forces
 from hilctl.core.reverse import RemovalRules, ReverseModel
 from hilctl.core.rl_apid import RlApid
 from hilctl.core.supervisor import Inputs, Limits, Supervision, next_state
+from hilctl.drive_link import SOURCE_HILCTL, DriveLink
 
 _CONSUMED = frozenset({"DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop"})
-#: EmergencyStop.Source of this controller.
-SOURCE_HILCTL = 1
 _log = logging.getLogger("hilctl.loop")
 
 
@@ -124,7 +123,7 @@ class ControlLoop:
         self.seed_estimate_errors_mm: list[float] = []
         #: Called with every frame this loop sends or receives (a CAN trace), if set.
         self.trace: Callable[[can.Message], None] | None = None
-        self._depth_limits = signal_limits("StageCommand", "TargetDepthMm")
+        self.link = DriveLink()
         self._part = ""  # the part of the cycle running now, for an internal error's log
         self.limits = Limits(
             status_timeout_ms=cfg.can.status_timeout_ms,
@@ -214,11 +213,8 @@ class ControlLoop:
             raise RuntimeError(f"activate() in state {self.state}")
         ins = self.cfg.insertion
         self._last_status_tick = self._last_frame_tick = self.ticks  # silence clocks start now
-        self._send("DriveCommand", {"Enable": 1, "SetpointMm": 0.0})
-        self._send(
-            "StageCommand",
-            {"Enable": 1, "Reset": 0, "SpeedMmS": ins.speed_mm_s, "TargetDepthMm": ins.depth_mm},
-        )
+        self._send(*self.link.enable())
+        self._send(*self.link.start_stage(ins.speed_mm_s, ins.depth_mm))
         self.state = LoopState.ACTIVE
         self._event("activated", {})
 
@@ -227,16 +223,13 @@ class ControlLoop:
         depth 0). Only while inactive."""
         if self.state != LoopState.INACTIVE:
             raise RuntimeError(f"send_reset() in state {self.state}")
-        self._send("DriveCommand", {"Enable": 0, "SetpointMm": 0.0})
-        self._send("StageCommand", {"Enable": 0, "Reset": 1, "SpeedMmS": 0.0, "TargetDepthMm": 0.0})
+        self._send(*self.link.disable())
+        self._send(*self.link.fresh_track())
 
     def deactivate(self) -> None:
         """Zero force, drive disabled, stage stopped. Idempotent."""
-        self._send("DriveCommand", {"Enable": 0, "SetpointMm": 0.0})
-        self._send(
-            "StageCommand",
-            {"Enable": 0, "Reset": 0, "SpeedMmS": 0.0, "TargetDepthMm": self.depth_mm},
-        )
+        self._send(*self.link.disable())
+        self._send(*self.link.stop_stage(self.depth_mm))
         if self.state == LoopState.ACTIVE:
             self.state = LoopState.DONE
             self._event("done", {"depth_mm": self.depth_mm})
@@ -251,13 +244,9 @@ class ControlLoop:
         # are recorded as faults, not taken for a new reason to stop (found on vcan0 going
         # down, where it recursed).
         self.state = LoopState.SAFE_STOP
-        self._send("DriveCommand", {"Enable": 0, "SetpointMm": 0.0})
-        self._send(
-            "StageCommand",
-            {"Enable": 0, "Reset": 0, "SpeedMmS": 0.0, "TargetDepthMm": self._hold_depth_mm()},
-        )
-        reason_code = EstopReason.SUPERVISOR
-        self._send("EmergencyStop", {"Source": SOURCE_HILCTL, "Reason": int(reason_code)})
+        self._send(*self.link.disable())
+        self._send(*self.link.stop_stage(self.depth_mm))
+        self._send(*self.link.estop(EstopReason.SUPERVISOR))
         self._event("safe_stop", {"reason": reason, "depth_mm": self.depth_mm})
 
     def internal_error(self, part: str, err: BaseException) -> None:
@@ -273,13 +262,6 @@ class ControlLoop:
             self.safe_stop(reason)
         elif reason not in self.faults:
             self.faults.append(reason)
-
-    def _hold_depth_mm(self) -> float:
-        """The stage's target when it stops: where it is, within the signal's range (a NaN
-        depth, which no valid status carries, becomes 0: stop at once either way)."""
-        lo, hi = self._depth_limits
-        d = self.depth_mm
-        return min(max(d, lo), hi) if math.isfinite(d) else lo
 
     # ------------------------------------------------------------------ inputs
     def on_bus(self) -> None:
@@ -424,7 +406,7 @@ class ControlLoop:
         self._part = "controller"
         u = self.controller.update(self._force_ref, self.force_n)
         tick = (frame.timestamp_ns // 1_000_000) & 0xFFFF
-        self._send("DriveCommand", {"Enable": 1, "SetpointMm": u, "FrameTick": tick})
+        self._send(*self.link.drive(u, tick))
         if self.state != LoopState.ACTIVE:
             return  # the command could not be sent: stopped
         self._part = "recorder"

@@ -25,7 +25,7 @@ from hilctl.can_protocol import Codec
 from hilctl.config import HilctlConfig
 from hilctl.controllers import make_controller
 from hilctl.core.planner import Plan
-from hilctl.demodulators import _StreamDemodulator
+from hilctl.demodulators import Demodulator
 from hilctl.errors import DeviceLostError
 from hilctl.figures import run_figures
 from hilctl.loop import ControlLoop, LoopState
@@ -38,7 +38,7 @@ POLL_TICKS = 10
 def run_insertion(
     cfg: HilctlConfig,
     bus: can.BusABC,
-    demod: _StreamDemodulator,
+    demod: Demodulator,
     controller: str,
     plan: Plan,
     *,
@@ -163,7 +163,7 @@ def run_insertion(
 def _fresh_track(
     cfg: HilctlConfig,
     loop: ControlLoop,
-    demod: _StreamDemodulator,
+    demod: Demodulator,
     sel: selectors.BaseSelector,
     stop: Callable[[], str],
 ) -> str:

@@ -42,8 +42,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from hilctl import __version__
-from hilctl.config import ControllerName, HilctlConfig, _describe, first_error, load_config
-from hilctl.errors import ConfigError, HilctlError
+from hilctl.config import ControllerName, HilctlConfig, describe_error, first_error, load_config
+from hilctl.errors import ConfigError, HilctlError, SessionInterrupted
 from hilctl.loop import COLUMNS, ControlLoop
 from hilctl.simulate import nominal_plan, simulate
 
@@ -88,7 +88,7 @@ def load_session(path: str | Path) -> tuple[SessionFile, HilctlConfig]:
     try:
         session = SessionFile.model_validate(data)
     except ValidationError as err:
-        key, msg = _describe(first_error(err.errors()), SessionFile)
+        key, msg = describe_error(first_error(err.errors()), SessionFile)
         raise ConfigError(f"{p}: {key}: {msg}") from None
     names = [g.name for g in session.groups]
     if len(set(names)) != len(names):
@@ -130,7 +130,7 @@ def _request_stop(signum: int, frame: object) -> None:
 def _raise_if_stop_requested() -> None:
     """A run's poll: the interrupt, raised where the run can stop safely."""
     if _stop_requested:
-        raise KeyboardInterrupt
+        raise SessionInterrupted("interrupted (SIGINT/SIGTERM)")
 
 
 @contextlib.contextmanager
@@ -156,7 +156,7 @@ def write_cycles(path: Path, loop: ControlLoop) -> int:
 
 #: One run: (cfg, controller, seed, plan, CAN trace listener, keep) → the run's figures.
 #: It puts the ControlLoop in ``keep["loop"]`` as soon as it has one, and raises
-#: KeyboardInterrupt after stopping safely when the run is interrupted.
+#: SessionInterrupted after stopping safely when the run is interrupted.
 Runner = Callable[[HilctlConfig, str, int, Any, Any, dict[str, Any]], dict[str, Any]]
 
 
@@ -203,7 +203,7 @@ def run_session(
     """Run every group × repetition in lockstep; returns the session directory (report
     included). Runs are independent (each has its own seed and plant), so ``jobs`` of them
     run at once in worker processes; the results are the same as one at a time. SIGTERM
-    stops the current runs safely and ends the session (KeyboardInterrupt)."""
+    stops the current runs safely and ends the session (SessionInterrupted)."""
     session, _ = load_session(path)
     if session.session.clock == "realtime":
         raise ConfigError(
@@ -295,7 +295,7 @@ def _run_parallel(
 
     write_report(root)
     if interrupted:
-        raise KeyboardInterrupt
+        raise SessionInterrupted("interrupted (SIGINT/SIGTERM)")
 
 
 def _cancel_pending(futures: dict[Any, str], root: Path) -> None:
@@ -317,7 +317,7 @@ def run_prepared(
 ) -> bool:
     """The session's runs through ``runner``, then the report. A run that stops on a fault
     (or is interrupted) ends the session; returns True when every run completed. Re-raises
-    KeyboardInterrupt after the report when interrupted (by the runner, or by
+    SessionInterrupted after the report when interrupted (by the runner, or by
     ``stop_requested`` between runs)."""
     s = session.session
     plan = nominal_plan(cfg)
@@ -350,7 +350,7 @@ def run_prepared(
 
     write_report(root)
     if interrupted:
-        raise KeyboardInterrupt
+        raise SessionInterrupted("interrupted (SIGINT/SIGTERM)")
     return complete
 
 
@@ -373,7 +373,7 @@ def _one_run(
     interrupted = False
     try:
         result = runner(cfg, group.controller, seed, plan, writer, keep)
-    except KeyboardInterrupt:
+    except SessionInterrupted:
         interrupted = True
     except HilctlError:
         raise  # not ready, a device refused: the session says so

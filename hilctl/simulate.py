@@ -28,6 +28,7 @@ from hilctl.controllers import make_controller
 from hilctl.core.frames import WavelengthFrame
 from hilctl.core.needle import RitzModel
 from hilctl.core.planner import Plan, make_plan
+from hilctl.errors import SessionInterrupted
 from hilctl.figures import rms, run_figures
 from hilctl.fwsim_process import TIMEOUT_SCALE, FirmwareSim
 from hilctl.lockstep_bus import lockstep_pair
@@ -100,7 +101,8 @@ def simulate(
     Otherwise the node runs in this process on a lockstep bus pair; ``can_trace`` (a
     python-can Listener, e.g. ``can.ASCWriter``) then receives every frame of both nodes, and
     ``keep`` (a dict) receives the loop, so that a caller can save its cycle data. A
-    KeyboardInterrupt stops the run safely (zero force, drive disabled) and is re-raised;
+    SessionInterrupted (or a KeyboardInterrupt) stops the run safely (zero force, drive
+    disabled) and is re-raised;
     ``poll`` (called every :data:`POLL_TICKS` ticks: the daemon's sockets and watchdog) may
     raise it.
     """
@@ -148,6 +150,8 @@ def simulate(
                     loop.on_fbg(frames.popleft())
                 if poll is not None and tick % POLL_TICKS == 0:
                     poll()
+            except SessionInterrupted:
+                raise  # asked to stop: handled below, not a failure
             except Exception as err:  # the loop's parts guard themselves; this is the rest
                 if loop.stop_reason.startswith("internal error"):
                     break  # a second failure: no more ticks
@@ -158,7 +162,7 @@ def simulate(
         if loop.state == LoopState.ACTIVE:
             loop.safe_stop("insertion did not finish in time")
         final_true_tip = plant.true_tip_mm()
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SessionInterrupted):
         loop.safe_stop("interrupted (SIGINT/SIGTERM)")
         for _ in range(AFTER_STOP_TICKS):  # let the drive see the stop and ramp down
             ctl_bus.send(loop.codec.encode("Sync", {"Tick": 0}))

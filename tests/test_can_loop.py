@@ -292,10 +292,13 @@ def test_a_bus_that_fails_every_send_stops_the_loop_once() -> None:
     loop.configure()
     loop.activate()
     other.shutdown()  # every send on ctl now raises CanOperationError
-    loop._send("DriveCommand", {"Enable": 1, "SetpointMm": 0.0})
-    assert loop.state == LoopState.SAFE_STOP
-    assert loop.stop_reason.startswith("bus error on send")
-    assert loop.faults == [loop.stop_reason]  # the stop's failed sends: the same fault, once
+    try:
+        loop._send("DriveCommand", {"Enable": 1, "SetpointMm": 0.0})
+        assert loop.state == LoopState.SAFE_STOP
+        assert loop.stop_reason.startswith("bus error on send")
+        assert loop.faults == [loop.stop_reason]  # the stop's failed sends: the same fault
+    finally:
+        ctl.shutdown()
 
 
 def test_short_insertion_completes_and_is_reproducible() -> None:

@@ -234,3 +234,32 @@ def test_a_relative_path_in_a_config_resolves_against_the_file(tmp_path: Path) -
     assert cfg.daemon.out_dir == str(tmp_path / "runs")
     assert cfg.demodulator.replay_path == str(sub / "frames.bin")
     assert load_config(_write(sub, '[daemon]\nout_dir = "/abs"\n')).daemon.out_dir == "/abs"
+
+
+SHIPPED = sorted(
+    p
+    for p in (NOMINAL.parent).rglob("*.toml")
+    if "sessions" not in p.parts or "[session]" not in p.read_text(encoding="utf-8")
+)
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+def test_config_show_prints_the_resolved_config_that_loads_back_the_same(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], path: Path
+) -> None:
+    from hilctl.config import load_config
+
+    assert main(["config", "show", str(path)]) == 0
+    shown = capsys.readouterr().out
+    assert shown.startswith(f"# {path} resolved") and "[loop]" in shown
+    back = tmp_path / "shown.toml"
+    back.write_text(shown, encoding="utf-8")
+    assert load_config(back) == load_config(path)
+
+
+def test_config_show_of_a_bad_file_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["config", "show", str(_write(tmp_path, "[loop]\nreplan = 1\n"))]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "loop.replan: unknown key" in err

@@ -26,6 +26,8 @@ from hilctl.daemon import Daemon
 from hilctl.fwsim_process import wait_ready
 from hilctl.notify import Notifier
 
+pytestmark = pytest.mark.slow  # separate processes, real time: not the inner loop
+
 
 def _free_tcp_port() -> int:
     with socket.socket() as s:

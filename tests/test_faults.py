@@ -19,6 +19,8 @@ from hilctl.faultbench import (
     run_fault_retrying,
 )
 
+pytestmark = pytest.mark.slow  # separate processes, real time: not the inner loop
+
 EXPECTED = {
     "can_loss": r"no drive status",
     "can_delay": r"no drive status",

@@ -228,6 +228,7 @@ def test_the_daemon_survives_an_internal_error_in_a_session(
     assert daemon.state in ("idle", "waiting") and daemon._pending is None
 
 
+@pytest.mark.slow
 def test_an_exception_from_the_poll_of_a_realtime_run_is_a_safe_stop() -> None:
     """The daemon's poll inside a real-time run, against firmware_sim in its own process."""
     from hilctl.bus import make_bus

@@ -51,3 +51,57 @@ def _imports(path: Path) -> set[str]:
 def test_core_module_has_no_io_imports(path: Path) -> None:
     bad = {n for n in _imports(path) for f in FORBIDDEN if n == f or n.startswith(f + ".")}
     assert not bad, f"{path.name} imports {sorted(bad)}"
+
+
+@pytest.mark.parametrize(
+    "path", sorted((ROOT / "hilctl" / "core").glob("*.py")), ids=lambda p: p.name
+)
+def test_core_imports_nothing_of_hilctl_outside_core_and_errors(path: Path) -> None:
+    """The numerical core stands alone: of hilctl it may import only hilctl.core and
+    hilctl.errors (not the loop, the config models, the protocol...)."""
+    ours = {n for n in _imports(path) if n == "hilctl" or n.startswith("hilctl.")}
+    bad = {n for n in ours if not (n.startswith("hilctl.core") or n == "hilctl.errors")}
+    assert not bad, f"{path.name} imports {sorted(bad)}"
+
+
+def test_the_layering_check_sees_a_violation(tmp_path: Path) -> None:
+    """The two checks above, on a module that breaks both."""
+    bad = tmp_path / "bad.py"
+    bad.write_text("import can\nfrom hilctl.loop import ControlLoop\n", encoding="utf-8")
+    assert _imports(bad) == {"can", "hilctl.loop"}
+
+
+def test_the_leak_guard_fails_a_test_that_leaks(
+    pytester: pytest.Pytester, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """conftest.py's no_leaks: a test that leaves a bus open, a thread running or a child
+    process alive errors; one that cleans up passes."""
+    monkeypatch.setenv("HILCTL_LEAK_GRACE_S", "0.5")
+    pytester.makeconftest((ROOT / "tests" / "conftest.py").read_text(encoding="utf-8"))
+    pytester.makepyfile(
+        test_leaks="""
+import subprocess, threading
+import can
+
+KEPT = []
+
+def test_bus():  # still referenced, never shut down (a dropped one is shut by its __del__)
+    KEPT.append(can.Bus(interface="virtual", channel="leak"))
+
+def test_thread():
+    threading.Thread(target=threading.Event().wait, args=(3.0,), daemon=True).start()
+
+def test_process():
+    subprocess.Popen(["sleep", "3"])
+
+def test_clean():
+    bus = can.Bus(interface="virtual", channel="clean")
+    bus.shutdown()
+    p = subprocess.Popen(["true"])
+    p.wait()
+"""
+    )
+    run = pytester.runpytest_subprocess("-p", "no:cacheprovider", "-rE")
+    errors = {ln.split("::")[1].split()[0] for ln in run.outlines if ln.startswith("ERROR")}
+    assert errors == {"test_bus", "test_thread", "test_process"}, run.outlines
+    assert run.parseoutcomes().get("passed") == 4

@@ -21,6 +21,8 @@ from hilctl.errors import ConfigError
 from hilctl.fwsim_process import wait_ready
 from hilctl.simulate import simulate, with_overrides
 
+pytestmark = pytest.mark.slow  # separate processes, real time: not the inner loop
+
 
 def _free_tcp_port() -> int:
     with socket.socket() as s:

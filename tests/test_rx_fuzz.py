@@ -7,7 +7,6 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterator
-from typing import ClassVar
 
 import can
 import pytest
@@ -22,7 +21,7 @@ from hilctl.controllers import make_controller
 from hilctl.core.frames import WavelengthFrame
 from hilctl.daemon import EndEffectorView
 from hilctl.lockstep_bus import lockstep_pair
-from hilctl.loop import ControlLoop, LoopState
+from hilctl.loop import ControlLoop
 from hilctl.simulate import nominal_plan, plant_params
 
 HILCTL_CONSUMES = ("DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop")
@@ -38,29 +37,18 @@ def _protected(codec: Codec, name: str, body: bytes) -> can.Message:
     return can.Message(arbitration_id=codec.message(name).frame_id, data=data, is_extended_id=False)
 
 
-class _Loop:
+@pytest.fixture(scope="module")
+def loop(short_cfg: HilctlConfig) -> Iterator[ControlLoop]:
     """One configured, active loop for every example (configure warms numba: ~1 s)."""
-
-    loop: ClassVar[ControlLoop | None] = None
-    buses: ClassVar[list[can.BusABC]] = []
-
-    @classmethod
-    def get(cls, cfg: HilctlConfig) -> ControlLoop:
-        if cls.loop is None or cls.loop.state != LoopState.ACTIVE:
-            bus, other = lockstep_pair()
-            cls.buses += [bus, other]
-            loop = ControlLoop(cfg, bus, make_controller(cfg, "rl-apid"), nominal_plan(cfg))
-            loop.configure()
-            loop.activate()
-            cls.loop = loop
-        return cls.loop
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _close_buses() -> Iterator[None]:
-    yield
-    for bus in _Loop.buses:
-        bus.shutdown()
+    bus, other = lockstep_pair()
+    loop = ControlLoop(
+        short_cfg, bus, make_controller(short_cfg, "rl-apid"), nominal_plan(short_cfg)
+    )
+    loop.configure()
+    loop.activate()
+    yield loop
+    bus.shutdown()
+    other.shutdown()
 
 
 def _counted(codec: Codec) -> tuple[int, int]:
@@ -74,9 +62,8 @@ def _counted(codec: Codec) -> tuple[int, int]:
 @settings(max_examples=400, deadline=None)
 @given(name=st.sampled_from(HILCTL_CONSUMES), body=st.binary(min_size=7, max_size=7))
 def test_hilctl_uses_or_counts_every_valid_crc_frame(
-    short_cfg: HilctlConfig, name: str, body: bytes
+    loop: ControlLoop, name: str, body: bytes
 ) -> None:
-    loop = _Loop.get(short_cfg)
     frame = _protected(loop.codec, name, body)
     before = _counted(loop.codec)
     loop.handle_frame(frame)

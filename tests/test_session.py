@@ -119,6 +119,7 @@ def test_bad_session_file_names_the_key(
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_sigterm_mid_run_leaves_a_marked_incomplete_recording_and_a_disabled_drive(
     tmp_path: Path, jobs: int
