@@ -19,9 +19,10 @@ from firmware_sim.demodulator import HyperionServer
 from firmware_sim.faults import FaultInjector
 from firmware_sim.node import SimNode
 from firmware_sim.plant import EndEffectorPlant
-from hilctl.bus import make_bus
+from firmware_sim.scenario import plant_params
 from hilctl.config import load_config
 from hilctl.errors import HilctlError
+from hilctl.io.bus import make_bus
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,8 +33,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config)
-        from hilctl.simulate import plant_params
-
         server = HyperionServer(
             lambda: [], port=cfg.demodulator.tcp_port, channels=cfg.demodulator.hyperion_channels
         )

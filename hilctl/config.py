@@ -20,11 +20,11 @@ from typing import Any, Literal, get_args
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from hilctl.can_protocol import signal_limits
 from hilctl.core.fbg import FbgLayout
 from hilctl.core.identify import IdentifySettings
 from hilctl.core.needle import ForceProfile, NeedleParams, flexural_rigidity_n_mm2
 from hilctl.errors import ConfigError
+from hilctl.io.can_protocol import signal_limits
 
 #: The force controllers, by the names configs, sessions and the CLI use.
 ControllerName = Literal["none", "feedforward", "pid", "pid-positional", "rl-apid"]
@@ -246,7 +246,7 @@ class IdentifyConfig(_Section):
 
 
 class LoopConfig(_Section):
-    """[loop]: the intraoperative loop and its supervisor (hilctl/loop.py)."""
+    """[loop]: the intraoperative loop and its supervisor (hilctl/control/loop.py)."""
 
     lookahead_mm: float = Field(0.5, gt=0)
     replan_mm: float = Field(2.0, gt=0)
@@ -307,7 +307,7 @@ class FaultsConfig(_Section):
 
 
 class DaemonConfig(_Section):
-    """[daemon]: the service (hilctl/daemon.py)."""
+    """[daemon]: the service (hilctl/service/daemon.py)."""
 
     socket_path: str = "/run/hilctl/hilctl.sock"  # session requests; mode 0660
     out_dir: str = "/var/lib/hilctl/runs"  # where sessions submitted without --out go

@@ -19,7 +19,7 @@ import pytest
 from hypothesis import settings
 
 from hilctl.config import HilctlConfig, load_config
-from hilctl.simulate import with_overrides
+from hilctl.experiments.simulate import with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 pytest_plugins = ["pytester"]  # tests/test_layering.py runs the leak guard on a leaking test

@@ -17,14 +17,15 @@ from hypothesis import strategies as st
 
 from firmware_sim.node import SimNode
 from firmware_sim.plant import EndEffectorPlant
-from hilctl.can_protocol import DATA_IDS, Codec, DriveFault, profile2_crc
+from firmware_sim.scenario import plant_params
 from hilctl.cli import main
 from hilctl.config import HilctlConfig, load_config
-from hilctl.controllers import make_controller
+from hilctl.control.controllers import make_controller
+from hilctl.control.loop import ControlLoop, LoopState
 from hilctl.core.frames import WavelengthFrame
-from hilctl.lockstep_bus import lockstep_pair
-from hilctl.loop import ControlLoop, LoopState
-from hilctl.simulate import nominal_plan, plant_params, simulate, with_overrides
+from hilctl.experiments.simulate import nominal_plan, simulate, with_overrides
+from hilctl.io.can_protocol import DATA_IDS, Codec, DriveFault, profile2_crc
+from hilctl.io.lockstep_bus import lockstep_pair
 
 NOMINAL = Path(__file__).resolve().parents[1] / "config" / "nominal.toml"
 CFG = load_config(NOMINAL)
@@ -283,9 +284,9 @@ def test_a_bus_that_fails_every_send_stops_the_loop_once() -> None:
     """The bus going away mid-run (vcan0 down, bus-off): the first failed send stops the loop;
     the stop's own sends fail too and are recorded, without stopping again (this recursed
     until the vcan lane found it)."""
-    from hilctl.controllers import make_controller
-    from hilctl.loop import ControlLoop, LoopState
-    from hilctl.simulate import nominal_plan
+    from hilctl.control.controllers import make_controller
+    from hilctl.control.loop import ControlLoop, LoopState
+    from hilctl.experiments.simulate import nominal_plan
 
     ctl, other = lockstep_pair()
     loop = ControlLoop(SHORT, ctl, make_controller(SHORT, "pid"), nominal_plan(SHORT))

@@ -9,7 +9,7 @@ import pytest
 
 from firmware_sim.drive import DriveParams, LinearDrive
 from hilctl.config import HilctlConfig
-from hilctl.controllers import (
+from hilctl.control.controllers import (
     command_limits,
     make_controller,
     needle_compliance_at_c2_mm_per_n,
@@ -217,7 +217,7 @@ def test_metrics_overshoot_and_chattering() -> None:
 
 
 def test_comparison_writes_table_and_plots(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from hilctl.comparison import compare
+    from hilctl.devtools.comparison import compare
 
     cfg = HilctlConfig.model_validate(
         {"insertion": {"depth_mm": 20.0}, "plan": {"force_stop_depth_mm": 15.0}}

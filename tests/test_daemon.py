@@ -21,10 +21,10 @@ from pathlib import Path
 
 import pytest
 
-from hilctl.control_socket import request
-from hilctl.daemon import Daemon
-from hilctl.fwsim_process import wait_ready
-from hilctl.notify import Notifier
+from hilctl.experiments.fwsim_process import wait_ready
+from hilctl.service.control_socket import request
+from hilctl.service.daemon import Daemon
+from hilctl.service.notify import Notifier
 
 pytestmark = pytest.mark.slow  # separate processes, real time: not the inner loop
 
@@ -410,9 +410,9 @@ def test_a_realtime_session_completes_with_its_report_and_the_daemon_goes_on(lab
     assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
 
     # The end effector is e-stopped from outside: latched, so no realtime run starts on it.
-    from hilctl.bus import make_bus
-    from hilctl.can_protocol import Codec
     from hilctl.config import load_config
+    from hilctl.io.bus import make_bus
+    from hilctl.io.can_protocol import Codec
 
     bus = make_bus(load_config(cfg).can)
     try:

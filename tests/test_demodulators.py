@@ -16,13 +16,13 @@ from firmware_sim.demodulator import EmulatorParams, FbgEmulator, HyperionServer
 from hilctl.cli import main
 from hilctl.config import HilctlConfig
 from hilctl.core.frames import WavelengthFrame, encode_serial
-from hilctl.demodulators import (
+from hilctl.errors import DeviceLostError, LinkTimeoutError
+from hilctl.io.demodulators import (
     HyperionDemodulator,
     ReplayDemodulator,
     SerialDemodulator,
     make_demodulator,
 )
-from hilctl.errors import DeviceLostError, LinkTimeoutError
 
 CFG = HilctlConfig()
 LAYOUT = CFG.fbg.layout()

@@ -13,11 +13,11 @@ import pytest
 
 from firmware_sim.node import SimNode
 from firmware_sim.plant import EndEffectorPlant
-from hilctl.can_protocol import Codec, DriveFault, HeartbeatState
+from firmware_sim.scenario import plant_params
 from hilctl.config import load_config
 from hilctl.core.frames import WavelengthFrame
-from hilctl.lockstep_bus import lockstep_pair
-from hilctl.simulate import plant_params
+from hilctl.io.can_protocol import Codec, DriveFault, HeartbeatState
+from hilctl.io.lockstep_bus import lockstep_pair
 
 CFG = load_config(Path(__file__).resolve().parents[1] / "config" / "nominal.toml")
 WATCHDOG_MS = 20.0

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from hilctl.faultbench import (
+from hilctl.devtools.faultbench import (
     AT_DEPTH_MM,
     FORCE_ZERO_N,
     SUITE,

@@ -13,7 +13,7 @@ from hilctl.config import load_config
 from hilctl.core.identify import IdentifySettings, TissueIdentifier
 from hilctl.core.needle import CutPath, NeedleParams, RitzModel
 from hilctl.errors import ConfigError
-from hilctl.simulate import simulate, with_overrides
+from hilctl.experiments.simulate import simulate, with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 NOMINAL = NeedleParams()
@@ -145,7 +145,7 @@ def test_identification_runs_in_the_loop_and_can_be_switched_off() -> None:
 
 
 def test_a_failed_model_run_gives_no_force_and_no_exception(monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    import hilctl.loop as loop_module
+    import hilctl.control.loop as loop_module
 
     cfg = with_overrides(
         load_config(ROOT / "config" / "nominal.toml"),

@@ -13,15 +13,15 @@ from typing import Any
 import can
 import pytest
 
-import hilctl.loop as loop_module
-from hilctl.can_protocol import Codec
+import hilctl.control.loop as loop_module
 from hilctl.config import HilctlConfig
+from hilctl.control.loop import ControlLoop, Recorder
 from hilctl.core.fbg import TipEstimator
 from hilctl.core.identify import TissueIdentifier
 from hilctl.core.needle import RitzModel
 from hilctl.core.rl_apid import RlApid
-from hilctl.loop import ControlLoop, Recorder
-from hilctl.simulate import simulate
+from hilctl.experiments.simulate import simulate
+from hilctl.io.can_protocol import Codec
 
 #: The runs are conftest's short_cfg: 6 mm, 1 200 cycles, replans at 2 and 4 mm.
 #: Calls of the patched function after activation before it raises (~0.3 s into the run).
@@ -124,7 +124,7 @@ def test_an_exception_in_each_part_is_a_safe_stop(
     _inject(monkeypatch, armed, owner, name, after, when)
     trace = _Trace()
     keep: dict[str, Any] = {}
-    with caplog.at_level(logging.ERROR, logger="hilctl.loop"):
+    with caplog.at_level(logging.ERROR, logger="hilctl.control.loop"):
         out = simulate(short_cfg, "rl-apid", seed=0, can_trace=trace, keep=keep)
     _check_safe_state(out, trace, name)
     logged = "\n".join(r.getMessage() for r in caplog.records)
@@ -167,7 +167,7 @@ def test_a_nan_command_is_refused_by_the_encoder_and_stops_safely(
 def test_a_runner_that_raises_ends_its_run_recorded_and_the_session(tmp_path: Path) -> None:
     """An exception out of a run (outside the loop's own guards) is that run's internal
     error: meta.json and INCOMPLETE say so, the report is written, the session ends."""
-    from hilctl.session import create_session_dir, run_prepared
+    from hilctl.experiments.session import create_session_dir, run_prepared
 
     session_file = tmp_path / "s.toml"
     scenario = tmp_path / "c.toml"
@@ -203,9 +203,9 @@ def test_a_runner_that_raises_ends_its_run_recorded_and_the_session(tmp_path: Pa
 def test_the_daemon_survives_an_internal_error_in_a_session(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import hilctl.session
-    from hilctl.daemon import Daemon
-    from hilctl.session import create_session_dir
+    import hilctl.experiments.session
+    from hilctl.experiments.session import create_session_dir
+    from hilctl.service.daemon import Daemon
 
     cfg_path = tmp_path / "d.toml"
     cfg_path.write_text(f'[daemon]\nsocket_path = "{tmp_path}/d.sock"\n', encoding="utf-8")
@@ -221,7 +221,7 @@ def test_the_daemon_survives_an_internal_error_in_a_session(
     def broken(*args: Any, **kwargs: Any) -> bool:
         raise ZeroDivisionError("injected into the session")
 
-    monkeypatch.setattr(hilctl.session, "run_prepared", broken)
+    monkeypatch.setattr(hilctl.experiments.session, "run_prepared", broken)
     daemon._run_pending()
     result = daemon.last_session["result"]
     assert result == "failed: internal error: ZeroDivisionError: injected into the session"
@@ -231,12 +231,12 @@ def test_the_daemon_survives_an_internal_error_in_a_session(
 @pytest.mark.slow
 def test_an_exception_from_the_poll_of_a_realtime_run_is_a_safe_stop() -> None:
     """The daemon's poll inside a real-time run, against firmware_sim in its own process."""
-    from hilctl.bus import make_bus
-    from hilctl.demodulators import make_demodulator
-    from hilctl.faultbench import fault_config
-    from hilctl.fwsim_process import FirmwareSim
-    from hilctl.realtime import run_insertion
-    from hilctl.simulate import nominal_plan
+    from hilctl.control.realtime import run_insertion
+    from hilctl.devtools.faultbench import fault_config
+    from hilctl.experiments.fwsim_process import FirmwareSim
+    from hilctl.experiments.simulate import nominal_plan
+    from hilctl.io.bus import make_bus
+    from hilctl.io.demodulators import make_demodulator
 
     cfg = fault_config("sigkill", tolerant=True)  # no fault injected at firmware_sim
     calls = {"n": 0}

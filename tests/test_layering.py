@@ -67,8 +67,8 @@ def test_core_imports_nothing_of_hilctl_outside_core_and_errors(path: Path) -> N
 def test_the_layering_check_sees_a_violation(tmp_path: Path) -> None:
     """The two checks above, on a module that breaks both."""
     bad = tmp_path / "bad.py"
-    bad.write_text("import can\nfrom hilctl.loop import ControlLoop\n", encoding="utf-8")
-    assert _imports(bad) == {"can", "hilctl.loop"}
+    bad.write_text("import can\nfrom hilctl.control.loop import ControlLoop\n", encoding="utf-8")
+    assert _imports(bad) == {"can", "hilctl.control.loop"}
 
 
 def test_the_leak_guard_fails_a_test_that_leaks(
@@ -105,3 +105,40 @@ def test_clean():
     errors = {ln.split("::")[1].split()[0] for ln in run.outlines if ln.startswith("ERROR")}
     assert errors == {"test_bus", "test_thread", "test_process"}, run.outlines
     assert run.parseoutcomes().get("passed") == 4
+
+
+def _package_imports(where: str) -> dict[str, set[str]]:
+    """Every module under ``where`` (a folder of the tree) → the modules it imports."""
+    return {str(p.relative_to(ROOT)): _imports(p) for p in sorted((ROOT / where).rglob("*.py"))}
+
+
+def _of(names: set[str], *prefixes: str) -> set[str]:
+    return {n for n in names for f in prefixes if n == f or n.startswith(f + ".")}
+
+
+#: The product that runs on the lab PC's control path: it never reaches into the harness.
+PRODUCT = ("hilctl/core", "hilctl/io", "hilctl/control")
+HARNESS = ("firmware_sim", "hilctl.experiments", "hilctl.devtools", "hilctl.service", "hilctl.cli")
+
+
+@pytest.mark.parametrize("where", PRODUCT)
+def test_the_control_path_imports_no_harness(where: str) -> None:
+    bad = {m: _of(i, *HARNESS) for m, i in _package_imports(where).items()}
+    bad = {m: sorted(i) for m, i in bad.items() if i}
+    assert not bad, bad
+    for name in ("config.py", "errors.py"):
+        assert not _of(_imports(ROOT / "hilctl" / name), *HARNESS), name
+
+
+def test_firmware_sim_uses_only_hilctls_shared_layers() -> None:
+    """The simulator speaks the protocol and reads the shared config sections; it knows
+    nothing of the controller (its loop, service, experiments)."""
+    allowed = ("hilctl.core", "hilctl.io", "hilctl.config", "hilctl.errors")
+    for module, names in _package_imports("firmware_sim").items():
+        ours = _of(names, "hilctl")
+        assert ours <= _of(ours, *allowed), (module, sorted(ours - _of(ours, *allowed)))
+
+
+def test_experiments_never_import_the_service_or_the_cli() -> None:
+    for module, names in _package_imports("hilctl/experiments").items():
+        assert not _of(names, "hilctl.service", "hilctl.cli", "hilctl.devtools"), module

@@ -14,12 +14,12 @@ from pathlib import Path
 import can
 import pytest
 
-from hilctl.bus import LOCAL_GROUP, make_bus
-from hilctl.can_protocol import Codec, DriveFault
 from hilctl.config import CanConfig, load_config
 from hilctl.errors import ConfigError
-from hilctl.fwsim_process import wait_ready
-from hilctl.simulate import simulate, with_overrides
+from hilctl.experiments.fwsim_process import wait_ready
+from hilctl.experiments.simulate import simulate, with_overrides
+from hilctl.io.bus import LOCAL_GROUP, make_bus
+from hilctl.io.can_protocol import Codec, DriveFault
 
 pytestmark = pytest.mark.slow  # separate processes, real time: not the inner loop
 

@@ -15,14 +15,15 @@ from hypothesis import strategies as st
 
 from firmware_sim.node import SimNode
 from firmware_sim.plant import EndEffectorPlant
-from hilctl.can_protocol import DATA_IDS, Codec, profile2_crc
+from firmware_sim.scenario import plant_params
 from hilctl.config import HilctlConfig
-from hilctl.controllers import make_controller
+from hilctl.control.controllers import make_controller
+from hilctl.control.loop import ControlLoop
 from hilctl.core.frames import WavelengthFrame
-from hilctl.daemon import EndEffectorView
-from hilctl.lockstep_bus import lockstep_pair
-from hilctl.loop import ControlLoop
-from hilctl.simulate import nominal_plan, plant_params
+from hilctl.experiments.simulate import nominal_plan
+from hilctl.io.can_protocol import DATA_IDS, Codec, profile2_crc
+from hilctl.io.lockstep_bus import lockstep_pair
+from hilctl.service.daemon import EndEffectorView
 
 HILCTL_CONSUMES = ("DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop")
 FWSIM_CONSUMES = ("DriveCommand", "StageCommand", "EmergencyStop", "Sync", "HeartbeatHilctl")

@@ -13,8 +13,8 @@ import can
 import numpy as np
 import pytest
 
-from hilctl.can_protocol import Codec
 from hilctl.cli import main
+from hilctl.io.can_protocol import Codec
 
 ROOT = Path(__file__).resolve().parents[1]
 

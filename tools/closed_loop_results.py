@@ -30,7 +30,7 @@ CONTROLLERS = ("none", "pid", "rl-apid")
 
 def _run(job: tuple[str, str, int]) -> dict[str, Any]:
     from hilctl.config import load_config
-    from hilctl.simulate import simulate
+    from hilctl.experiments.simulate import simulate
 
     path, controller, seed = job
     out = simulate(load_config(path), controller, seed)

@@ -11,8 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from hilctl.comparison import compare, table_markdown
 from hilctl.config import load_config
+from hilctl.devtools.comparison import compare, table_markdown
 from hilctl.errors import HilctlError
 
 

@@ -36,9 +36,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hilctl.config import HilctlConfig  # noqa: E402
-from hilctl.control_socket import request  # noqa: E402
-from hilctl.faultbench import fault_config  # noqa: E402
-from hilctl.fwsim_process import FirmwareSim  # noqa: E402
+from hilctl.devtools.faultbench import fault_config  # noqa: E402
+from hilctl.experiments.fwsim_process import FirmwareSim  # noqa: E402
+from hilctl.service.control_socket import request  # noqa: E402
 
 
 def _abuse(sock: str, stop: threading.Event) -> list[threading.Thread]:
@@ -207,7 +207,7 @@ def main() -> int:
         ],
         "",
         "The control socket is served from a thread of its own, every socket is non-blocking "
-        "and every client has bounded buffers (`hilctl/control_socket.py`).",
+        "and every client has bounded buffers (`hilctl/service/control_socket.py`).",
         "",
     ]
     text = "\n".join(lines)

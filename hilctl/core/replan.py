@@ -1,7 +1,7 @@
 """The replan's optimiser (spec §8: replan the rest of the path from the measured state):
 pure numerics, no model runs and no I/O.
 
-The loop (:mod:`hilctl.loop`) runs the model once without force and once per force segment
+The loop (:mod:`hilctl.control.loop`) runs the model once without force and once per force segment
 from the measured state; the tip at the goals (the remaining seeds and the final depth) is
 affine in the segment forces F::
 

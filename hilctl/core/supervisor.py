@@ -1,6 +1,6 @@
 """The supervisor's stop rules as data (spec §6, style.md §5): a table of rules and a pure
 ``next_state(state, inputs, limits) -> (state, reason)``, apart from the loop that gathers
-the inputs (:mod:`hilctl.loop`) and carries the stop out (zero force, drive disabled, stage
+the inputs (:mod:`hilctl.control.loop`) and carries the stop out (zero force, drive disabled, stage
 stopped, e-stop raised).
 
 Two events are supervised: ``"tick"`` (time has advanced: the silences and the drive's own

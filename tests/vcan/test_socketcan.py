@@ -9,12 +9,12 @@ import time
 
 import can
 
-from hilctl.bus import make_bus
-from hilctl.can_protocol import Codec
 from hilctl.config import CanConfig, HilctlConfig
-from hilctl.controllers import make_controller
-from hilctl.loop import ControlLoop, LoopState
-from hilctl.simulate import nominal_plan, simulate
+from hilctl.control.controllers import make_controller
+from hilctl.control.loop import ControlLoop, LoopState
+from hilctl.experiments.simulate import nominal_plan, simulate
+from hilctl.io.bus import make_bus
+from hilctl.io.can_protocol import Codec
 
 VCAN = CanConfig(interface="socketcan", channel="vcan0")
 

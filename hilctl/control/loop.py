@@ -34,7 +34,6 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from hilctl.can_protocol import Codec, DriveFault, DriveState, EstopReason
 from hilctl.config import HilctlConfig
 from hilctl.core.fbg import CurvatureDecoder, TipEstimator, frame_fault
 from hilctl.core.frames import WavelengthFrame
@@ -46,10 +45,11 @@ from hilctl.core.replan import goal_weights, segment_edges, segment_forces
 from hilctl.core.reverse import RemovalRules, ReverseModel
 from hilctl.core.rl_apid import RlApid
 from hilctl.core.supervisor import Inputs, Limits, Supervision, next_state
-from hilctl.drive_link import SOURCE_HILCTL, DriveLink
+from hilctl.io.can_protocol import Codec, DriveFault, DriveState, EstopReason
+from hilctl.io.drive_link import SOURCE_HILCTL, DriveLink
 
 _CONSUMED = frozenset({"DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop"})
-_log = logging.getLogger("hilctl.loop")
+_log = logging.getLogger("hilctl.control.loop")
 
 
 class LoopState(enum.StrEnum):

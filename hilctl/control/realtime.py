@@ -21,14 +21,14 @@ from typing import Any
 
 import can
 
-from hilctl.can_protocol import Codec
 from hilctl.config import HilctlConfig
-from hilctl.controllers import make_controller
+from hilctl.control.controllers import make_controller
+from hilctl.control.figures import run_figures
+from hilctl.control.loop import ControlLoop, LoopState
 from hilctl.core.planner import Plan
-from hilctl.demodulators import Demodulator
 from hilctl.errors import DeviceLostError
-from hilctl.figures import run_figures
-from hilctl.loop import ControlLoop, LoopState
+from hilctl.io.can_protocol import Codec
+from hilctl.io.demodulators import Demodulator
 
 #: How often (ticks) the caller's ``poll`` runs during an insertion: its control socket and
 #: watchdog. 10 ms is well inside any watchdog and a human's patience.

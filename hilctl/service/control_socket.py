@@ -38,6 +38,10 @@ from hilctl.errors import HilctlError
 MAX_REQUEST_BYTES = 65_536
 MAX_REPLY_BYTES = 1 << 20
 MAX_CLIENTS = 16
+#: Connections the kernel holds before this thread accepts them. A full backlog turns a
+#: connect away with EAGAIN (a UNIX socket never queues beyond it): a crowd of connections
+#: must not do that to the operator's client, so it is far above MAX_CLIENTS.
+LISTEN_BACKLOG = 256
 #: A client that sends part of a line and then nothing for this long is dropped.
 CLIENT_TIMEOUT_S = 2.0
 
@@ -103,7 +107,7 @@ class ControlServer:
                 os.umask(old)
             self._bound = True
             os.chmod(path, 0o660)
-            sock.listen(16)
+            sock.listen(LISTEN_BACKLOG)
             sock.setblocking(False)
         except OSError as err:
             raise HilctlError(f"daemon.socket_path: cannot listen on {path}: {err}") from None
@@ -298,7 +302,8 @@ def request(socket_path: str, obj: dict[str, Any], timeout_s: float = 5.0) -> di
     for _ in range(BUSY_RETRIES):
         try:
             reply = _request_once(socket_path, obj, timeout_s)
-        except (BrokenPipeError, ConnectionResetError):
+        except (BrokenPipeError, ConnectionResetError, BlockingIOError):
+            # Turned away: evicted, or the listen backlog full (EAGAIN on connect).
             reply = {"ok": False, "error": "too many connections"}
         if reply.get("error") != "too many connections":
             return reply
@@ -324,8 +329,8 @@ def _request_once(socket_path: str, obj: dict[str, Any], timeout_s: float) -> di
         raise HilctlError(
             f"{socket_path}: permission denied (the socket is 0660: join the daemon's group)"
         ) from None
-    except (BrokenPipeError, ConnectionResetError):
-        raise  # turned away (the client limit): request() tries again
+    except (BrokenPipeError, ConnectionResetError, BlockingIOError):
+        raise  # turned away (the client limit, a full backlog): request() tries again
     except TimeoutError:
         raise HilctlError(
             f"{socket_path}: the daemon did not answer within {timeout_s:g} s"

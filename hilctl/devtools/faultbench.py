@@ -73,11 +73,11 @@ def run_fault(
     kind: str, can_interface: str = "udp_multicast", channel: str = "", tolerant: bool = False
 ) -> dict[str, Any]:
     """Run one insertion with ``kind`` injected; returns the figures (see the module doc)."""
-    from hilctl.bus import make_bus
-    from hilctl.demodulators import make_demodulator
-    from hilctl.fwsim_process import FirmwareSim
-    from hilctl.realtime import run_insertion
-    from hilctl.simulate import nominal_plan
+    from hilctl.control.realtime import run_insertion
+    from hilctl.experiments.fwsim_process import FirmwareSim
+    from hilctl.experiments.simulate import nominal_plan
+    from hilctl.io.bus import make_bus
+    from hilctl.io.demodulators import make_demodulator
 
     cfg = fault_config(kind, can_interface, channel, tolerant)
     plan = nominal_plan(cfg)
@@ -171,10 +171,10 @@ def run_controller_kill(work_dir: str | Path, observe_s: float = 1.5) -> dict[st
     import sys
     import threading
 
-    from hilctl.bus import make_bus
-    from hilctl.can_protocol import Codec, DriveFault
-    from hilctl.control_socket import request
-    from hilctl.fwsim_process import FirmwareSim
+    from hilctl.experiments.fwsim_process import FirmwareSim
+    from hilctl.io.bus import make_bus
+    from hilctl.io.can_protocol import Codec, DriveFault
+    from hilctl.service.control_socket import request
 
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)

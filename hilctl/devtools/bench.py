@@ -64,7 +64,7 @@ def bench_controller(cfg: HilctlConfig, cycles: int = 100_000) -> dict[str, Any]
     controllers see realistic, noisy measurements.
     """
     from firmware_sim.drive import DriveParams, LinearDrive
-    from hilctl.controllers import make_controller, needle_compliance_at_c2_mm_per_n
+    from hilctl.control.controllers import make_controller, needle_compliance_at_c2_mm_per_n
 
     compliance = needle_compliance_at_c2_mm_per_n(cfg)
     out: dict[str, Any] = {"cycles": cycles}
@@ -96,7 +96,7 @@ def bench_fbg(cfg: HilctlConfig, frames: int = 20_000) -> dict[str, Any]:
 
     from hilctl.core.fbg import wavelengths_nm
     from hilctl.core.frames import WavelengthFrame, encode_serial
-    from hilctl.fbg_tools import decode_file
+    from hilctl.experiments.fbg_tools import decode_file
 
     layout = cfg.fbg.layout()
     rng = np.random.default_rng(0)
@@ -129,7 +129,7 @@ def bench_lockstep(cfg: HilctlConfig, runs: int = 5, controller: str = "rl-apid"
     """Wall time of whole lockstep insertions (``hilctl simulate``'s path: both nodes, every
     frame through cantools, E2E and counters), after one warm-up run. The plan is made once,
     outside the timing, as a session does."""
-    from hilctl.simulate import nominal_plan, simulate
+    from hilctl.experiments.simulate import nominal_plan, simulate
 
     plan = nominal_plan(cfg)
     simulate(cfg, controller, seed=0, plan=plan)  # JIT caches, imports
@@ -156,7 +156,7 @@ def bench_lockstep(cfg: HilctlConfig, runs: int = 5, controller: str = "rl-apid"
 
 
 def bench_realtime(cfg: HilctlConfig, seconds: float = 60.0) -> dict[str, Any]:
-    """The daemon's real-time loop (:func:`hilctl.realtime.run_insertion`, this process)
+    """The daemon's real-time loop (:func:`hilctl.control.realtime.run_insertion`, this process)
     against ``python -m firmware_sim --clock realtime`` (its own process) over udp_multicast
     on the ff11 group, FBG frames on its Hyperion stream, at 1 kHz for ``seconds`` (one
     insertion slowed to last that long). Latency as spec §7 defines it, stamped at
@@ -188,11 +188,11 @@ def _realtime_once(cfg: HilctlConfig, seconds: float, fifo: bool) -> dict[str, A
     import resource
     import socket
 
-    from hilctl.bus import make_bus
-    from hilctl.demodulators import make_demodulator
-    from hilctl.fwsim_process import FirmwareSim
-    from hilctl.realtime import run_insertion
-    from hilctl.simulate import nominal_plan
+    from hilctl.control.realtime import run_insertion
+    from hilctl.experiments.fwsim_process import FirmwareSim
+    from hilctl.experiments.simulate import nominal_plan
+    from hilctl.io.bus import make_bus
+    from hilctl.io.demodulators import make_demodulator
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -3,7 +3,7 @@
 A real run has no ground truth: its tip is the FBG estimate, its force the load cell's, its
 seeds the estimate at each seed depth. ``hilctl simulate`` adds the simulator's truth beside
 these (``tip_deflection_final_mm``, ``seed_errors_mm``, ...); a report uses the truth where a
-run carries it, else the estimate, and says which (:mod:`hilctl.report`).
+run carries it, else the estimate, and says which (:mod:`hilctl.experiments.report`).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from hilctl.control.loop import ControlLoop
 from hilctl.core.metrics import run_metrics
-from hilctl.loop import ControlLoop
 
 
 def run_figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:

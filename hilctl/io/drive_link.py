@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from hilctl.can_protocol import EstopReason, signal_limits
+from hilctl.io.can_protocol import EstopReason, signal_limits
 
 #: EmergencyStop.Source of this controller (2: the end effector).
 SOURCE_HILCTL = 1

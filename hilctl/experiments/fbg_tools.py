@@ -89,7 +89,7 @@ def decode_file(
 def record(cfg: HilctlConfig, seconds: float, out: str | Path) -> dict[str, Any]:
     """Frames from the configured adapter for ``seconds`` into ``out`` (serial frames),
     flushed as they come: a device that vanishes leaves everything read so far on disk."""
-    from hilctl.demodulators import make_demodulator
+    from hilctl.io.demodulators import make_demodulator
 
     demod = make_demodulator(cfg)
     n = timeouts = 0

@@ -2,14 +2,14 @@
 
 The main thread runs one event loop (selectors) on the CAN bus, the demodulator and a
 self-pipe for signals, and runs the sessions. Two small threads beside it never touch the
-loop: the control socket (:mod:`hilctl.control_socket`) and the CAN heartbeat
-(:mod:`hilctl.heartbeat`). States::
+loop: the control socket (:mod:`hilctl.service.control_socket`) and the CAN heartbeat
+(:mod:`hilctl.service.heartbeat`). States::
 
     starting → waiting (bus up, no demodulator yet) → idle ⇄ running → stopping
 
 * READY=1 once the bus and the demodulator are up; STATUS= on every state change;
   WATCHDOG=1 at half of ``$WATCHDOG_USEC`` from the main thread (and from inside a run,
-  every 10 ms); STOPPING=1 on the way out. See :mod:`hilctl.notify`.
+  every 10 ms); STOPPING=1 on the way out. See :mod:`hilctl.service.notify`.
 * Requests arrive on a UNIX stream socket (``[daemon] socket_path``, mode 0660), one JSON
   object per line, one JSON reply per line (``hilctl session submit|status|abort``,
   ``hilctl fault-reset``)::
@@ -54,16 +54,16 @@ from typing import Any
 
 import can
 
-from hilctl import logs
-from hilctl.bus import make_bus
-from hilctl.can_protocol import Codec, DriveFault, DriveState, HeartbeatState
 from hilctl.config import HilctlConfig, load_config
-from hilctl.control_socket import ControlServer
-from hilctl.demodulators import Demodulator, make_demodulator
-from hilctl.drive_link import DriveLink
 from hilctl.errors import ConfigError, DeviceLostError, HilctlError, SessionInterrupted
-from hilctl.heartbeat import HeartbeatProducer
-from hilctl.notify import Notifier
+from hilctl.io.bus import make_bus
+from hilctl.io.can_protocol import Codec, DriveFault, DriveState, HeartbeatState
+from hilctl.io.demodulators import Demodulator, make_demodulator
+from hilctl.io.drive_link import DriveLink
+from hilctl.service import logs
+from hilctl.service.control_socket import ControlServer
+from hilctl.service.heartbeat import HeartbeatProducer
+from hilctl.service.notify import Notifier
 
 #: A DriveStatus older than this: the end effector is silent (not ready for a realtime run).
 END_EFFECTOR_SILENT_S = 1.0
@@ -109,7 +109,7 @@ class Daemon:
         self.config_path = Path(config_path)
         self.cfg: HilctlConfig = load_config(self.config_path)
         self.notifier = notifier or Notifier()
-        self.log = logs.get("hilctl.daemon")
+        self.log = logs.get("hilctl.service.daemon")
         self.state = "starting"
         self.detail = ""
         self.sel = selectors.DefaultSelector()
@@ -353,7 +353,7 @@ class Daemon:
         }
 
     def _submit(self, req: dict[str, Any]) -> dict[str, Any]:
-        from hilctl.session import create_session_dir
+        from hilctl.experiments.session import create_session_dir
 
         path, out = req.get("session"), req.get("out") or self.cfg.daemon.out_dir
         if not isinstance(path, str) or not path:
@@ -409,7 +409,7 @@ class Daemon:
 
     # ------------------------------------------------------------------ sessions
     def _run_pending(self) -> None:
-        from hilctl.session import run_prepared
+        from hilctl.experiments.session import run_prepared
 
         with self._lock:
             assert self._pending is not None
@@ -464,7 +464,7 @@ class Daemon:
     def _lockstep_runner(
         self, cfg: HilctlConfig, controller: str, seed: int, plan: Any, trace: Any, keep: Any
     ) -> dict[str, Any]:
-        from hilctl.simulate import simulate
+        from hilctl.experiments.simulate import simulate
 
         def poll() -> None:
             self._poll_in_run()
@@ -477,7 +477,7 @@ class Daemon:
     def _realtime_runner(
         self, cfg: HilctlConfig, controller: str, seed: int, plan: Any, trace: Any, keep: Any
     ) -> dict[str, Any]:
-        from hilctl.realtime import run_insertion
+        from hilctl.control.realtime import run_insertion
 
         if self.demod is None or self.bus is None:
             raise HilctlError(f"not ready: {self.detail}")
@@ -534,7 +534,7 @@ class Daemon:
 
 def _session_clock(path: str) -> str:
     try:
-        from hilctl.session import load_session
+        from hilctl.experiments.session import load_session
 
         return load_session(path)[0].session.clock
     except HilctlError:

@@ -18,7 +18,7 @@ import numpy as np
 
 from firmware_sim.drive import DriveParams, LinearDrive
 from hilctl.config import CONTROLLER_NAMES, HilctlConfig
-from hilctl.controllers import make_controller, needle_compliance_at_c2_mm_per_n
+from hilctl.control.controllers import make_controller, needle_compliance_at_c2_mm_per_n
 from hilctl.core.metrics import mean_sd, run_metrics
 from hilctl.core.rl_apid import RlApid
 

@@ -43,9 +43,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from hilctl import __version__
 from hilctl.config import ControllerName, HilctlConfig, describe_error, first_error, load_config
+from hilctl.control.loop import COLUMNS, ControlLoop
 from hilctl.errors import ConfigError, HilctlError, SessionInterrupted
-from hilctl.loop import COLUMNS, ControlLoop
-from hilctl.simulate import nominal_plan, simulate
+from hilctl.experiments.simulate import nominal_plan, simulate
 
 INCOMPLETE = "INCOMPLETE"
 
@@ -291,7 +291,7 @@ def _run_parallel(
             pool.shutdown(wait=True, cancel_futures=True)
     if progress is not None:
         progress("report", total, total)
-    from hilctl.report import write_report
+    from hilctl.experiments.report import write_report
 
     write_report(root)
     if interrupted:
@@ -346,7 +346,7 @@ def run_prepared(
             break
     if progress is not None:
         progress("report", done, total)
-    from hilctl.report import write_report
+    from hilctl.experiments.report import write_report
 
     write_report(root)
     if interrupted:

@@ -1,7 +1,7 @@
 """``hilctl simulate``: one closed-loop insertion against firmware_sim in lockstep (spec §7).
 
 The plant node and the control loop share a lockstep CAN bus pair in this process
-(:mod:`hilctl.lockstep_bus`) and take turns in one thread: the loop sends Sync, the node
+(:mod:`hilctl.io.lockstep_bus`) and take turns in one thread: the loop sends Sync, the node
 ticks once and answers with its status frames, the loop runs its cycle on the FBG frame of
 that tick and sends its DriveCommand. Every frame goes through cantools, E2E protection and
 counter checks both ways: the real CAN code path, bit-for-bit reproducible from the seed.
@@ -18,59 +18,24 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.drive import DriveParams
-from firmware_sim.fbg_emulator import EmulatorParams
-from firmware_sim.needle_fe import LayeredTissue
 from firmware_sim.node import SimNode
-from firmware_sim.plant import EndEffectorPlant, PlantParams
+from firmware_sim.plant import EndEffectorPlant
+from firmware_sim.scenario import plant_params
 from hilctl.config import HilctlConfig
-from hilctl.controllers import make_controller
+from hilctl.control.controllers import make_controller
+from hilctl.control.figures import rms, run_figures
+from hilctl.control.loop import ControlLoop, LoopState
 from hilctl.core.frames import WavelengthFrame
 from hilctl.core.needle import RitzModel
 from hilctl.core.planner import Plan, make_plan
 from hilctl.errors import SessionInterrupted
-from hilctl.figures import rms, run_figures
-from hilctl.fwsim_process import TIMEOUT_SCALE, FirmwareSim
-from hilctl.lockstep_bus import lockstep_pair
-from hilctl.loop import ControlLoop, LoopState
+from hilctl.experiments.fwsim_process import TIMEOUT_SCALE, FirmwareSim
+from hilctl.io.lockstep_bus import lockstep_pair
 
 #: Ticks the simulation goes on after a stop, so that the drive's ramp to zero is seen.
 AFTER_STOP_TICKS = 200
 #: How often (ticks) ``simulate``'s ``poll`` runs.
 POLL_TICKS = 20
-
-
-def plant_params(cfg: HilctlConfig) -> PlantParams:
-    p, sc = cfg.plant, cfg.scenario
-    l0 = cfg.geometry.guide_to_tissue_mm
-    if p.layers:
-        layers = tuple((x.thickness_mm, x.stiffness_n_per_mm2) for x in p.layers)
-        layers = (*layers[:-1], (math.inf, layers[-1][1]))
-    else:
-        layers = ((math.inf, p.stiffness_n_per_mm2),)
-    tissue = LayeredTissue(l0, layers, heterogeneity=p.heterogeneity)
-    fbg = EmulatorParams(
-        noise_pm=sc.fbg_noise_pm,
-        drift_k=sc.fbg_drift_k,
-        drift_duration_s=sc.fbg_drift_duration_s,
-        drop_rate=sc.fbg_drop_rate,
-        late_rate=sc.fbg_late_rate,
-        nan_rate=sc.fbg_nan_rate,
-    )
-    return PlantParams(
-        flexural_rigidity_n_mm2=cfg.needle.flexural_rigidity_n_mm2,
-        guide_to_tissue_mm=l0,
-        guide_to_force_mm=cfg.geometry.guide_to_force_mm,
-        tissue=tissue,
-        cutting_force_n=p.cutting_force_n,
-        cutting_force_variation=sc.cutting_force_variation,
-        cutting_force_noise_n=sc.cutting_force_noise_n,
-        max_depth_mm=cfg.needle.length_mm - l0,
-        fe_step_mm=sc.fe_step_mm,
-        tick_s=1.0 / cfg.drive.tick_hz,
-        drive=DriveParams(**cfg.drive.model_dump()),
-        fbg=fbg,
-    )
 
 
 def nominal_plan(cfg: HilctlConfig) -> Plan:
@@ -183,9 +148,9 @@ SYNC_ANSWER_S = 2.0 * TIMEOUT_SCALE
 def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> dict[str, Any]:
     """firmware_sim as a subprocess on the configured bus (udp_multicast or socketcan), FBG
     over its Hyperion stream."""
-    from hilctl.bus import make_bus
-    from hilctl.demodulators import HyperionDemodulator
     from hilctl.errors import DeviceLostError, LinkTimeoutError
+    from hilctl.io.bus import make_bus
+    from hilctl.io.demodulators import HyperionDemodulator
 
     with FirmwareSim(cfg, "lockstep", seed) as sim:
         bus = make_bus(cfg.can)

@@ -1,0 +1,29 @@
+"""``hilctl bench``: benchmarks that print figures."""
+
+from __future__ import annotations
+
+import argparse
+
+from hilctl.cli.common import print_json, table
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from hilctl.config import HilctlConfig, load_config
+    from hilctl.devtools import bench
+
+    cfg = load_config(args.config) if args.config else HilctlConfig()
+    if args.bench_command == "model":
+        out = bench.bench_model(cfg, solves=args.solves)
+    elif args.bench_command == "fbg":
+        out = bench.bench_fbg(cfg, frames=args.frames)
+    elif args.bench_command == "realtime":
+        out = bench.bench_realtime(cfg, seconds=args.seconds)
+    elif args.bench_command == "lockstep":
+        out = bench.bench_lockstep(cfg, runs=args.runs, controller=args.controller)
+    else:
+        out = bench.bench_controller(cfg, cycles=args.cycles)
+    if args.json:
+        print_json(out)
+        return 0
+    table(f"bench {args.bench_command}", ["figure", "value"], list(out.items()))
+    return 0

@@ -1,0 +1,51 @@
+"""What every command shares: JSON and table output, the exit codes, the daemon's socket."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+EXIT_USAGE = 2  # a user's mistake (a bad config, a missing file): one line on stderr
+EXIT_INTERRUPTED = 130  # SIGINT or SIGTERM: stopped safely, what was recorded is kept
+
+
+def print_json(obj: dict[str, Any]) -> None:
+    sys.stdout.write(json.dumps(obj, allow_nan=False) + "\n")
+
+
+def table(title: str, columns: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    for c in columns:
+        table.add_column(c, justify="right")
+    for r in rows:
+        table.add_row(*(f"{v + 0.0:.3f}" if isinstance(v, float) else str(v) for v in r))
+    Console().print(table)
+
+
+def every(depths: Sequence[float], spacing_mm: float = 10.0) -> list[int]:
+    """Indices of the depths closest to multiples of ``spacing_mm`` (for readable tables)."""
+    picks: list[int] = []
+    target = spacing_mm
+    for i, d in enumerate(depths):
+        if d + 1e-9 >= target:
+            picks.append(i)
+            target += spacing_mm
+    if depths and (not picks or picks[-1] != len(depths) - 1):
+        picks.append(len(depths) - 1)
+    return picks
+
+
+def socket_path(args: argparse.Namespace) -> str:
+    if args.socket:
+        return str(args.socket)
+    from hilctl.config import DaemonConfig, load_config
+
+    if args.config:
+        return load_config(args.config).daemon.socket_path
+    return DaemonConfig().socket_path

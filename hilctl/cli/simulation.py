@@ -1,0 +1,83 @@
+"""``hilctl simulate``, ``session run`` and ``report``: experiments in lockstep simulation."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from hilctl.cli.common import print_json
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from hilctl.config import load_config
+    from hilctl.experiments.simulate import simulate
+
+    cfg = load_config(args.config)
+    out = simulate(cfg, args.controller, args.seed)
+    if args.json:
+        print_json(
+            {
+                k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+                for k, v in out.items()
+            }
+        )
+        return 0 if not out["faults"] else 1
+    seeds = ", ".join(f"{e:.2f}" for e in out["seed_errors_mm"])
+    print(
+        f"{out['controller']}, seed {out['seed']}: {out['cycles']} cycles, final depth "
+        f"{out['depth_final_mm']:.2f} mm, state {out['state']} ({out['wall_s']:.1f} s)"
+    )
+    print(
+        f"true tip at the end {out['tip_deflection_final_mm']:+.3f} mm; estimate RMS error "
+        f"{out['tip_estimate_rms_error_mm']:.3f} mm; tracking RMS against the plan "
+        f"{out['tip_tracking_rms_mm']:.3f} mm"
+    )
+    print(f"seed errors (mm): {seeds or 'none placed'}")
+    print(
+        f"force: overshoot {out['force_overshoot_pct']:.1f} %, tracking RMS "
+        f"{out['force_tracking_rms_n']:.3f} N, command total variation "
+        f"{out['command_total_variation']:.1f} mm"
+    )
+    if out["faults"]:
+        print("faults: " + "; ".join(out["faults"]))
+        return 1
+    return 0
+
+
+def cmd_session_run(args: argparse.Namespace) -> int:
+    from hilctl.experiments.session import run_session
+
+    if sys.stderr.isatty():
+        from rich.progress import Progress
+
+        with Progress(transient=True) as bar:
+            task = bar.add_task("session", total=None)
+
+            def progress(label: str, done: int, total: int) -> None:
+                bar.update(task, description=label, completed=done, total=total)
+
+            root = run_session(args.session, args.out, progress, args.jobs)
+    else:
+
+        def progress(label: str, done: int, total: int) -> None:
+            print(f"[{done}/{total}] {label}", file=sys.stderr, flush=True)
+
+        root = run_session(args.session, args.out, progress, args.jobs)
+    print(f"session written to {root}; report: {root / 'report.md'}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hilctl.experiments.report import write_report
+
+    path = Path(args.dir)
+    if not path.is_dir():
+        from hilctl.errors import HilctlError
+
+        raise HilctlError(f"{path}: not a directory")
+    print(f"report: {write_report(path)}")
+    return 0
