@@ -145,7 +145,7 @@ def test_identification_runs_in_the_loop_and_can_be_switched_off() -> None:
 
 
 def test_a_failed_model_run_gives_no_force_and_no_exception(monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    import hilctl.control.loop as loop_module
+    import hilctl.control.replanner as replanner_module
 
     cfg = with_overrides(
         load_config(ROOT / "config" / "nominal.toml"),
@@ -154,19 +154,19 @@ def test_a_failed_model_run_gives_no_force_and_no_exception(monkeypatch) -> None
         plan={"force_stop_depth_mm": 6.0},
     )
     keep: dict = {}
-    real = loop_module.insert_from
+    real = replanner_module.insert_from
     calls = {"n": 0}
 
     def failing(*args, **kwargs):  # type: ignore[no-untyped-def]
         calls["n"] += 1
         out = real(*args, **kwargs)
-        return out * np.nan if calls["n"] > 4 else out  # after the warm-up and first replan
+        return out * np.nan if calls["n"] > 3 else out  # after the first replan's 3 runs
 
-    monkeypatch.setattr(loop_module, "insert_from", failing)
+    monkeypatch.setattr(replanner_module, "insert_from", failing)
     out = simulate(cfg, "rl-apid", seed=0, keep=keep)
     loop = keep["loop"]
-    assert out["state"] == "done" and loop.counters["removed"] > 0
-    assert loop._replan_force == 0.0
+    assert out["state"] == "done" and loop.replanner.failed > 0
+    assert loop.replanner.force_n == 0.0
     # Nothing non-finite reached the drive or the estimate.
     assert np.isfinite(loop.recorder.column("command_mm")).all()
     assert math.isfinite(loop.tissue_estimate.cutting_force_n)

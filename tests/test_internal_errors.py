@@ -13,9 +13,10 @@ from typing import Any
 import can
 import pytest
 
-import hilctl.control.loop as loop_module
+import hilctl.control.replanner as replanner_module
 from hilctl.config import HilctlConfig
-from hilctl.control.loop import ControlLoop, Recorder
+from hilctl.control.loop import ControlLoop
+from hilctl.control.recorder import Recorder
 from hilctl.core.fbg import TipEstimator
 from hilctl.core.identify import TissueIdentifier
 from hilctl.core.needle import RitzModel
@@ -83,9 +84,9 @@ PARTS: dict[str, tuple[Any, str, int, Callable[..., bool]]] = {
     "status decode": (Codec, "receive", AFTER_CALLS, _strict),
     "estimator": (TipEstimator, "tip_x", AFTER_CALLS, lambda *a, **k: True),
     "reverse model": (RitzModel, "predict_and_reverse", AFTER_CALLS, lambda *a, **k: True),
-    # The replan's model runs: the loop module's insert_from (the first replan after the
+    # The replan's model runs: the replanner module's insert_from (the first replan after the
     # activation, at 2 mm).
-    "replan": (loop_module, "insert_from", 1, lambda *a, **k: True),
+    "replan": (replanner_module, "insert_from", 1, lambda *a, **k: True),
     "identification": (TissueIdentifier, "add_window", 1, lambda *a, **k: True),
     "controller": (RlApid, "update", AFTER_CALLS, lambda *a, **k: True),
     "encoder": (Codec, "encode", AFTER_CALLS, _enabled_drive_command),

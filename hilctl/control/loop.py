@@ -24,24 +24,23 @@ cycle, after the cycle's command is sent.
 from __future__ import annotations
 
 import enum
-import itertools
 import logging
 import math
 import traceback
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 
 import can
 import numpy as np
 
 from hilctl.config import HilctlConfig
+from hilctl.control.recorder import Recorder
+from hilctl.control.replanner import Replanner
 from hilctl.core.fbg import CurvatureDecoder, TipEstimator, frame_fault
 from hilctl.core.frames import WavelengthFrame
-from hilctl.core.identify import TissueEstimate, TissueIdentifier
+from hilctl.core.identify import TissueEstimate
 from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from
 from hilctl.core.pid import ForceController
 from hilctl.core.planner import Plan
-from hilctl.core.replan import goal_weights, segment_edges, segment_forces
 from hilctl.core.reverse import RemovalRules, ReverseModel
 from hilctl.core.rl_apid import RlApid
 from hilctl.core.supervisor import Inputs, Limits, Supervision, next_state
@@ -58,43 +57,6 @@ class LoopState(enum.StrEnum):
     ACTIVE = "active"
     SAFE_STOP = "safe_stop"
     DONE = "done"
-
-
-COLUMNS = (
-    "time_s",
-    "depth_mm",
-    "tip_estimate_mm",
-    "tip_true_mm",
-    "tip_planned_mm",
-    "f_star_n",
-    "force_reference_n",
-    "force_measured_n",
-    "command_mm",
-    "k_i",
-    "k_p",
-    "k_d",
-)
-
-
-@dataclass
-class Recorder:
-    """Per-cycle data in preallocated arrays (grown by doubling if ever needed)."""
-
-    capacity: int
-    data: np.ndarray = field(init=False)
-    n: int = 0
-
-    def __post_init__(self) -> None:
-        self.data = np.full((self.capacity, len(COLUMNS)), np.nan)
-
-    def add(self, row: tuple[float, ...]) -> None:
-        if self.n == self.data.shape[0]:
-            self.data = np.vstack([self.data, np.full_like(self.data, np.nan)])
-        self.data[self.n] = row
-        self.n += 1
-
-    def column(self, name: str) -> np.ndarray:
-        return self.data[: self.n, COLUMNS.index(name)]
 
 
 class ControlLoop:
@@ -150,13 +112,11 @@ class ControlLoop:
         self._bad_frames_in_row = 0
         self._seeds = list(cfg.seeds.depths_mm)
         self._replan_at = 0.0
-        self._replan_force = 0.0
         self._job: Iterator[None] | None = None
         self._force_ref = 0.0
         self._last_cycle_tick = 0
         self.counters = {"fbg_frames": 0, "fbg_bad": 0, "replans": 0, "removed": 0}
-        tissue = cfg.tissue
-        self.tissue_estimate = TissueEstimate(tissue.stiffness_n_per_mm2, tissue.cutting_force_n, 0)
+        self.replanner: Replanner | None = None  # made in configure, with the model
 
     # ------------------------------------------------------------------ lifecycle
     def configure(self) -> None:
@@ -185,21 +145,12 @@ class ControlLoop:
         self.layout = layout
         self.l0 = cfg.geometry.guide_to_tissue_mm
         self.cut = CutPath(self.l0, 0.0, capacity=4096)
-        tissue = cfg.tissue
-        self.identifier = (
-            TissueIdentifier(
-                self.model,
-                cfg.identify.settings(),
-                tissue.stiffness_n_per_mm2,
-                tissue.cutting_force_n,
-            )
-            if cfg.identify.enabled
-            else None
-        )
+        self.replanner = Replanner(cfg, self.model, self.l0)
         self._warm_up()
         # The first replan (from depth 0, ~13 model runs) here, where time does not count,
         # rather than in the first real-time cycle.
-        for _ in self._replan_job(0.0):
+        self.counters["replans"] += 1
+        for _ in self.replanner.job(0.0, self.cut, self.recorder):
             pass
         self._replan_at = cfg.loop.replan_mm
         self.controller.reset()
@@ -378,14 +329,18 @@ class ControlLoop:
         if self._job is None and d >= self._replan_at:
             self._part = "replan"
             self._replan_at = d + cfg.loop.replan_mm
-            self._job = self._replan_job(d)
+            self.counters["replans"] += 1
+            assert self.replanner is not None  # configured
+            self._job = self.replanner.job(d, self.cut, self.recorder)
         self._part = "reverse model"
         ahead = d + cfg.loop.lookahead_mm
         # δ_e: what the model predicts, from the measured state now, for the tip one
         # look-ahead on under the replanned force. Late in the insertion the tissue holds
         # the needle and the tip hardly answers a force at c2; a δ_e taken from a path
         # planned a millimetre ago then asks the reverse model for tens of newtons.
-        force_ahead = self._replan_force if ahead <= cfg.plan.force_stop_depth_mm else 0.0
+        assert self.replanner is not None  # configured
+        replanned = self.replanner.force_n
+        force_ahead = replanned if ahead <= cfg.plan.force_stop_depth_mm else 0.0
         try:
             _, raw = self.model.predict_and_reverse(self.l0 + ahead, self.cut, force_ahead)
         except (ValueError, ArithmeticError, np.linalg.LinAlgError):
@@ -466,64 +421,13 @@ class ControlLoop:
         insert_from(self.model, self.cut, 0.0, 1.0, 0.5, ForceProfile(0.0, 0.0, stop), lam0[0])
         self.controller.update(0.0, 0.0)
 
-    def _replan_job(self, d: float) -> Iterator[None]:
-        """Replan from the state measured at depth ``d``: the force from here to d_l2,
-        piecewise constant on ``replan_segment_mm`` segments, minimising the tip error at
-        the remaining seeds and the final depth (the final tip weighted
-        ``final_tip_weight``), plus λ‖F‖² and μ‖ΔF‖² (from one segment to the next and from
-        the force applied now), within ±``replan_force_fraction`` F_max. The model is
-        linear in the force: one forward run per segment and one without force give every
-        profile (a small bounded least squares).
-
-        A generator that yields after each model run: the loop advances it once per cycle
-        after the cycle's command is sent, so that a replan (up to ~13 runs of ~0.1–0.7 ms)
-        never delays a command. The new force applies from the cycle that finishes it."""
-        cfg = self.cfg
-        lp = cfg.loop
-        self.counters["replans"] += 1
-        stop = cfg.plan.force_stop_depth_mm
-        cut = self.cut.copy()  # the state at d; the loop's path grows meanwhile
-        model = self.model
-        if self.identifier is not None and d < stop:
-            rec = self.recorder
-            est = self.identifier.add_window(
-                cut, self.l0, rec.column("depth_mm"), rec.column("force_measured_n")
-            )
-            model.set_tissue(est.stiffness_n_per_mm2, est.cutting_force_n)
-            self.tissue_estimate = est
-            yield
-        if d >= stop:
-            self._replan_force = 0.0
-            return
-        final = cfg.insertion.depth_mm
-        goals = np.asarray(sorted({*(s for s in cfg.seeds.depths_mm if s > d), final}))
-        step = lp.replan_step_mm
-        base = insert_from(model, cut, d, final, step, ForceProfile(0.0, d, stop), goals)
-        yield
-        edges = segment_edges(d, stop, lp.replan_segment_mm)
-        slopes = np.empty((goals.size, len(edges) - 1))
-        for j, (a, b) in enumerate(itertools.pairwise(edges)):
-            slopes[:, j] = insert_from(model, cut, d, final, step, ForceProfile(1.0, a, b), goals)
-            slopes[:, j] -= base
-            yield
-        try:
-            forces = segment_forces(
-                base,
-                slopes,
-                goal_weights(goals, final, lp.final_tip_weight),
-                cfg.seeds.lateral_mm,
-                lp.replan_regularization_mm2_per_n2,
-                lp.replan_smoothing_mm2_per_n2,
-                self._replan_force,
-                lp.replan_force_fraction * cfg.plan.max_force_n,
-            )
-        except ValueError:
-            # A model that has failed (a singular system): no force, as the removal rule
-            # does for a non-finite F*.
-            self.counters["removed"] += 1
-            self._replan_force = 0.0
-            return
-        self._replan_force = float(forces[0])
+    @property
+    def tissue_estimate(self) -> TissueEstimate:
+        """The tissue the model assumes now: the online estimate, else the nominal [tissue]."""
+        if self.replanner is not None:
+            return self.replanner.tissue_estimate
+        t = self.cfg.tissue
+        return TissueEstimate(t.stiffness_n_per_mm2, t.cutting_force_n, 0)
 
     def _send(self, name: str, signals: dict[str, float]) -> None:
         try:

@@ -43,7 +43,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from hilctl import __version__
 from hilctl.config import ControllerName, HilctlConfig, describe_error, first_error, load_config
-from hilctl.control.loop import COLUMNS, ControlLoop
+from hilctl.control.loop import ControlLoop
+from hilctl.control.recorder import COLUMNS
 from hilctl.errors import ConfigError, HilctlError, SessionInterrupted
 from hilctl.experiments.simulate import nominal_plan, simulate
 

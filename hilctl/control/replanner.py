@@ -1,0 +1,96 @@
+"""The replan (spec §8): every ``replan_mm`` of depth, the rest of the insertion is planned
+again from the measured state, after the tissue estimate is updated. The model runs are
+here; the optimiser that picks the forces is pure numerics (:mod:`hilctl.core.replan`).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator
+
+import numpy as np
+
+from hilctl.config import HilctlConfig
+from hilctl.control.recorder import Recorder
+from hilctl.core.identify import TissueEstimate, TissueIdentifier
+from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from
+from hilctl.core.replan import goal_weights, segment_edges, segment_forces
+
+
+class Replanner:
+    """The replanned force (``force_n``, N, until d_l2), the tissue estimate it was planned
+    on, and how often it ran (``replans``) or its model failed (``failed``)."""
+
+    def __init__(self, cfg: HilctlConfig, model: RitzModel, l0_mm: float) -> None:
+        self.cfg, self.model, self.l0 = cfg, model, l0_mm
+        tissue = cfg.tissue
+        self.identifier = (
+            TissueIdentifier(
+                model, cfg.identify.settings(), tissue.stiffness_n_per_mm2, tissue.cutting_force_n
+            )
+            if cfg.identify.enabled
+            else None
+        )
+        self.tissue_estimate = TissueEstimate(tissue.stiffness_n_per_mm2, tissue.cutting_force_n, 0)
+        self.force_n = 0.0
+        self.replans = 0
+        self.failed = 0
+
+    def job(self, d: float, cut_now: CutPath, recorder: Recorder) -> Iterator[None]:
+        """Replan from the state measured at depth ``d``: the force from here to d_l2,
+        piecewise constant on ``replan_segment_mm`` segments, minimising the tip error at
+        the remaining seeds and the final depth (the final tip weighted
+        ``final_tip_weight``), plus λ‖F‖² and μ‖ΔF‖² (from one segment to the next and from
+        the force applied now), within ±``replan_force_fraction`` F_max. The model is
+        linear in the force: one forward run per segment and one without force give every
+        profile (a small bounded least squares).
+
+        A generator that yields after each model run: the loop advances it once per cycle
+        after the cycle's command is sent, so that a replan (up to ~13 runs of ~0.1–0.7 ms)
+        never delays a command. The new force applies from the cycle that finishes it."""
+        cfg = self.cfg
+        lp = cfg.loop
+        self.replans += 1
+        stop = cfg.plan.force_stop_depth_mm
+        cut = cut_now.copy()  # the state at d; the loop's path grows meanwhile
+        model = self.model
+        if self.identifier is not None and d < stop:
+            rec = recorder
+            est = self.identifier.add_window(
+                cut, self.l0, rec.column("depth_mm"), rec.column("force_measured_n")
+            )
+            model.set_tissue(est.stiffness_n_per_mm2, est.cutting_force_n)
+            self.tissue_estimate = est
+            yield
+        if d >= stop:
+            self.force_n = 0.0
+            return
+        final = cfg.insertion.depth_mm
+        goals = np.asarray(sorted({*(s for s in cfg.seeds.depths_mm if s > d), final}))
+        step = lp.replan_step_mm
+        base = insert_from(model, cut, d, final, step, ForceProfile(0.0, d, stop), goals)
+        yield
+        edges = segment_edges(d, stop, lp.replan_segment_mm)
+        slopes = np.empty((goals.size, len(edges) - 1))
+        for j, (a, b) in enumerate(itertools.pairwise(edges)):
+            slopes[:, j] = insert_from(model, cut, d, final, step, ForceProfile(1.0, a, b), goals)
+            slopes[:, j] -= base
+            yield
+        try:
+            forces = segment_forces(
+                base,
+                slopes,
+                goal_weights(goals, final, lp.final_tip_weight),
+                cfg.seeds.lateral_mm,
+                lp.replan_regularization_mm2_per_n2,
+                lp.replan_smoothing_mm2_per_n2,
+                self.force_n,
+                lp.replan_force_fraction * cfg.plan.max_force_n,
+            )
+        except ValueError:
+            # A model that has failed (a singular system): no force, as the removal rule
+            # does for a non-finite F*.
+            self.failed += 1
+            self.force_n = 0.0
+            return
+        self.force_n = float(forces[0])
