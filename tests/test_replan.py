@@ -7,7 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hilctl.core.replan import goal_weights, least_squares_system, segment_edges, segment_forces
+from hilctl.core.replan import (
+    Objective,
+    goal_weights,
+    least_squares_system,
+    segment_edges,
+    segment_forces,
+)
 
 
 def test_segment_edges() -> None:
@@ -48,25 +54,28 @@ def test_unbounded_it_is_the_normal_equations_solution(
     lhs = slopes.T @ np.diag(w**2) @ slopes + lam2 * np.eye(segments) + mu2 * d.T @ d
     rhs = slopes.T @ (w**2 * (target - base)) + mu2 * force_now * e0
     closed = np.linalg.solve(lhs, rhs)
-    got = segment_forces(base, slopes, w, target, lam2, mu2, force_now, limit_n=1e9)
+    got = segment_forces(base, slopes, Objective(w, target, lam2, mu2, force_now), limit_n=1e9)
     np.testing.assert_allclose(got, closed, rtol=1e-6, atol=1e-8)
 
 
 def test_a_binding_bound_clips_a_single_segment() -> None:
     """One segment, one goal: the optimum is a scalar; bounded, it is that scalar clipped."""
     base, slope = np.array([2.0]), np.array([[0.5]])
-    free = segment_forces(base, slope, np.ones(1), 0.0, 1e-6, 0.0, 0.0, limit_n=100.0)
+    objective = Objective(np.ones(1), 0.0, 1e-6, 0.0, 0.0)
+    free = segment_forces(base, slope, objective, limit_n=100.0)
     assert free[0] == pytest.approx(-2.0 / 0.5, rel=1e-4)
-    clipped = segment_forces(base, slope, np.ones(1), 0.0, 1e-6, 0.0, 0.0, limit_n=3.0)
+    clipped = segment_forces(base, slope, objective, limit_n=3.0)
     assert clipped[0] == pytest.approx(-3.0)
 
 
 def test_the_system_has_a_row_per_term() -> None:
-    a, b = least_squares_system(np.zeros(3), np.ones((3, 4)), np.ones(3), 0.0, 1.0, 1.0, 2.0)
+    objective = Objective(np.ones(3), 0.0, 1.0, 1.0, 2.0)
+    a, b = least_squares_system(np.zeros(3), np.ones((3, 4)), objective)
     assert a.shape == (3 + 4 + 4, 4) and b.shape == (11,)
     assert b[3 + 4] == pytest.approx(2.0)  # μ F_now, against the first segment
 
 
 def test_non_finite_model_runs_are_refused() -> None:
     with pytest.raises(ValueError, match="not finite"):
-        segment_forces(np.array([np.nan]), np.ones((1, 1)), np.ones(1), 0.0, 1.0, 1.0, 0.0, 4.0)
+        objective = Objective(np.ones(1), 0.0, 1.0, 1.0, 0.0)
+        segment_forces(np.array([np.nan]), np.ones((1, 1)), objective, 4.0)

@@ -14,7 +14,7 @@ from hilctl.config import HilctlConfig
 from hilctl.control.recorder import Recorder
 from hilctl.core.identify import TissueEstimate, TissueIdentifier
 from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from
-from hilctl.core.replan import goal_weights, segment_edges, segment_forces
+from hilctl.core.replan import Objective, goal_weights, segment_edges, segment_forces
 
 
 class Replanner:
@@ -77,16 +77,15 @@ class Replanner:
             slopes[:, j] -= base
             yield
         try:
-            forces = segment_forces(
-                base,
-                slopes,
-                goal_weights(goals, final, lp.final_tip_weight),
-                cfg.seeds.lateral_mm,
-                lp.replan_regularization_mm2_per_n2,
-                lp.replan_smoothing_mm2_per_n2,
-                self.force_n,
-                lp.replan_force_fraction * cfg.plan.max_force_n,
+            objective = Objective(
+                weights=goal_weights(goals, final, lp.final_tip_weight),
+                target_mm=cfg.seeds.lateral_mm,
+                regularization_mm2_per_n2=lp.replan_regularization_mm2_per_n2,
+                smoothing_mm2_per_n2=lp.replan_smoothing_mm2_per_n2,
+                force_now_n=self.force_n,
             )
+            limit = lp.replan_force_fraction * cfg.plan.max_force_n
+            forces = segment_forces(base, slopes, objective, limit)
         except ValueError:
             # A model that has failed (a singular system): no force, as the removal rule
             # does for a non-finite F*.

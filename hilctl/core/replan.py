@@ -20,6 +20,7 @@ between segments and from the force applied now.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,51 +42,42 @@ def goal_weights(goals_mm: FloatArray, final_mm: float, final_tip_weight: float)
     return np.where(goals_mm >= final_mm - 1e-9, np.sqrt(final_tip_weight), 1.0)
 
 
+@dataclass(frozen=True)
+class Objective:
+    """The terms of the objective above: w_g per goal, τ, λ², μ² and F_now."""
+
+    weights: FloatArray
+    target_mm: float
+    regularization_mm2_per_n2: float
+    smoothing_mm2_per_n2: float
+    force_now_n: float
+
+
 def least_squares_system(
-    base_mm: FloatArray,
-    slopes_mm_per_n: FloatArray,
-    weights: FloatArray,
-    target_mm: float,
-    regularization_mm2_per_n2: float,
-    smoothing_mm2_per_n2: float,
-    force_now_n: float,
+    base_mm: FloatArray, slopes_mm_per_n: FloatArray, objective: Objective
 ) -> tuple[FloatArray, FloatArray]:
-    """(A, b) of the objective above as ‖A F − b‖²: rows for the weighted goals, the
-    Tikhonov term, the step from the force now, and the steps between segments."""
+    """(A, b) of the objective as ‖A F − b‖²: rows for the weighted goals, the Tikhonov
+    term, the step from the force now, and the steps between segments."""
+    o = objective
     m = slopes_mm_per_n.shape[1]
-    lam = math.sqrt(regularization_mm2_per_n2)
-    mu = math.sqrt(smoothing_mm2_per_n2)
+    lam = math.sqrt(o.regularization_mm2_per_n2)
+    mu = math.sqrt(o.smoothing_mm2_per_n2)
     diff = mu * (np.eye(m) - np.eye(m, k=-1))
-    a_mat = np.vstack([weights[:, None] * slopes_mm_per_n, lam * np.eye(m), diff])
+    a_mat = np.vstack([o.weights[:, None] * slopes_mm_per_n, lam * np.eye(m), diff])
     rhs = np.concatenate(
-        [-weights * (base_mm - target_mm), np.zeros(m), [mu * force_now_n], np.zeros(m - 1)]
+        [-o.weights * (base_mm - o.target_mm), np.zeros(m), [mu * o.force_now_n], np.zeros(m - 1)]
     )
     return a_mat, rhs
 
 
 def segment_forces(
-    base_mm: FloatArray,
-    slopes_mm_per_n: FloatArray,
-    weights: FloatArray,
-    target_mm: float,
-    regularization_mm2_per_n2: float,
-    smoothing_mm2_per_n2: float,
-    force_now_n: float,
-    limit_n: float,
+    base_mm: FloatArray, slopes_mm_per_n: FloatArray, objective: Objective, limit_n: float
 ) -> FloatArray:
     """The segment forces (N) minimising the objective within ±``limit_n``.
 
-    ``base_mm`` (G,) and ``slopes_mm_per_n`` (G, M) from the model runs; ``weights`` (G,).
-    Raises ValueError for non-finite inputs (the caller removes the force instead)."""
+    ``base_mm`` (G,) and ``slopes_mm_per_n`` (G, M) from the model runs. Raises ValueError
+    for non-finite inputs (the caller removes the force instead)."""
     if not (np.isfinite(base_mm).all() and np.isfinite(slopes_mm_per_n).all()):
         raise ValueError("model runs are not finite")
-    a_mat, rhs = least_squares_system(
-        base_mm,
-        slopes_mm_per_n,
-        weights,
-        target_mm,
-        regularization_mm2_per_n2,
-        smoothing_mm2_per_n2,
-        force_now_n,
-    )
+    a_mat, rhs = least_squares_system(base_mm, slopes_mm_per_n, objective)
     return np.asarray(lsq_linear(a_mat, rhs, bounds=(-limit_n, limit_n), method="bvls").x)
