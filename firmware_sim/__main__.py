@@ -15,12 +15,12 @@ import signal
 import sys
 from dataclasses import asdict
 
+from firmware_sim.config import load_scenario
 from firmware_sim.demodulator import HyperionServer
 from firmware_sim.faults import FaultInjector
 from firmware_sim.node import SimNode
 from firmware_sim.plant import EndEffectorPlant
 from firmware_sim.scenario import plant_params
-from hilctl.config import load_config
 from hilctl.errors import HilctlError
 from hilctl.io.bus import make_bus
 
@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     args = ap.parse_args(argv)
     try:
-        cfg = load_config(args.config)
+        cfg, sim = load_scenario(args.config)
         server = HyperionServer(
             lambda: [], port=cfg.demodulator.tcp_port, channels=cfg.demodulator.hyperion_channels
         )
@@ -47,10 +47,10 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    injector = FaultInjector(cfg.faults, seed=args.seed) if cfg.faults.kind != "none" else None
+    injector = FaultInjector(sim.faults, seed=args.seed) if sim.faults.kind != "none" else None
     if injector is not None:
         injector.on_vanish = server.close  # the interrogator is unplugged
-    params, layout = plant_params(cfg), cfg.fbg.layout()
+    params, layout = plant_params(cfg, sim), cfg.fbg.layout()
     plant = EndEffectorPlant(params, layout, seed=args.seed)
 
     def fresh_plant(n: int) -> EndEffectorPlant:  # StageCommand Reset: the n-th new track
@@ -60,8 +60,8 @@ def main(argv: list[str] | None = None) -> int:
         bus,
         plant,
         server.push,
-        watchdog_ms=cfg.loop.watchdog_ms,
-        heartbeat_timeout_ms=cfg.loop.heartbeat_timeout_ms,
+        watchdog_ms=sim.end_effector.watchdog_ms,
+        heartbeat_timeout_ms=sim.end_effector.heartbeat_timeout_ms,
         lockstep=args.clock == "lockstep",
         seed_depths_mm=tuple(cfg.seeds.depths_mm),
         plant_factory=fresh_plant,

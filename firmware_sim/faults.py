@@ -30,7 +30,7 @@ from collections.abc import Callable
 import can
 import numpy as np
 
-from hilctl.config import FaultsConfig
+from firmware_sim.config import FaultsConfig
 from hilctl.core.frames import WavelengthFrame
 
 _STATUS = frozenset({"DriveStatus", "StageStatus"})

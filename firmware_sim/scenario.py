@@ -1,9 +1,10 @@
-"""The end effector's truth from a scenario file: the plant's parameters from the config's
-``[plant]``, ``[scenario]``, ``[needle]``, ``[geometry]`` and ``[drive]`` sections.
+"""The end effector's truth from a scenario file: the plant's parameters from its own
+``[plant]`` and ``[scenario]`` sections (firmware_sim/config.py) and the shared
+``[needle]``, ``[geometry]`` and ``[drive]``.
 
 firmware_sim reads the shared sections (the needle, the geometry, the drive the controller
 is tuned for, the FBG layout) from hilctl's config models and the simulator's truth from
-its own sections; hilctl never imports this module, only the harness does
+its own; hilctl's product never imports this module, only the harness does
 (``hilctl.experiments.simulate``).
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+from firmware_sim.config import SimConfig, sim_config
 from firmware_sim.drive import DriveParams
 from firmware_sim.fbg_emulator import EmulatorParams
 from firmware_sim.needle_fe import LayeredTissue
@@ -18,8 +20,10 @@ from firmware_sim.plant import PlantParams
 from hilctl.config import HilctlConfig
 
 
-def plant_params(cfg: HilctlConfig) -> PlantParams:
-    p, sc = cfg.plant, cfg.scenario
+def plant_params(cfg: HilctlConfig, sim: SimConfig | None = None) -> PlantParams:
+    """The plant of ``cfg``; ``sim`` is its simulator sections, validated here if not given."""
+    sim = sim if sim is not None else sim_config(cfg)
+    p, sc = sim.plant, sim.scenario
     l0 = cfg.geometry.guide_to_tissue_mm
     if p.layers:
         layers = tuple((x.thickness_mm, x.stiffness_n_per_mm2) for x in p.layers)

@@ -96,20 +96,6 @@ class ForceProfileConfig(_Section):
     stop_depth_mm: float = Field(60.0, ge=0)
 
 
-class LayerConfig(_Section):
-    thickness_mm: float = Field(gt=0)
-    stiffness_n_per_mm2: float = Field(gt=0)
-
-
-class PlantConfig(_Section):
-    """[plant]: the simulator's true tissue (may differ from [tissue])."""
-
-    stiffness_n_per_mm2: float = Field(0.05, gt=0)
-    cutting_force_n: float = 0.3
-    layers: list[LayerConfig] = Field(default_factory=list)
-    heterogeneity: float = Field(0.0, ge=0, lt=1)
-
-
 class SeedsConfig(_Section):
     """[seeds]: planned seed positions along the insertion."""
 
@@ -262,48 +248,6 @@ class LoopConfig(_Section):
     fbg_bad_frames_to_stop: int = Field(1, ge=1)
     force_margin_n: float = Field(1.0, ge=0)
     depth_margin_mm: float = Field(1.0, ge=0)
-    watchdog_ms: float = Field(20.0, gt=0)  # firmware_sim's command timeout
-    heartbeat_timeout_ms: float = Field(300.0, gt=0)  # firmware_sim's heartbeat consumer
-
-
-class ScenarioConfig(_Section):
-    """[scenario]: the simulated end effector's behaviour beyond [plant] (firmware_sim)."""
-
-    cutting_force_variation: float = Field(0.1, ge=0, lt=1)
-    cutting_force_noise_n: float = Field(0.01, ge=0)
-    fe_step_mm: float = Field(0.25, gt=0)
-    fbg_noise_pm: float = Field(1.0, ge=0)
-    fbg_drift_k: float = 15.0
-    fbg_drift_duration_s: float = Field(60.0, ge=0)
-    fbg_drop_rate: float = Field(0.0, ge=0, le=1)
-    fbg_late_rate: float = Field(0.0, ge=0, le=1)
-    fbg_nan_rate: float = Field(0.0, ge=0, le=1)
-
-
-FaultKind = Literal[
-    "none",
-    "can_loss",
-    "can_delay",
-    "bad_crc",
-    "repeated_counter",
-    "drive_silent",
-    "demod_vanish",
-    "fbg_nan",
-    "fbg_out_of_band",
-    "temperature_step",
-    "error_frame",
-]
-FAULT_KINDS: tuple[str, ...] = FaultKind.__args__  # type: ignore[attr-defined]
-
-
-class FaultsConfig(_Section):
-    """[faults]: what firmware_sim does wrong on purpose (firmware_sim/faults.py)."""
-
-    kind: FaultKind = "none"
-    at_depth_mm: float = Field(1.0, ge=0)  # injected when the stage passes this depth
-    rate: float = Field(1.0, ge=0, le=1)  # can_loss: the share of status frames dropped
-    delay_ms: float = Field(30.0, ge=0)  # can_delay
-    temperature_step_k: float = 15.0  # temperature_step
 
 
 class DaemonConfig(_Section):
@@ -318,6 +262,13 @@ class DaemonConfig(_Section):
     reset_timeout_ms: float = Field(3000.0, gt=0)  # fresh needle track before each run
 
 
+#: The sections of a scenario file that belong to the end effector's simulator: the truth
+#: the controller does not know. hilctl carries them unread, to the simulator, which
+#: validates them (``firmware_sim/config.py``); any other section hilctl does not know is an
+#: error.
+SIMULATOR_SECTIONS = ("plant", "scenario", "faults", "end_effector")
+
+
 class HilctlConfig(_Section):
     """The whole file. Sections may be left out; each defaults to the nominal values."""
 
@@ -328,7 +279,6 @@ class HilctlConfig(_Section):
     insertion: InsertionConfig = InsertionConfig()
     plan: PlanConfig = PlanConfig()
     force_profile: ForceProfileConfig = ForceProfileConfig()
-    plant: PlantConfig = PlantConfig()
     seeds: SeedsConfig = SeedsConfig()
     drive: DriveConfig = DriveConfig()
     controller: ControllerConfig = ControllerConfig()
@@ -338,9 +288,12 @@ class HilctlConfig(_Section):
     can: CanConfig = CanConfig()
     loop: LoopConfig = LoopConfig()
     identify: IdentifyConfig = IdentifyConfig()
-    scenario: ScenarioConfig = ScenarioConfig()
     daemon: DaemonConfig = DaemonConfig()
-    faults: FaultsConfig = FaultsConfig()
+    # The simulator's sections (SIMULATOR_SECTIONS), as written: firmware_sim validates them.
+    plant: dict[str, Any] = Field(default_factory=dict)
+    scenario: dict[str, Any] = Field(default_factory=dict)
+    faults: dict[str, Any] = Field(default_factory=dict)
+    end_effector: dict[str, Any] = Field(default_factory=dict)
 
     def needle_params(self) -> NeedleParams:
         """The controller's model parameters (nominal tissue, not the plant's)."""
@@ -431,14 +384,6 @@ def _cross_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
         out.append(("rl_apid.sigma_min", "must not exceed sigma_max"))
     if any(b <= a for a, b in zip(cfg.seeds.depths_mm, cfg.seeds.depths_mm[1:], strict=False)):
         out.append(("seeds.depths_mm", "depths must increase"))
-    if cfg.loop.heartbeat_timeout_ms < 2.0 * cfg.can.heartbeat_period_ms:
-        out.append(
-            (
-                "loop.heartbeat_timeout_ms",
-                f"{cfg.loop.heartbeat_timeout_ms:g} ms must be at least twice "
-                f"can.heartbeat_period_ms ({cfg.can.heartbeat_period_ms:g} ms)",
-            )
-        )
     out += _dbc_checks(cfg)
     return out
 

@@ -15,6 +15,7 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from firmware_sim.config import sim_config
 from firmware_sim.node import SimNode
 from firmware_sim.plant import EndEffectorPlant
 from firmware_sim.scenario import plant_params
@@ -168,7 +169,9 @@ def _run(cfg: HilctlConfig, *, ticks: int = 3000, inject=None):  # type: ignore[
     ctl_bus, sim_bus = lockstep_pair()
     frames: deque[WavelengthFrame] = deque()
     plant = EndEffectorPlant(plant_params(cfg), cfg.fbg.layout(), seed=0)
-    node = SimNode(sim_bus, plant, frames.append, watchdog_ms=cfg.loop.watchdog_ms)
+    node = SimNode(
+        sim_bus, plant, frames.append, watchdog_ms=sim_config(cfg).end_effector.watchdog_ms
+    )
     sent: list[tuple[str, dict[str, float]]] = []
     loop = ControlLoop(cfg, ctl_bus, make_controller(cfg, "pid"), PLAN, truth=plant.true_tip_mm)
     encode = loop.codec.encode

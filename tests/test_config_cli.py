@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 
 from hilctl.cli import main
+from hilctl.config import SIMULATOR_SECTIONS
+from hilctl.errors import ConfigError
 
 NOMINAL = Path(__file__).resolve().parents[1] / "config" / "nominal.toml"
 
@@ -199,7 +201,7 @@ REFUSED = [
         "fbg.center_wavelengths_nm[0][5]",
         "finite number",
     ),
-    ("[loop]\nheartbeat_timeout_ms = 150\n", "loop.heartbeat_timeout_ms", "twice"),
+    ("[end_effector]\nheartbeat_timeout_ms = 150\n", "end_effector.heartbeat_timeout_ms", "twice"),
 ]
 
 
@@ -247,14 +249,62 @@ SHIPPED = sorted(
 def test_config_show_prints_the_resolved_config_that_loads_back_the_same(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], path: Path
 ) -> None:
-    from hilctl.config import load_config
+    from firmware_sim.config import load_scenario
 
     assert main(["config", "show", str(path)]) == 0
     shown = capsys.readouterr().out
-    assert shown.startswith(f"# {path} resolved") and "[loop]" in shown
+    # Every section of both sides is printed, the simulator's with its defaults.
+    for section in ("[loop]", "[plant]", "[scenario]", "[faults]", "[end_effector]"):
+        assert section in shown, section
+    assert "heartbeat_timeout_ms = 300.0" in shown
     back = tmp_path / "shown.toml"
     back.write_text(shown, encoding="utf-8")
-    assert load_config(back) == load_config(path)
+    cfg_back, sim_back = load_scenario(back)
+    cfg, sim = load_scenario(path)
+    assert sim_back == sim
+    assert cfg_back.model_dump(exclude=set(SIMULATOR_SECTIONS)) == cfg.model_dump(
+        exclude=set(SIMULATOR_SECTIONS)
+    )
+
+
+def test_each_side_validates_its_own_sections_and_an_unknown_section_is_an_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """hilctl carries the simulator's sections unread; firmware_sim validates them, with the
+    same one-line errors; a section neither side knows is an error on hilctl's side."""
+    from firmware_sim.config import sim_config
+    from hilctl.config import load_config
+
+    typo = _write(tmp_path, "[plant]\nstifness_n_per_mm2 = 0.06\n")
+    cfg = load_config(typo)  # hilctl's side: not its section to judge
+    assert cfg.plant == {"stifness_n_per_mm2": 0.06}
+    with pytest.raises(ConfigError, match=r"plant\.stifness_n_per_mm2: unknown key \(did you"):
+        sim_config(cfg, str(typo))
+    for command in (["simulate", str(typo)], ["plan", str(typo)], ["config", "show", str(typo)]):
+        assert main(command) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "plant.stifness_n_per_mm2: unknown key" in err, err
+    bad_value = _write(tmp_path, '[faults]\nkind = "gremlins"\n')
+    with pytest.raises(ConfigError, match=r"faults\.kind"):
+        sim_config(load_config(bad_value))
+    unknown = _write(tmp_path, "[plnt]\nstiffness_n_per_mm2 = 0.06\n")
+    with pytest.raises(ConfigError, match=r"plnt: unknown key \(did you mean 'plant'\?\)"):
+        load_config(unknown)
+    old_place = _write(tmp_path, "[loop]\nwatchdog_ms = 20.0\n")  # now [end_effector]'s
+    with pytest.raises(ConfigError, match=r"loop\.watchdog_ms: unknown key"):
+        load_config(old_place)
+
+
+def test_firmware_sim_refuses_a_bad_scenario_in_one_line(tmp_path: Path) -> None:
+    path = _write(tmp_path, "[end_effector]\nwatchdog_ms = -1\n")
+    out = subprocess.run(
+        [sys.executable, "-m", "firmware_sim", "--config", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2
+    assert out.stderr.count("\n") == 1 and "end_effector.watchdog_ms" in out.stderr, out.stderr
 
 
 def test_config_show_of_a_bad_file_is_one_line(

@@ -42,7 +42,11 @@ def _write_config(
     tmp: Path, depth_mm: float = 4.0, speed_mm_s: float = 5.0, stall_tolerant: bool = False
 ) -> Path:
     path = tmp / "daemon.toml"
-    loop = "[loop]\nfbg_silence_cycles = 100\nwatchdog_ms = 200.0\n" if stall_tolerant else ""
+    loop = (
+        "[loop]\nfbg_silence_cycles = 100\n[end_effector]\nwatchdog_ms = 200.0\n"
+        if stall_tolerant
+        else ""
+    )
     status = "status_timeout_ms = 200.0\n" if stall_tolerant else ""
     path.write_text(
         loop + f"[insertion]\ndepth_mm = {depth_mm}\nspeed_mm_s = {speed_mm_s}\n"

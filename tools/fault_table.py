@@ -132,10 +132,10 @@ def main() -> int:
         "process listens on the bus and stamps the kill and every DriveStatus and StageStatus "
         "on CLOCK_MONOTONIC. *Stage stopped*: the first StageStatus at the depth the stage "
         f"then holds. *Force zero*: from the last DriveStatus with |force| > {FORCE_ZERO_N} N. "
-        "firmware_sim reacts to the missing DriveCommands (command timeout, `[loop] "
+        "firmware_sim reacts to the missing DriveCommands (command timeout, `[end_effector] "
         "watchdog_ms` = 20 ms: the stage stops and holds, the drive ramps to zero at 20 mm/s) "
-        "and later to the missing heartbeat (`[loop] heartbeat_timeout_ms` = 300 ms); both "
-        "faults stay latched until `hilctl fault-reset`. Measured by `tools/fault_table.py`; "
+        "and later to the missing heartbeat (`[end_effector] heartbeat_timeout_ms` = 300 ms); "
+        "both faults stay latched until `hilctl fault-reset`. Measured by `tools/fault_table.py`; "
         "`tests/test_faults.py::test_sigkill_of_the_controller_mid_insertion_the_end_effector_"
         "stops_itself` asserts ≤ 100 ms and ≤ 600 ms.",
         "",

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from hilctl.cli.common import print_json, table
+from hilctl.cli.common import load_scenario, print_json, table
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from hilctl.config import HilctlConfig, load_config
+    from hilctl.config import HilctlConfig
     from hilctl.devtools import bench
 
-    cfg = load_config(args.config) if args.config else HilctlConfig()
+    cfg = load_scenario(args.config) if args.config else HilctlConfig()
     if args.bench_command == "model":
         out = bench.bench_model(cfg, solves=args.solves)
     elif args.bench_command == "fbg":

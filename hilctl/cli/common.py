@@ -6,7 +6,11 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from hilctl.config import HilctlConfig
 
 EXIT_USAGE = 2  # a user's mistake (a bad config, a missing file): one line on stderr
 EXIT_INTERRUPTED = 130  # SIGINT or SIGTERM: stopped safely, what was recorded is kept
@@ -49,3 +53,11 @@ def socket_path(args: argparse.Namespace) -> str:
     if args.config:
         return load_config(args.config).daemon.socket_path
     return DaemonConfig().socket_path
+
+
+def load_scenario(path: str | Path) -> HilctlConfig:
+    """A scenario file for a command: hilctl's sections and the simulator's, each validated
+    by its own side, so that a typo anywhere in the file is one line whatever the command."""
+    from firmware_sim.config import load_scenario as load_both
+
+    return load_both(path)[0]

@@ -7,14 +7,13 @@ import json
 
 import numpy as np
 
-from hilctl.cli.common import print_json
+from hilctl.cli.common import load_scenario, print_json
 
 
 def cmd_fbg(args: argparse.Namespace) -> int:
-    from hilctl.config import load_config
     from hilctl.experiments import fbg_tools
 
-    cfg = load_config(args.config)
+    cfg = load_scenario(args.config)
     if args.fbg_command == "decode":
         out = fbg_tools.decode_file(cfg, args.frames, args.depth_mm, args.force_n)
     elif args.fbg_command == "record":

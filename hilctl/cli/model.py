@@ -8,15 +8,14 @@ import sys
 from typing import Any
 
 from hilctl import __version__
-from hilctl.cli.common import every, print_json, table
+from hilctl.cli.common import every, load_scenario, print_json, table
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from hilctl.config import load_config
     from hilctl.core.needle import ForceProfile, RitzModel, insert
     from hilctl.core.planner import make_plan
 
-    cfg = load_config(args.config)
+    cfg = load_scenario(args.config)
     model = RitzModel(cfg.needle_params())
     plan = make_plan(
         model,
@@ -67,10 +66,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_model_insert(args: argparse.Namespace) -> int:
-    from hilctl.config import load_config
     from hilctl.core.needle import RitzModel, insert
 
-    cfg = load_config(args.config)
+    cfg = load_scenario(args.config)
     model = RitzModel(cfg.needle_params())
     ins = insert(model, cfg.insertion.depth_mm, cfg.model.step_mm, cfg.force_profile_value())
     out = {
@@ -98,9 +96,9 @@ def cmd_config_show(args: argparse.Namespace) -> int:
     ``--json``). Keys without a value (None) are left out: TOML has no null."""
     import tomli_w
 
-    from hilctl.config import load_config
+    from firmware_sim.config import resolved_dump
 
-    data = load_config(args.config).model_dump(mode="json")
+    data = resolved_dump(load_scenario(args.config))
     if args.json:
         print_json(data)
         return 0

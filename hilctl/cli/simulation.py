@@ -7,14 +7,13 @@ import sys
 
 import numpy as np
 
-from hilctl.cli.common import print_json
+from hilctl.cli.common import load_scenario, print_json
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from hilctl.config import load_config
     from hilctl.experiments.simulate import simulate
 
-    cfg = load_config(args.config)
+    cfg = load_scenario(args.config)
     out = simulate(cfg, args.controller, args.seed)
     if args.json:
         print_json(

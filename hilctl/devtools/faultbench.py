@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hilctl.config import FAULT_KINDS, HilctlConfig
+from firmware_sim.config import FAULT_KINDS
+from hilctl.config import HilctlConfig
 
 #: Every fault of the suite: the [faults] kinds, and the ones done from outside.
 SUITE: tuple[str, ...] = (*[k for k in FAULT_KINDS if k != "none"], "sigkill")
@@ -49,7 +50,8 @@ def fault_config(
     if kind != "sigkill":
         data["faults"].update(kind=kind, at_depth_mm=AT_DEPTH_MM)
     if tolerant:
-        data["loop"].update(fbg_silence_cycles=100, watchdog_ms=200.0)
+        data["loop"].update(fbg_silence_cycles=100)
+        data["end_effector"].update(watchdog_ms=200.0)
         data["can"].update(status_timeout_ms=200.0)
     return HilctlConfig.model_validate(data)
 

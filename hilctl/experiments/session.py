@@ -41,8 +41,9 @@ import can
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from firmware_sim.config import load_scenario, resolved_dump
 from hilctl import __version__
-from hilctl.config import ControllerName, HilctlConfig, describe_error, first_error, load_config
+from hilctl.config import ControllerName, HilctlConfig, describe_error, first_error
 from hilctl.control.loop import ControlLoop
 from hilctl.control.recorder import COLUMNS
 from hilctl.errors import ConfigError, HilctlError, SessionInterrupted
@@ -94,7 +95,7 @@ def load_session(path: str | Path) -> tuple[SessionFile, HilctlConfig]:
     names = [g.name for g in session.groups]
     if len(set(names)) != len(names):
         raise ConfigError(f"{p}: groups: group names must be unique")
-    cfg = load_config((p.parent / session.session.config).resolve())
+    cfg, _ = load_scenario((p.parent / session.session.config).resolve())
     return session, cfg
 
 
@@ -367,7 +368,7 @@ def _one_run(
 ) -> tuple[bool, bool]:
     """One recorded run; returns (interrupted, complete)."""
     (run_dir / INCOMPLETE).write_text("running\n", encoding="utf-8")
-    (run_dir / "config.json").write_text(cfg.model_dump_json(indent=1), encoding="utf-8")
+    (run_dir / "config.json").write_text(json.dumps(resolved_dump(cfg), indent=1), encoding="utf-8")
     keep: dict[str, Any] = {}
     writer = can.ASCWriter(str(run_dir / "can.asc"))
     result: dict[str, Any] = {}

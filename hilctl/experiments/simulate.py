@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from firmware_sim.config import sim_config
 from firmware_sim.node import SimNode
 from firmware_sim.plant import EndEffectorPlant
 from firmware_sim.scenario import plant_params
@@ -77,12 +78,13 @@ def simulate(
         return _simulate_process(cfg, name, seed, plan)
     ctl_bus, sim_bus = lockstep_pair()
     frames: deque[WavelengthFrame] = deque()
-    plant = EndEffectorPlant(plant_params(cfg), cfg.fbg.layout(), seed=seed)
+    sim = sim_config(cfg)
+    plant = EndEffectorPlant(plant_params(cfg, sim), cfg.fbg.layout(), seed=seed)
     node = SimNode(
         sim_bus,
         plant,
         frames.append,
-        watchdog_ms=cfg.loop.watchdog_ms,
+        watchdog_ms=sim.end_effector.watchdog_ms,
         lockstep=True,
         seed_depths_mm=tuple(cfg.seeds.depths_mm),
     )
