@@ -165,8 +165,8 @@ def test_a_failed_model_run_gives_no_force_and_no_exception(monkeypatch) -> None
     monkeypatch.setattr(replanner_module, "insert_from", failing)
     out = simulate(cfg, "rl-apid", seed=0, keep=keep)
     loop = keep["loop"]
-    assert out["state"] == "done" and loop.replanner.failed > 0
-    assert loop.replanner.force_n == 0.0
+    assert out["state"] == "done" and loop.pipeline.replanner.failed > 0
+    assert loop.pipeline.replanner.force_n == 0.0
     # Nothing non-finite reached the drive or the estimate.
     assert np.isfinite(loop.recorder.column("command_mm")).all()
     assert math.isfinite(loop.tissue_estimate.cutting_force_n)

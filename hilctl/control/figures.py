@@ -26,13 +26,13 @@ def run_figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
         rec.column(c) for c in ("force_reference_n", "force_measured_n", "command_mm")
     )
     m = run_metrics(t, f_ref, f_meas, cmd) if t.size > 2 else None
-    seeds = list(loop.seed_estimate_errors_mm)
+    seeds = list(loop.seeds.estimate_errors_mm)
     return {
         "state": str(loop.state),
         "stop_reason": loop.stop_reason,
         "faults": list(loop.faults),
         "cycles": rec.n,
-        "depth_final_mm": loop.depth_mm,
+        "depth_final_mm": loop.status.depth_mm,
         "tip_estimate_final_mm": float(est[-1]) if est.size else math.nan,
         "tip_estimate_tracking_rms_mm": rms(est - planned),
         "seed_estimate_errors_mm": seeds,

@@ -170,13 +170,13 @@ def _fresh_track(
     """StageCommand Reset (every 100 ms until seen), then a StageStatus at depth 0; ""
     or why not."""
     deadline = time.monotonic() + cfg.daemon.reset_timeout_ms / 1000.0
-    seen = loop.stage_count
+    seen = loop.status.stage_count
     resend = 0.0
     while time.monotonic() < deadline:
         if time.monotonic() >= resend:
             loop.send_reset()
             resend = time.monotonic() + 0.1
-            seen = loop.stage_count
+            seen = loop.status.stage_count
         why = stop()
         if why:
             return why
@@ -186,7 +186,7 @@ def _fresh_track(
             demod.read_available()  # frames before the run are not control input
         except DeviceLostError as err:
             return f"demodulator: {err}"
-        if loop.stage_count > seen + 2 and loop.depth_mm <= 1e-6:
+        if loop.status.stage_count > seen + 2 and loop.status.depth_mm <= 1e-6:
             return ""
     return (
         f"the end effector did not report a fresh track at depth 0 within "

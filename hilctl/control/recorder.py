@@ -42,3 +42,23 @@ class Recorder:
 
     def column(self, name: str) -> np.ndarray:
         return self.data[: self.n, COLUMNS.index(name)]
+
+
+@dataclass
+class SeedTally:
+    """The tip as the insertion passes each planned seed depth: the estimate's distance
+    from the seed's lateral target, and the truth's where the run has a truth."""
+
+    depths_mm: list[float]
+    lateral_mm: float
+    estimate_errors_mm: list[float] = field(default_factory=list)
+    true_errors_mm: list[float] = field(default_factory=list)
+    _next: int = 0
+
+    def passed(self, depth_mm: float, tip_mm: float, true_tip_mm: float | None) -> None:
+        """The cycle at ``depth_mm``: every seed depth reached is tallied, once."""
+        while self._next < len(self.depths_mm) and depth_mm >= self.depths_mm[self._next] - 1e-9:
+            self._next += 1
+            self.estimate_errors_mm.append(abs(tip_mm - self.lateral_mm))
+            if true_tip_mm is not None:
+                self.true_errors_mm.append(abs(true_tip_mm - self.lateral_mm))

@@ -52,6 +52,16 @@ class Inputs:
     depth_mm: float = 0.0
     force_n: float = 0.0
 
+    @classmethod
+    def tick(cls, ticks_since_status: int, ticks_since_frame: int, drive_fault: str) -> Inputs:
+        return cls("tick", ticks_since_status, ticks_since_frame, drive_fault)
+
+    @classmethod
+    def frame(
+        cls, frame_fault: str, sequence: int, bad_in_row: int, depth_mm: float, force_n: float
+    ) -> Inputs:
+        return cls("frame", 0, 0, "", frame_fault, sequence, bad_in_row, depth_mm, force_n)
+
 
 @dataclass(frozen=True)
 class Rule:

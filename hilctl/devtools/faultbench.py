@@ -97,7 +97,7 @@ def run_fault(
                 kind == "sigkill"
                 and not killed_at
                 and loop is not None
-                and loop.depth_mm >= AT_DEPTH_MM
+                and loop.status.depth_mm >= AT_DEPTH_MM
             ):
                 killed_at.append(time.monotonic())
                 sim.kill()

@@ -185,7 +185,7 @@ def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> di
                     break
                 deadline = time.monotonic() + SYNC_ANSWER_S
                 while (
-                    loop.status_count <= tick or loop.stage_count <= tick
+                    loop.status.drive_count <= tick or loop.status.stage_count <= tick
                 ) and time.monotonic() < deadline:
                     msg = bus.recv(0.05)
                     if msg is not None:
@@ -204,7 +204,7 @@ def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> di
             bus.shutdown()
     report = sim.report
     lateral = cfg.seeds.lateral_mm
-    loop.seed_errors_mm = [abs(t - lateral) for t in report.get("seed_tips_mm", [])]
+    loop.seeds.true_errors_mm = [abs(t - lateral) for t in report.get("seed_tips_mm", [])]
     summary = _summary(cfg, name, seed, loop, None, plan, report.get("tip_mm", math.nan), wall)
     summary["firmware_sim"] = report
     return summary
@@ -232,9 +232,9 @@ def _summary(
         "tip_deflection_final_mm": float(final_true_tip),
         "tip_estimate_rms_error_mm": rms(est - true),
         "tip_tracking_rms_mm": rms(true - planned),
-        "seed_errors_mm": loop.seed_errors_mm,
-        "seed_error_mean_mm": float(np.mean(loop.seed_errors_mm))
-        if loop.seed_errors_mm
+        "seed_errors_mm": loop.seeds.true_errors_mm,
+        "seed_error_mean_mm": float(np.mean(loop.seeds.true_errors_mm))
+        if loop.seeds.true_errors_mm
         else math.nan,
         **figures,
         "plan_force_n": plan.force_n,

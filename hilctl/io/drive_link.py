@@ -16,6 +16,10 @@ Commands, with what the end effector does (firmware_sim/node.py; the rig alike):
 ``fresh_track()``       StageCommand Reset 1: a new needle track at depth 0 (drive disabled)
 ``estop(reason)``       EmergencyStop from hilctl
 ======================  ===================================================================
+
+And the sequences a run sends, in order: :meth:`DriveLink.start` (enable, then the stage
+started), :meth:`stop` (disable, then the stage stopped where it is), :meth:`emergency_stop`
+(:meth:`stop`, then the e-stop) and :meth:`reset` (disable, then a fresh track).
 """
 
 from __future__ import annotations
@@ -71,3 +75,16 @@ class DriveLink:
 
     def estop(self, reason: EstopReason = EstopReason.SUPERVISOR) -> Command:
         return "EmergencyStop", {"Source": SOURCE_HILCTL, "Reason": int(reason)}
+
+    # ------------------------------------------------------------------ sequences
+    def start(self, speed_mm_s: float, target_depth_mm: float) -> list[Command]:
+        return [self.enable(), self.start_stage(speed_mm_s, target_depth_mm)]
+
+    def stop(self, depth_mm: float) -> list[Command]:
+        return [self.disable(), self.stop_stage(depth_mm)]
+
+    def emergency_stop(self, depth_mm: float, reason: EstopReason) -> list[Command]:
+        return [*self.stop(depth_mm), self.estop(reason)]
+
+    def reset(self) -> list[Command]:
+        return [self.disable(), self.fresh_track()]

@@ -523,8 +523,8 @@ class Daemon:
         # The run's last DriveStatus is what the end effector is now (a safe stop latched it).
         loop = keep.get("loop")
         if loop is not None:
-            self.end_effector.drive_state = int(loop.drive_state)
-            self.end_effector.faults = int(loop.drive_faults)
+            self.end_effector.drive_state = int(loop.status.drive_state)
+            self.end_effector.faults = int(loop.status.drive_faults)
         if self.demod is not None and not self.demod.is_open:
             self._lose_demodulator(out.get("stop_reason", "closed"))
         if self._stop_reason():

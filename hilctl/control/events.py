@@ -1,0 +1,39 @@
+"""Where the loop's events go (activated, done, safe_stop, can_fault, internal_error): to
+``on_event`` when the caller gives one (the daemon's structured log), else internal errors
+to stdlib logging, so that a traceback is never lost. A failing sink never takes the loop's
+safe state with it."""
+
+from __future__ import annotations
+
+import logging
+import traceback
+from collections.abc import Callable
+
+_log = logging.getLogger("hilctl.control.loop")
+
+EventSink = Callable[[str, dict[str, object]], None]
+
+
+class Events:
+    def __init__(self, sink: EventSink | None = None) -> None:
+        self.sink = sink
+
+    def emit(self, name: str, fields: dict[str, object]) -> None:
+        if self.sink is None:
+            return
+        try:
+            self.sink(name, fields)
+        except Exception:
+            _log.exception("event sink failed on %s", name)
+
+    def can_fault(self, kind: str, text: str) -> None:
+        """The codec's report of a frame it refused (bad CRC, counter, range...)."""
+        self.emit("can_fault", {"kind": kind, "detail": text})
+
+    def internal_error(self, part: str, reason: str, err: BaseException) -> None:
+        """An unexpected exception in ``part`` of the loop, with its traceback."""
+        text = "".join(traceback.format_exception(err))
+        if self.sink is not None:
+            self.emit("internal_error", {"part": part, "error": reason, "traceback": text})
+        else:
+            _log.error("%s in %s\n%s", reason, part, text)

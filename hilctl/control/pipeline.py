@@ -1,0 +1,145 @@
+"""The numerics of a cycle, from an FBG frame to the force reference (spec §1 steps 2–5).
+
+In order: curvatures (:class:`~hilctl.core.fbg.CurvatureDecoder`) → tip estimate with the
+measured corrective force (:class:`~hilctl.core.fbg.TipEstimator`) → the measured cut path →
+δ_e and the reverse model's F* (Eq 18) → the removal rules (Eq 19) → the reference slew.
+δ_e is the model's prediction, from the measured state, of the tip one look-ahead on under
+the replanned force. Every ``replan_mm`` of depth a replan starts
+(:class:`~hilctl.control.replanner.Replanner`); the loop advances it one model run per
+cycle, after the cycle's command is sent.
+
+No I/O and no state machine here: the loop (:mod:`hilctl.control.loop`) decides when a
+cycle runs and what is done with its result.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from hilctl.config import HilctlConfig
+from hilctl.control.recorder import Recorder
+from hilctl.control.replanner import Replanner
+from hilctl.core.fbg import CurvatureDecoder, TipEstimator, frame_fault
+from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from
+from hilctl.core.pid import ForceController
+from hilctl.core.reverse import RemovalRules, ReverseModel
+
+
+@dataclass(frozen=True)
+class Reference:
+    """One cycle's force reference: F* as the reverse model gave it, the reference after
+    the removal rules and the slew, and the removal rule that acted ("" if none)."""
+
+    raw_force_n: float
+    force_n: float
+    removal: str
+
+
+class Pipeline:
+    """The model, the FBG decoding and the cut path of one insertion; built (and every
+    compiled kernel warmed) in the loop's ``configure``."""
+
+    def __init__(self, cfg: HilctlConfig) -> None:
+        self.cfg = cfg
+        self.model = RitzModel(cfg.needle_params())
+        self.reverse = ReverseModel(
+            self.model, RemovalRules(cfg.plan.max_force_n, cfg.plan.force_stop_depth_mm)
+        )
+        self.layout = layout = cfg.fbg.layout()
+        cal = cfg.fbg.calibration_per_mm
+        self.decoder = CurvatureDecoder(layout, None if cal is None else np.asarray(cal))
+        self.estimator = TipEstimator(
+            layout,
+            cfg.needle.flexural_rigidity_n_mm2,
+            cfg.geometry.guide_to_tissue_mm,
+            cfg.geometry.guide_to_force_mm,
+        )
+        self.l0 = cfg.geometry.guide_to_tissue_mm
+        self.cut = CutPath(self.l0, 0.0, capacity=4096)
+        self.replanner = Replanner(cfg, self.model, self.l0)
+        self.replan_at = 0.0
+        self._job: Iterator[None] | None = None
+        self._force_ref = 0.0
+
+    def frame_fault(self, wavelengths_nm: np.ndarray) -> str:
+        """Why a frame is no control input (NaN, zero, out of band), "" if it is one."""
+        return frame_fault(wavelengths_nm, self.layout, self.cfg.fbg.band_nm)
+
+    def first_replan(self, recorder: Recorder) -> None:
+        """The replan from depth 0 (~13 model runs), run whole: before the first cycle,
+        where time does not count."""
+        for _ in self.replanner.job(0.0, self.cut, recorder):
+            pass
+        self.replan_at = self.cfg.loop.replan_mm
+
+    def tip(self, wavelengths_nm: np.ndarray, depth_mm: float, force_n: float) -> float:
+        """The tip estimate (mm) at ``depth_mm`` with the measured force; the cut path is
+        extended with it every ``cut_path_spacing_mm``."""
+        kx = self.decoder.curvature_x(wavelengths_nm)
+        tip = self.estimator.tip_x(self.l0 + depth_mm, kx, force_n)
+        if self.l0 + depth_mm >= self.cut.last[0] + self.cfg.loop.cut_path_spacing_mm:
+            self.cut.append(self.l0 + depth_mm, tip)
+        return tip
+
+    def start_replan(self, depth_mm: float, recorder: Recorder) -> bool:
+        """A replan from the state at ``depth_mm`` if one is due and none is running."""
+        if self._job is not None or depth_mm < self.replan_at:
+            return False
+        self.replan_at = depth_mm + self.cfg.loop.replan_mm
+        self._job = self.replanner.job(depth_mm, self.cut, recorder)
+        return True
+
+    def reference(self, depth_mm: float, elapsed_s: float) -> Reference:
+        """F* toward δ_e one look-ahead on, the removal rules, then the slew."""
+        lp = self.cfg.loop
+        ahead = depth_mm + lp.lookahead_mm
+        # δ_e: what the model predicts, from the measured state now, for the tip one
+        # look-ahead on under the replanned force. Late in the insertion the tissue holds
+        # the needle and the tip hardly answers a force at c2; a δ_e taken from a path
+        # planned a millimetre ago then asks the reverse model for tens of newtons.
+        replanned = self.replanner.force_n
+        force_ahead = replanned if ahead <= self.cfg.plan.force_stop_depth_mm else 0.0
+        try:
+            _, raw = self.model.predict_and_reverse(self.l0 + ahead, self.cut, force_ahead)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            raw = math.nan  # a singular system: F* is removed (not_finite)
+        ref = self.reverse.apply(raw, ahead)
+        # The reference moves at most force_reference_slew_n_per_s (a step from −F to +F at
+        # a segment of the replan made the force loop overshoot by ~20 %); a removal rule
+        # acts at once.
+        if ref.removal:
+            self._force_ref = ref.force_n
+        else:
+            most = lp.force_reference_slew_n_per_s * elapsed_s
+            self._force_ref += min(max(ref.force_n - self._force_ref, -most), most)
+        return Reference(ref.raw_force_n, self._force_ref, ref.removal)
+
+    def step_replan(self) -> None:
+        """One model run of the running replan, if any."""
+        if self._job is not None:
+            try:
+                next(self._job)
+            except StopIteration:
+                self._job = None
+
+    def warm_up(self, controller: ForceController) -> None:
+        """Every compiled kernel of a cycle once, before the first real one: loading them
+        from numba's cache takes tens of ms on first use, which in real time would be a
+        silence long enough to stop the run."""
+        cfg = self.cfg
+        lam0 = np.asarray(self.layout.center_wavelengths_nm, dtype=np.float64)
+        self.frame_fault(lam0)
+        kx = self.decoder.curvature_x(lam0)
+        # The estimator's weights for every free length of the insertion, computed now
+        # rather than one every 0.2 mm during it (~0.1 ms each).
+        depth = cfg.insertion.depth_mm + cfg.loop.depth_margin_mm
+        for d in np.arange(0.0, depth + 0.2, 0.2):
+            self.estimator.tip_x(self.l0 + d, kx, 0.0)
+        self.model.predict_and_reverse(self.l0 + 1.0, self.cut, 0.0)
+        stop = cfg.plan.force_stop_depth_mm
+        insert_from(self.model, self.cut, 0.0, 1.0, 0.5, ForceProfile(0.0, 0.0, stop), lam0[0])
+        controller.update(0.0, 0.0)
