@@ -217,16 +217,16 @@ def test_the_daemon_survives_an_internal_error_in_a_session(
     )
     daemon = Daemon(cfg_path)
     daemon.state = "idle"
-    daemon._pending = create_session_dir(tmp_path / "s.toml", tmp_path / "out")
+    daemon.sessions.pending = create_session_dir(tmp_path / "s.toml", tmp_path / "out")
 
     def broken(*args: Any, **kwargs: Any) -> bool:
         raise ZeroDivisionError("injected into the session")
 
     monkeypatch.setattr(hilctl.experiments.session, "run_prepared", broken)
     daemon._run_pending()
-    result = daemon.last_session["result"]
+    result = daemon.sessions.last_session["result"]
     assert result == "failed: internal error: ZeroDivisionError: injected into the session"
-    assert daemon.state in ("idle", "waiting") and daemon._pending is None
+    assert daemon.state in ("idle", "waiting") and daemon.sessions.pending is None
 
 
 @pytest.mark.slow

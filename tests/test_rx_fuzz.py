@@ -23,7 +23,7 @@ from hilctl.core.frames import WavelengthFrame
 from hilctl.experiments.simulate import nominal_plan
 from hilctl.io.can_protocol import DATA_IDS, Codec, profile2_crc
 from hilctl.io.lockstep_bus import lockstep_pair
-from hilctl.service.daemon import EndEffectorView
+from hilctl.service.end_effector import EndEffectorView
 
 HILCTL_CONSUMES = ("DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop")
 FWSIM_CONSUMES = ("DriveCommand", "StageCommand", "EmergencyStop", "Sync", "HeartbeatHilctl")
