@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import time
@@ -313,3 +314,41 @@ def test_config_show_of_a_bad_file_is_one_line(
     assert main(["config", "show", str(_write(tmp_path, "[loop]\nreplan = 1\n"))]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "loop.replan: unknown key" in err
+
+
+def _uncommented(text: str) -> str:
+    """config/nominal.toml with its reference lines (``# key = value`` and the lines of a
+    multi-line array) made active."""
+    return "\n".join(
+        re.sub(r"^# (?=\w+ = |\s+\[|\]\s*(#.*)?$)", "", line) for line in text.split("\n")
+    )
+
+
+def test_nominal_toml_lists_every_key_with_the_codes_default() -> None:
+    """The shipped nominal scenario sets only [force_profile]; every other key is there,
+    commented out, at its default. Uncommented, it is exactly the defaults: the reference
+    cannot drift from the code."""
+    import tomllib
+
+    from firmware_sim.config import load_scenario, resolved_dump
+    from hilctl.config import HilctlConfig, parse_config
+
+    text = NOMINAL.read_text(encoding="utf-8")
+    shipped = resolved_dump(load_scenario(NOMINAL)[0])
+    defaults = resolved_dump(HilctlConfig())
+    differs = {
+        s: {k: v for k, v in keys.items() if defaults[s][k] != v} for s, keys in shipped.items()
+    }
+    assert {s: d for s, d in differs.items() if d} == {
+        "force_profile": {"force_n": -3.0, "start_depth_mm": 10.0}
+    }
+    data = tomllib.loads(_uncommented(text))
+    missing = [
+        f"{s}.{k}"
+        for s, keys in defaults.items()
+        for k, v in keys.items()
+        if v is not None and k not in data.get(s, {})
+    ]
+    assert not missing, f"config/nominal.toml does not list {missing}"
+    data["force_profile"] = {}
+    assert resolved_dump(parse_config(data)) == defaults
