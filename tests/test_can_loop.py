@@ -324,9 +324,8 @@ def test_short_insertion_completes_and_is_reproducible() -> None:
 
 def test_simulate_cli_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "short.toml"
-    text = NOMINAL.read_text(encoding="utf-8").replace("depth_mm = 80.0", "depth_mm = 10.0")
-    text = text.replace("depths_mm = [16.0, 32.0, 48.0, 64.0, 80.0]", "depths_mm = [5.0, 10.0]")
-    text = text.replace("force_stop_depth_mm = 60.0", "force_stop_depth_mm = 8.0")
+    text = "[insertion]\ndepth_mm = 10.0\n[seeds]\ndepths_mm = [5.0, 10.0]\n"
+    text += "[plan]\nforce_stop_depth_mm = 8.0\n"
     path.write_text(text, encoding="utf-8")
     assert main(["simulate", str(path), "--controller", "pid", "--seed", "1", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)

@@ -20,12 +20,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _scenario(tmp_path: Path, depth_mm: float, speed_mm_s: float = 5.0) -> Path:
-    text = (ROOT / "config" / "nominal.toml").read_text(encoding="utf-8")
-    text = text.replace("depth_mm = 80.0", f"depth_mm = {depth_mm}")
-    text = text.replace("speed_mm_s = 5.0", f"speed_mm_s = {speed_mm_s}")
+    """The nominal scenario cut short: overrides, the rest the defaults."""
     seeds = [depth_mm / 2, depth_mm]
-    text = text.replace("depths_mm = [16.0, 32.0, 48.0, 64.0, 80.0]", f"depths_mm = {seeds}")
-    text = text.replace("force_stop_depth_mm = 60.0", f"force_stop_depth_mm = {depth_mm - 2}")
+    text = (
+        f"[insertion]\ndepth_mm = {depth_mm}\nspeed_mm_s = {speed_mm_s}\n"
+        f"[seeds]\ndepths_mm = {seeds}\n[plan]\nforce_stop_depth_mm = {depth_mm - 2}\n"
+    )
     path = tmp_path / "scenario.toml"
     path.write_text(text, encoding="utf-8")
     return path
