@@ -231,9 +231,16 @@ class IdentifyConfig(_Section):
         )
 
 
+#: How F* is found each cycle (docs/design.md): "replan", a shrinking-horizon MPC every
+#: replan_mm on the online tissue estimate, whose prediction is δ_e; "paper", the paper's
+#: intraoperative loop (Eq 18–19), δ_e the preoperative plan's tip one look-ahead on.
+Strategy = Literal["replan", "paper"]
+
+
 class LoopConfig(_Section):
     """[loop]: the intraoperative loop and its supervisor (hilctl/control/loop.py)."""
 
+    strategy: Strategy = "replan"
     lookahead_mm: float = Field(0.5, gt=0)
     replan_mm: float = Field(2.0, gt=0)
     replan_step_mm: float = Field(1.0, gt=0)
@@ -243,6 +250,8 @@ class LoopConfig(_Section):
     replan_smoothing_mm2_per_n2: float = Field(3e-3, ge=0)
     force_reference_slew_n_per_s: float = Field(50.0, gt=0)
     final_tip_weight: float = Field(100.0, ge=0)
+    seed_weight: float = Field(1.0, ge=0)
+    path_weight_per_mm: float = Field(0.0, ge=0)
     cut_path_spacing_mm: float = Field(0.25, gt=0)
     fbg_silence_cycles: int = Field(10, ge=1)
     fbg_bad_frames_to_stop: int = Field(1, ge=1)

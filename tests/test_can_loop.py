@@ -340,6 +340,8 @@ def test_simulate_cli_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
         "seed_errors_mm",
         "cycles",
         "faults",
+        "tip_path_rms_mm",
+        "tip_estimate_path_rms_mm",
     ):
         assert key in out
     assert out["controller"] == "pid" and out["cycles"] == 2000

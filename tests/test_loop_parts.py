@@ -21,6 +21,7 @@ from hilctl.control.pipeline import Pipeline
 from hilctl.control.recorder import Recorder, SeedTally
 from hilctl.control.status import EndEffectorStatus
 from hilctl.core.supervisor import Inputs
+from hilctl.experiments.simulate import nominal_plan, with_overrides
 from hilctl.io.can_protocol import Codec, DriveFault, DriveState, EstopReason
 from hilctl.io.drive_link import SOURCE_HILCTL, DriveLink
 from hilctl.io.lockstep_bus import lockstep_pair
@@ -119,7 +120,7 @@ def test_each_seed_is_tallied_once_even_when_a_cycle_passes_two() -> None:
 
 @pytest.fixture(scope="module")
 def pipe(short_cfg: HilctlConfig) -> Iterator[Pipeline]:
-    p = Pipeline(short_cfg)
+    p = Pipeline(short_cfg, nominal_plan(short_cfg))
     p.warm_up(make_controller(short_cfg, "pid"))
     yield p
 
@@ -160,7 +161,7 @@ def test_a_singular_reverse_solve_is_no_force(
 
 
 def test_replans_are_due_every_replan_mm_and_never_two_at_once(short_cfg: HilctlConfig) -> None:
-    pipe = Pipeline(short_cfg)
+    pipe = Pipeline(short_cfg, nominal_plan(short_cfg))
     rec = Recorder(100)
     every = short_cfg.loop.replan_mm
     pipe.first_replan(rec)
@@ -177,7 +178,7 @@ def test_replans_are_due_every_replan_mm_and_never_two_at_once(short_cfg: Hilctl
 
 
 def test_the_tip_estimate_grows_the_cut_path_at_its_spacing(short_cfg: HilctlConfig) -> None:
-    pipe = Pipeline(short_cfg)
+    pipe = Pipeline(short_cfg, nominal_plan(short_cfg))
     lam0 = np.asarray(pipe.layout.center_wavelengths_nm, dtype=np.float64)
     spacing = short_cfg.loop.cut_path_spacing_mm
     n0 = len(pipe.cut)
@@ -283,3 +284,53 @@ def test_a_loop_on_a_closed_bus_stops_safely_with_the_bus_error() -> None:
     other.shutdown()
     assert loop.state == LoopState.SAFE_STOP and loop.stop_reason.startswith("bus error on send")
     assert loop.faults == [loop.stop_reason]
+
+
+# --------------------------------------------------------------------------- strategies
+
+
+def test_the_papers_reverse_solve_puts_the_modelled_tip_on_the_target(
+    short_cfg: HilctlConfig,
+) -> None:
+    """Eq 18–19: under the F* that reverse_to returns, the forward model's tip at the next
+    depth is the target."""
+    from hilctl.core.needle import CutPath, RitzModel
+
+    model = RitzModel(short_cfg.needle_params())
+    l0 = short_cfg.geometry.guide_to_tissue_mm
+    cut = CutPath(l0, 0.0)
+    for i, u in enumerate((0.0, -0.02, -0.05, -0.09, -0.12), start=1):
+        cut.append(l0 + 0.25 * i, u)
+    for target in (-0.3, 0.0, 0.4):
+        f_star = model.reverse_to(l0 + 1.75, cut, target)
+        g = model.solve_forward(model.system(l0 + 1.75, cut), f_star)
+        assert float(np.sum(g)) == pytest.approx(target, abs=1e-9)
+
+
+def test_the_paper_strategy_aims_at_the_plan_without_replans_or_slew(
+    short_cfg: HilctlConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = with_overrides(short_cfg, loop={"strategy": "paper"})
+    plan = nominal_plan(cfg)
+    pipe = Pipeline(cfg, plan)
+    assert not pipe.first_replan(Recorder(10)) and not pipe.start_replan(5.0, Recorder(10))
+    asked: list[float] = []
+
+    def reverse_to(free_length_mm: float, cut: object, target: float) -> float:
+        asked.append(target)
+        return 2.0
+
+    monkeypatch.setattr(pipe.model, "reverse_to", reverse_to)
+    ref = pipe.reference(1.0, elapsed_s=1e-3)
+    assert asked == [plan.tip_at(1.0 + cfg.loop.lookahead_mm)]
+    assert ref.force_n == 2.0  # at once: no slew
+    monkeypatch.setattr(pipe.model, "reverse_to", lambda *a: 10.0 * cfg.plan.max_force_n)
+    assert pipe.reference(1.0, elapsed_s=1e-3).removal == "over_max_force"
+
+
+def test_a_paper_strategy_run_completes_without_replanning(short_cfg: HilctlConfig) -> None:
+    from hilctl.experiments.simulate import simulate
+
+    out = simulate(with_overrides(short_cfg, loop={"strategy": "paper"}), "rl-apid", seed=0)
+    assert out["state"] == "done" and out["replans"] == 0
+    assert np.isfinite(out["tip_path_rms_mm"]) and np.isfinite(out["tip_deflection_final_mm"])

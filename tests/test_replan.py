@@ -8,8 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hilctl.core.replan import (
+    GoalWeights,
     Objective,
-    goal_weights,
+    goals,
     least_squares_system,
     segment_edges,
     segment_forces,
@@ -23,9 +24,29 @@ def test_segment_edges() -> None:
     assert segment_edges(58.0, 60.0, 10.0) == [58.0, 60.0]
 
 
-def test_goal_weights_weight_the_final_tip() -> None:
-    w = goal_weights(np.array([48.0, 64.0, 80.0]), 80.0, 100.0)
-    assert w.tolist() == [1.0, 1.0, 10.0]
+def test_the_goals_weight_the_final_tip_and_the_seeds_ahead() -> None:
+    at, w, tau = goals(40.0, 80.0, [16.0, 48.0, 64.0, 80.0], 1.0, GoalWeights(), 0.2, 0.0)
+    assert at.tolist() == [48.0, 64.0, 80.0]  # the seed at 16 mm is behind
+    assert w.tolist() == [1.0, 1.0, 10.0] and tau.tolist() == [0.2, 0.2, 0.2]
+    _, w, _ = goals(40.0, 80.0, [48.0], 1.0, GoalWeights(final_tip=4.0, seed=9.0), 0.0, 0.0)
+    assert w.tolist() == [3.0, 2.0]
+
+
+def test_the_path_term_is_the_trapezoid_rule_of_the_remaining_path() -> None:
+    """Σ_g w_g² over the path's points is path_per_mm × the remaining length; the points
+    aim at the desired line τ, the seeds and the final depth at the seeds' target."""
+    weights = GoalWeights(final_tip=0.0, seed=0.0, path_per_mm=2.0)
+    at, w, tau = goals(70.0, 80.0, [75.0, 80.0], 1.0, weights, 0.5, -1.0)
+    assert at.tolist() == pytest.approx(list(np.arange(71.0, 81.0)))
+    assert float(np.sum(w**2)) == pytest.approx(
+        2.0 * (10.0 - 0.5)
+    )  # z = d (weight ½) is not a goal
+    assert w[-1] ** 2 == pytest.approx(2.0 * 0.5)  # the end of the trapezoid
+    assert tau[at.tolist().index(75.0)] == 0.5 and tau[0] == -1.0 and tau[-1] == 0.5
+    # With a seed weight the seed's row carries both terms.
+    at, w, _ = goals(70.0, 80.0, [75.0], 1.0, GoalWeights(100.0, 1.0, 2.0), 0.0, 0.0)
+    assert w[at.tolist().index(75.0)] ** 2 == pytest.approx(1.0 + 2.0)
+    assert w[-1] ** 2 == pytest.approx(100.0 + 1.0)
 
 
 @settings(max_examples=60, deadline=None)

@@ -86,6 +86,13 @@ def test_session_records_every_run_and_reports(
     assert summary["complete_runs"] == 4
     rl = summary["groups"]["RL-APID"]
     assert len(rl["seed_error_mm_by_depth"]) == 2 and rl["reduction_vs_none_pct_mean"] > 50
+    # The path RMS of a group: the mean of its runs' (each the RMS of its recorded track).
+    tracks = []
+    for run in sorted(root.glob("rl-apid-*")):
+        c = np.genfromtxt(run / "cycles.csv", delimiter=",", names=True)
+        tracks.append(float(np.sqrt(np.mean(c["tip_true_mm"] ** 2))))
+    assert rl["tip_path_rms_mm_mean"] == pytest.approx(np.mean(tracks), rel=1e-4)
+    assert "path RMS (mm)" in (root / "report.md").read_text(encoding="utf-8")
     report = (root / "report.md").read_text(encoding="utf-8")
     assert "cf. paper Table 2" in report and "fig14_tip_trajectories.png" in report
     for fig in (

@@ -29,7 +29,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         f"{out['depth_final_mm']:.2f} mm, state {out['state']} ({out['wall_s']:.1f} s)"
     )
     print(
-        f"true tip at the end {out['tip_deflection_final_mm']:+.3f} mm; estimate RMS error "
+        f"true tip at the end {out['tip_deflection_final_mm']:+.3f} mm, path RMS "
+        f"{out['tip_path_rms_mm']:.3f} mm; estimate RMS error "
         f"{out['tip_estimate_rms_error_mm']:.3f} mm; tracking RMS against the plan "
         f"{out['tip_tracking_rms_mm']:.3f} mm"
     )

@@ -35,6 +35,7 @@ def run_figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
         "depth_final_mm": loop.status.depth_mm,
         "tip_estimate_final_mm": float(est[-1]) if est.size else math.nan,
         "tip_estimate_tracking_rms_mm": rms(est - planned),
+        "tip_estimate_path_rms_mm": rms(est - loop.cfg.plan.desired_offset_mm),
         "seed_estimate_errors_mm": seeds,
         "seed_estimate_error_mean_mm": float(np.mean(seeds)) if seeds else math.nan,
         "force_overshoot_pct": peak_overshoot_pct(f_ref, f_meas),

@@ -112,10 +112,9 @@ class ControlLoop:
         """Build the models, warm every compiled kernel and run the first replan (where
         time does not count); INACTIVE after it. A failure is a safe stop."""
         try:
-            self.pipeline = Pipeline(self.cfg)
+            self.pipeline = Pipeline(self.cfg, self.plan)
             self.pipeline.warm_up(self.controller)
-            self.counters["replans"] += 1
-            self.pipeline.first_replan(self.recorder)
+            self.counters["replans"] += self.pipeline.first_replan(self.recorder)
             self.controller.reset()
             self.state = LoopState.INACTIVE
         except Exception as err:

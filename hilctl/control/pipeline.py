@@ -2,11 +2,19 @@
 
 In order: curvatures (:class:`~hilctl.core.fbg.CurvatureDecoder`) → tip estimate with the
 measured corrective force (:class:`~hilctl.core.fbg.TipEstimator`) → the measured cut path →
-δ_e and the reverse model's F* (Eq 18) → the removal rules (Eq 19) → the reference slew.
-δ_e is the model's prediction, from the measured state, of the tip one look-ahead on under
-the replanned force. Every ``replan_mm`` of depth a replan starts
-(:class:`~hilctl.control.replanner.Replanner`); the loop advances it one model run per
-cycle, after the cycle's command is sent.
+δ_e and the reverse model's F* (Eq 18) → the removal rules (Eq 19) → the reference.
+
+``[loop] strategy`` says what δ_e is:
+
+- ``"replan"`` (the default): a shrinking-horizon MPC. Every ``replan_mm`` of depth a replan
+  starts (:class:`~hilctl.control.replanner.Replanner`, on the online tissue estimate); the
+  loop advances it one model run per cycle, after the cycle's command is sent. δ_e is the
+  model's prediction, from the measured state, of the tip one look-ahead on under the
+  replanned force, so the per-cycle reverse solve returns the replanned force by
+  construction; the reference then slews at most ``force_reference_slew_n_per_s``.
+- ``"paper"``: the paper's intraoperative loop. δ_e is the preoperative plan's tip one
+  look-ahead on; F* is the reverse solve toward it from the measured state every cycle, and
+  after the removal rules it goes to the force controller as it is. No replan, no estimate.
 
 No I/O and no state machine here: the loop (:mod:`hilctl.control.loop`) decides when a
 cycle runs and what is done with its result.
@@ -26,6 +34,7 @@ from hilctl.control.replanner import Replanner
 from hilctl.core.fbg import CurvatureDecoder, TipEstimator, frame_fault
 from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from
 from hilctl.core.pid import ForceController
+from hilctl.core.planner import Plan
 from hilctl.core.reverse import RemovalRules, ReverseModel
 
 
@@ -43,8 +52,9 @@ class Pipeline:
     """The model, the FBG decoding and the cut path of one insertion; built (and every
     compiled kernel warmed) in the loop's ``configure``."""
 
-    def __init__(self, cfg: HilctlConfig) -> None:
-        self.cfg = cfg
+    def __init__(self, cfg: HilctlConfig, plan: Plan) -> None:
+        self.cfg, self.plan = cfg, plan
+        self.paper = cfg.loop.strategy == "paper"
         self.model = RitzModel(cfg.needle_params())
         self.reverse = ReverseModel(
             self.model, RemovalRules(cfg.plan.max_force_n, cfg.plan.force_stop_depth_mm)
@@ -69,12 +79,15 @@ class Pipeline:
         """Why a frame is no control input (NaN, zero, out of band), "" if it is one."""
         return frame_fault(wavelengths_nm, self.layout, self.cfg.fbg.band_nm)
 
-    def first_replan(self, recorder: Recorder) -> None:
+    def first_replan(self, recorder: Recorder) -> bool:
         """The replan from depth 0 (~13 model runs), run whole: before the first cycle,
-        where time does not count."""
+        where time does not count. False (none) with the paper's strategy."""
+        if self.paper:
+            return False
         for _ in self.replanner.job(0.0, self.cut, recorder):
             pass
         self.replan_at = self.cfg.loop.replan_mm
+        return True
 
     def tip(self, wavelengths_nm: np.ndarray, depth_mm: float, force_n: float) -> float:
         """The tip estimate (mm) at ``depth_mm`` with the measured force; the cut path is
@@ -87,7 +100,7 @@ class Pipeline:
 
     def start_replan(self, depth_mm: float, recorder: Recorder) -> bool:
         """A replan from the state at ``depth_mm`` if one is due and none is running."""
-        if self._job is not None or depth_mm < self.replan_at:
+        if self.paper or self._job is not None or depth_mm < self.replan_at:
             return False
         self.replan_at = depth_mm + self.cfg.loop.replan_mm
         self._job = self.replanner.job(depth_mm, self.cut, recorder)
@@ -97,6 +110,15 @@ class Pipeline:
         """F* toward δ_e one look-ahead on, the removal rules, then the slew."""
         lp = self.cfg.loop
         ahead = depth_mm + lp.lookahead_mm
+        if self.paper:
+            target = self.plan.tip_at(ahead)
+            try:
+                raw = self.model.reverse_to(self.l0 + ahead, self.cut, target)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+                raw = math.nan
+            ref = self.reverse.apply(raw, ahead)
+            self._force_ref = ref.force_n
+            return Reference(ref.raw_force_n, ref.force_n, ref.removal)
         # δ_e: what the model predicts, from the measured state now, for the tip one
         # look-ahead on under the replanned force. Late in the insertion the tissue holds
         # the needle and the tip hardly answers a force at c2; a δ_e taken from a path
@@ -140,6 +162,7 @@ class Pipeline:
         for d in np.arange(0.0, depth + 0.2, 0.2):
             self.estimator.tip_x(self.l0 + d, kx, 0.0)
         self.model.predict_and_reverse(self.l0 + 1.0, self.cut, 0.0)
+        self.model.reverse_to(self.l0 + 1.0, self.cut, 0.0)
         stop = cfg.plan.force_stop_depth_mm
         insert_from(self.model, self.cut, 0.0, 1.0, 0.5, ForceProfile(0.0, 0.0, stop), lam0[0])
         controller.update(0.0, 0.0)

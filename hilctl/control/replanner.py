@@ -14,7 +14,7 @@ from hilctl.config import HilctlConfig
 from hilctl.control.recorder import Recorder
 from hilctl.core.identify import TissueEstimate, TissueIdentifier
 from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from
-from hilctl.core.replan import Objective, goal_weights, segment_edges, segment_forces
+from hilctl.core.replan import GoalWeights, Objective, goals, segment_edges, segment_forces
 
 
 class Replanner:
@@ -66,20 +66,29 @@ class Replanner:
             self.force_n = 0.0
             return
         final = cfg.insertion.depth_mm
-        goals = np.asarray(sorted({*(s for s in cfg.seeds.depths_mm if s > d), final}))
         step = lp.replan_step_mm
-        base = insert_from(model, cut, d, final, step, ForceProfile(0.0, d, stop), goals)
+        weights = GoalWeights(lp.final_tip_weight, lp.seed_weight, lp.path_weight_per_mm)
+        at, w, tau = goals(
+            d,
+            final,
+            list(cfg.seeds.depths_mm),
+            step,
+            weights,
+            cfg.seeds.lateral_mm,
+            cfg.plan.desired_offset_mm,
+        )
+        base = insert_from(model, cut, d, final, step, ForceProfile(0.0, d, stop), at)
         yield
         edges = segment_edges(d, stop, lp.replan_segment_mm)
-        slopes = np.empty((goals.size, len(edges) - 1))
+        slopes = np.empty((at.size, len(edges) - 1))
         for j, (a, b) in enumerate(itertools.pairwise(edges)):
-            slopes[:, j] = insert_from(model, cut, d, final, step, ForceProfile(1.0, a, b), goals)
+            slopes[:, j] = insert_from(model, cut, d, final, step, ForceProfile(1.0, a, b), at)
             slopes[:, j] -= base
             yield
         try:
             objective = Objective(
-                weights=goal_weights(goals, final, lp.final_tip_weight),
-                target_mm=cfg.seeds.lateral_mm,
+                weights=w,
+                target_mm=tau,
                 regularization_mm2_per_n2=lp.replan_regularization_mm2_per_n2,
                 smoothing_mm2_per_n2=lp.replan_smoothing_mm2_per_n2,
                 force_now_n=self.force_n,

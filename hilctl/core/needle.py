@@ -384,6 +384,26 @@ class RitzModel:
         )
         return float(target), float(force)
 
+    def reverse_to(self, free_length_mm: float, cut_path: CutPath, tip_target_mm: float) -> float:
+        """The raw F* that puts the tip at ``tip_target_mm`` at ``free_length_mm`` from the
+        measured cut path (Eq 18–19): the paper's per-cycle reverse solve, in one compiled
+        call. Same result as :meth:`system` then :meth:`solve_reverse`; NaN for a singular
+        system."""
+        p = self.params
+        return float(
+            _reverse_only(
+                free_length_mm,
+                p.guide_to_tissue_mm,
+                p.guide_to_force_mm,
+                self.stiffness_n_per_mm2,
+                self.cutting_force_n,
+                self._kernel_tables,
+                cut_path.z_mm,
+                cut_path.u_mm,
+                tip_target_mm,
+            )
+        )
+
     # ------------------------------------------------------------------ solves
     def solve_forward(
         self, system: StepSystem, corrective_force_n: float, cutting_force_n: float | None = None
@@ -721,3 +741,27 @@ def _predict_reverse(
     if not np.isfinite(f_star):
         f_star = np.nan
     return target, f_star
+
+
+@njit(cache=True)
+def _reverse_only(
+    l: float,
+    l0: float,
+    c2: float,
+    stiffness: float,
+    fc: float,
+    tables: KernelTables,
+    cut_z: FloatArray,
+    cut_u: FloatArray,
+    target: float,
+) -> float:
+    """The reverse F* for ``target`` on one assembled system (NaN if singular)."""
+    n = tables[0].shape[1]
+    phi = np.empty((n, n))
+    omega = np.empty(n)
+    couple = np.empty(n)
+    q_c2 = np.empty(n)
+    _assemble(l, l0, c2, stiffness, tables, cut_z, cut_u, phi, omega, couple, q_c2)
+    g = np.empty(n)
+    f_star = _reverse(phi, omega, couple, q_c2, target, fc, g)
+    return f_star if np.isfinite(f_star) else np.nan

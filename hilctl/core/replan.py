@@ -9,12 +9,15 @@ affine in the segment forces F::
 
 and :func:`segment_forces` picks F, within ±limit, minimising
 
-    Σ_g w_g² (tip_g(F) − τ)²  +  λ² ‖F‖²  +  μ² (Σ_j (F_j − F_{j−1})² + (F_0 − F_now)²)
+    Σ_g w_g² (tip_g(F) − τ_g)²  +  λ² ‖F‖²  +  μ² (Σ_j (F_j − F_{j−1})² + (F_0 − F_now)²)
 
-with w_g = √final_tip_weight at the final depth and 1 at a seed: a small bounded linear
-least squares (``scipy.optimize.lsq_linear``, BVLS). λ keeps the forces finite where the
-final tip hardly answers a force before d_l2 (late in the insertion); μ smooths the steps
-between segments and from the force applied now.
+with w_g² = ``final_tip_weight`` at the final depth, ``seed_weight`` at a seed, plus
+``path_weight_per_mm``·Δz at the points of the remaining path (the paper's R = ∫(u − τ)² dz
+by the trapezoid rule; off by default): a small bounded linear least squares
+(``scipy.optimize.lsq_linear``, BVLS). τ_g is the seeds' lateral target at a seed and the
+final depth, the desired line elsewhere. λ keeps the forces finite where the final tip
+hardly answers a force before d_l2 (late in the insertion); μ smooths the steps between
+segments and from the force applied now.
 """
 
 from __future__ import annotations
@@ -37,17 +40,51 @@ def segment_edges(depth_mm: float, stop_mm: float, segment_mm: float) -> list[fl
     return [depth_mm, *(float(x) for x in inner), stop_mm]
 
 
-def goal_weights(goals_mm: FloatArray, final_mm: float, final_tip_weight: float) -> FloatArray:
-    """w_g: √final_tip_weight for the goal at the final depth, 1 for a seed."""
-    return np.where(goals_mm >= final_mm - 1e-9, np.sqrt(final_tip_weight), 1.0)
+@dataclass(frozen=True)
+class GoalWeights:
+    """What the replan's tip errors weigh (``[loop]``): w² of the final tip, of each seed, and
+    of the path per mm."""
+
+    final_tip: float = 100.0
+    seed: float = 1.0
+    path_per_mm: float = 0.0
+
+
+def goals(
+    depth_mm: float,
+    final_mm: float,
+    seeds_mm: list[float],
+    step_mm: float,
+    weights: GoalWeights,
+    seed_target_mm: float,
+    path_target_mm: float,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(goal depths, w_g, τ_g) for a replan from ``depth_mm``: the seeds still ahead, the
+    final depth, and (with a path weight) the remaining path every ``step_mm``."""
+    ahead = {s for s in seeds_mm if s > depth_mm}
+    path: dict[float, float] = {}  # depth → w² (the trapezoid rule; z = d is measured)
+    if weights.path_per_mm > 0 and final_mm > depth_mm:
+        n = max(1, math.ceil((final_mm - depth_mm) / step_mm - 1e-9))
+        dz = (final_mm - depth_mm) / n
+        for i in range(1, n + 1):
+            z = final_mm if i == n else float(depth_mm + (final_mm - depth_mm) * i / n)
+            path[z] = weights.path_per_mm * dz * (0.5 if i == n else 1.0)
+    at = np.asarray(sorted(ahead | {final_mm} | set(path)))
+    is_final = at >= final_mm - 1e-9
+    is_seed = np.isin(at, list(ahead))
+    w2 = np.where(is_final, weights.final_tip, np.where(is_seed, weights.seed, 0.0))
+    w2 = w2 + np.asarray([path.get(float(z), 0.0) for z in at])
+    target = np.where(is_final | is_seed, seed_target_mm, path_target_mm)
+    return at, np.sqrt(w2), target
 
 
 @dataclass(frozen=True)
 class Objective:
-    """The terms of the objective above: w_g per goal, τ, λ², μ² and F_now."""
+    """The terms of the objective above: w_g and τ_g per goal (τ may be one value for
+    every goal), λ², μ² and F_now."""
 
     weights: FloatArray
-    target_mm: float
+    target_mm: float | FloatArray
     regularization_mm2_per_n2: float
     smoothing_mm2_per_n2: float
     force_now_n: float

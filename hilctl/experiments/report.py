@@ -72,6 +72,15 @@ def _final_tip(run: dict[str, Any]) -> float:
     return float(v) if isinstance(v, int | float) else math.nan
 
 
+def _path_rms(run: dict[str, Any]) -> float:
+    """The RMS of the tip's distance from the desired line over the insertion: the truth's
+    where the run has one, else the FBG estimate's."""
+    res = run["result"]
+    key = "tip_path_rms_mm" if _has_truth(run) else "tip_estimate_path_rms_mm"
+    v = res.get(key)
+    return float(v) if isinstance(v, int | float) else math.nan
+
+
 def _seed_errors(run: dict[str, Any]) -> list[float]:
     res = run["result"]
     key = "seed_errors_mm" if _has_truth(run) else "seed_estimate_errors_mm"
@@ -133,6 +142,8 @@ def write_report(root: str | Path) -> Path:
             "tip_deflection_final_mm_mean": _mean_se(tips)[0] if truth else None,
             "tip_deflection_final_mm_se": _mean_se(tips)[1] if truth else None,
             "tip_estimate_final_mm_mean": mean_of("tip_estimate_final_mm"),
+            "tip_path_rms_mm_mean": _mean_se([_path_rms(r) for r in rs])[0],
+            "tip_path_rms_mm_se": _mean_se([_path_rms(r) for r in rs])[1],
             "reduction_vs_none_pct_mean": _mean_se(red)[0] if red else None,
             "seed_error_mm_mean": _mean_se(all_errs)[0],
             "seed_error_mm_se": _mean_se(all_errs)[1],
@@ -301,8 +312,8 @@ def _markdown(
         "## Final tip deflection and seed placement",
         "",
         "| group | controller | runs | tip and seeds from | final tip (mm) | reduction vs none | "
-        "seed error (mm) | tip estimate RMS error (mm) |",
-        "|---|---|---|---|---|---|---|---|",
+        "path RMS (mm) | seed error (mm) | tip estimate RMS error (mm) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for g in groups:
         s = summary["groups"][g]
@@ -311,12 +322,15 @@ def _markdown(
             f"| {g} | {s['controller']} | {s['runs']} | {s['tip_source']} | "
             f"{_fmt(s['tip_final_mm_mean'], s['tip_final_mm_se'], 3)} | "
             f"{_fmt(red, None, 1) + ' %' if red is not None else '—'} | "
+            f"{_fmt(s['tip_path_rms_mm_mean'], s['tip_path_rms_mm_se'])} | "
             f"{_fmt(s['seed_error_mm_mean'], s['seed_error_mm_se'])} | "
             f"{_fmt(s['tip_estimate_rms_error_mm_mean'], None, 3)} |"
         )
     lines += [
         "",
-        "Values are mean ± standard error over the repetitions. A real run has no ground "
+        "Values are mean ± standard error over the repetitions. The path RMS is the tip's "
+        "distance from the desired line over the whole insertion: what the final tip hides. "
+        "A real run has no ground "
         "truth: its tip and seed errors are the FBG estimate's (against the plan), and the "
         "estimate's own error cannot be measured (—).",
         "",

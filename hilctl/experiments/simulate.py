@@ -232,6 +232,8 @@ def _summary(
         "tip_deflection_final_mm": float(final_true_tip),
         "tip_estimate_rms_error_mm": rms(est - true),
         "tip_tracking_rms_mm": rms(true - planned),
+        # The whole track against the desired line τ, not only its end (issue 14).
+        "tip_path_rms_mm": rms(true - cfg.plan.desired_offset_mm),
         "seed_errors_mm": loop.seeds.true_errors_mm,
         "seed_error_mean_mm": float(np.mean(loop.seeds.true_errors_mm))
         if loop.seeds.true_errors_mm
