@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     plant = EndEffectorPlant(params, layout, seed=args.seed)
 
     def fresh_plant(n: int) -> EndEffectorPlant:  # StageCommand Reset: the n-th new track
-        return EndEffectorPlant(params, layout, seed=args.seed + 1000 * n)
+        return EndEffectorPlant(params, layout, seed=args.seed + 1000 * n, needle_seed=args.seed)
 
     node = SimNode(
         bus,

@@ -40,12 +40,30 @@ class LayerConfig(_Section):
 
 
 class PlantConfig(_Section):
-    """[plant]: the simulator's true tissue (may differ from [tissue])."""
+    """[plant]: the simulator's truth, which the controller's model does not share
+    (docs/design.md, "Physics the model does not have", has each key's equation). Every
+    key beyond the first four defaults to off."""
 
     stiffness_n_per_mm2: float = Field(0.05, gt=0)
     cutting_force_n: float = 0.3
     layers: list[LayerConfig] = Field(default_factory=list)  # from the surface; last: to the end
     heterogeneity: float = Field(0.0, ge=0, lt=1)
+    # Tissue: q = K·s(δ)·(δ − f·ε), s = 1 + (δ/δ_s)², dε/dt = (δ − ε)/τ (a standard linear solid)
+    stiffening_mm: float = Field(0.0, ge=0)  # δ_s; 0: linear
+    relaxation_fraction: float = Field(0.0, ge=0, le=0.9)  # f: the share that relaxes
+    relaxation_time_s: float = Field(2.0, gt=0)  # τ
+    axial_friction_n_per_mm: float = Field(0.0, ge=0)  # along the inserted length
+    # The FBG needle's calibration errors, drawn per needle from the plant's seed.
+    fbg_position_error_sd_mm: float = Field(0.0, ge=0)
+    fbg_angle_error_sd_deg: float = Field(0.0, ge=0)
+    fbg_gain_error_sd: float = Field(0.0, ge=0, lt=0.5)  # relative, per grating
+    fbg_temperature_gradient_k: float = Field(0.0, ge=0)  # the largest between fibres
+    # The drive and load cell against what the controller is tuned for ([drive]).
+    drive_time_constant_factor: float = Field(1.0, gt=0)
+    drive_dead_time_factor: float = Field(1.0, ge=0)
+    contact_stiffness_factor: float = Field(1.0, gt=0)
+    load_cell_gain_error: float = Field(0.0, gt=-0.5, lt=0.5)  # relative
+    load_cell_drift_n_per_s: float = 0.0
 
 
 class ScenarioConfig(_Section):

@@ -5,7 +5,10 @@ Command: a pusher position setpoint in mm (position mode; the DBC states the sam
 
     setpoint → travel limit → dead time → first-order lag (time constant) with a speed limit
     → pusher position x_p → contact with the needle at c2 through a contact stiffness:
-    F = k_c (x_p − w(c2)) → load cell: F + offset + noise.
+    F = k_c (x_p − w(c2)) → load cell: (1 + g)·F + offset + r·t + noise
+
+with the load cell's gain error g (``load_cell_gain_error``) and drift r
+(``load_cell_drift_n_per_s``), both 0 unless a scenario's [plant] sets them.
 
 The contact is bilateral (a fork around the needle), so the force has either sign. w(c2) is
 the needle's deflection at c2, which the full plant takes from its FE needle; alone (for the
@@ -35,6 +38,8 @@ class DriveParams:
     load_cell_noise_n: float = 0.02
     load_cell_offset_n: float = 0.05
     tick_hz: float = 1000.0
+    load_cell_gain_error: float = 0.0  # the plant's truth ([plant]), not a [drive] key
+    load_cell_drift_n_per_s: float = 0.0
 
     @property
     def dt_s(self) -> float:
@@ -52,6 +57,7 @@ class LinearDrive:
         self._delay: deque[float] = deque([0.0] * n_delay, maxlen=n_delay or None)
         self.position_mm = 0.0
         self.force_n = 0.0
+        self.ticks = 0
 
     def tick(
         self,
@@ -84,4 +90,10 @@ class LinearDrive:
         else:
             self.force_n = kc * (self.position_mm - needle_at_c2_mm)
         noise = p.load_cell_noise_n * self._noise.scalar() if p.load_cell_noise_n else 0.0
+        self.ticks += 1
+        if p.load_cell_gain_error or p.load_cell_drift_n_per_s:
+            drift = p.load_cell_drift_n_per_s * self.ticks * dt
+            return (
+                (1.0 + p.load_cell_gain_error) * self.force_n + p.load_cell_offset_n + drift + noise
+            )
         return self.force_n + p.load_cell_offset_n + noise

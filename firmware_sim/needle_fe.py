@@ -109,6 +109,47 @@ class LayeredTissue:
         return np.where(z < top, 0.0, k)
 
 
+@dataclass(frozen=True)
+class TissueLaw:
+    """The tissue's reaction per unit length, beyond the Winkler spring the model assumes::
+
+        q = K(z)·s(δ)·(δ − f·ε),    s(δ) = 1 + (δ/δ_s)²,    dε/dt = (δ − ε)/τ
+
+    δ = w − u_t is the needle's deflection into the tissue from the cut path. ``stiffening_mm``
+    is δ_s (0: s = 1, linear). ``relaxation_fraction`` f and ``relaxation_time_s`` τ make the
+    tissue a standard linear solid: a spring (1 − f)K beside a Maxwell arm fK whose dashpot
+    has moved ε; under a held δ, q = K·δ·((1 − f) + f·e^(−t/τ)). The relaxation is an
+    effective rest position u_t + f·ε, so that the solve stays linear in the loads.
+    """
+
+    stiffening_mm: float = 0.0
+    relaxation_fraction: float = 0.0
+    relaxation_time_s: float = 1.0
+
+    @property
+    def linear_elastic(self) -> bool:
+        return not self.stiffening_mm and not self.relaxation_fraction
+
+    def secant(self, delta_mm: FloatArray) -> FloatArray:
+        """s(δ): the secant stiffness over K."""
+        if not self.stiffening_mm:
+            return np.ones_like(delta_mm)
+        return np.asarray(1.0 + (delta_mm / self.stiffening_mm) ** 2)
+
+    def relax(self, creep_mm: FloatArray, delta_mm: FloatArray, dt_s: float) -> FloatArray:
+        """ε after ``dt_s`` with δ held over it (the exact solution of dε/dt = (δ − ε)/τ)."""
+        return np.asarray(
+            delta_mm + (creep_mm - delta_mm) * math.exp(-dt_s / self.relaxation_time_s)
+        )
+
+    def reaction(
+        self, stiffness: FloatArray, delta_mm: FloatArray, creep_mm: FloatArray
+    ) -> FloatArray:
+        """q (N/mm) at points with stiffness K, deflection δ and dashpot ε."""
+        f = self.relaxation_fraction
+        return np.asarray(stiffness * self.secant(delta_mm) * (delta_mm - f * creep_mm))
+
+
 @dataclass
 class FESolution:
     """Nodal solution of one step: node z (mm), deflection w (mm), slope θ (rad)."""
@@ -170,6 +211,7 @@ class FENeedle:
         air_elements: int = 100,
         tissue_element_mm: float = 0.5,
         extra_nodes_mm: Sequence[float] = (),
+        law: TissueLaw | None = None,
     ) -> None:
         if not 0.0 < guide_to_force_mm < guide_to_tissue_mm:
             raise ValueError("need 0 < c2 < l0")
@@ -187,6 +229,11 @@ class FENeedle:
         self.cut_z = [self.l0]
         self.cut_u = [0.0]
         self.solution: FESolution | None = None
+        self.law = law or TissueLaw()
+        # The tissue's state at each cut-path point (a nonlinear or viscoelastic law only):
+        # δ as the last settle saw it (it sets s(δ) of the next solves) and the dashpot ε.
+        self._delta = [0.0]
+        self._creep = [0.0]
 
     @property
     def n_elements(self) -> int:
@@ -231,6 +278,10 @@ class FENeedle:
 
         zg = z[:-1, None] + h[:, None] * _GAUSS_S[None, :]  # (ne, 4) Gauss points
         kg = np.ascontiguousarray(self.tissue(zg) * (zg > self.l0))
+        if self.law.stiffening_mm:  # the secant stiffness at the last settled δ
+            kg = np.ascontiguousarray(kg * self.law.secant(np.interp(zg, cz, self._delta)))
+        if self.law.relaxation_fraction:  # the relaxed rest position u_t + f·ε
+            cu = cu + self.law.relaxation_fraction * np.asarray(self._creep)
         # Elements on the newest increment couple to the tip: the band reaches the tip dof.
         in_new = np.any(zg > z_prev + 1e-12, axis=1)
         first_new = int(np.argmax(in_new)) if in_new.any() else ne
@@ -258,6 +309,25 @@ class FENeedle:
         if free_length_mm > self.cut_z[-1] + 1e-12:
             self.cut_z.append(free_length_mm)
             self.cut_u.append(tip_mm)
+            self._delta.append(0.0)  # fresh tissue: no deflection into it, nothing relaxed
+            self._creep.append(0.0)
+
+    def settle(self, sol: FESolution, dt_s: float) -> None:
+        """The tissue's state with the needle at ``sol`` for ``dt_s``: δ at every cut-path
+        point (the next solves' s(δ)) and the dashpots advanced. Only for a law that is not
+        linear elastic; a no-op otherwise."""
+        if self.law.linear_elastic:
+            return
+        delta = sol.deflection(np.asarray(self.cut_z)) - np.asarray(self.cut_u)
+        self._delta = list(delta)
+        if self.law.relaxation_fraction:
+            self._creep = list(self.law.relax(np.asarray(self._creep), delta, dt_s))
+
+    def tissue_reaction(self, sol: FESolution) -> FloatArray:
+        """q (N/mm) at the cut-path points with the needle at ``sol`` (for tests)."""
+        cz = np.asarray(self.cut_z)
+        delta = sol.deflection(cz) - np.asarray(self.cut_u)
+        return self.law.reaction(self.tissue(cz), delta, np.asarray(self._creep))
 
     def step(
         self, free_length_mm: float, corrective_force_n: float, cutting_force_n: float
@@ -265,9 +335,7 @@ class FENeedle:
         """Solve at ``free_length_mm``, append the tip to the cut path; returns the tip (mm)."""
         sol = self.solve(free_length_mm, corrective_force_n, cutting_force_n)
         self.solution = sol
-        if free_length_mm > self.cut_z[-1] + 1e-12:
-            self.cut_z.append(free_length_mm)
-            self.cut_u.append(sol.tip_mm)
+        self.record_tip(free_length_mm, sol.tip_mm)
         return sol.tip_mm
 
 

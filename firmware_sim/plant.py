@@ -5,6 +5,10 @@ One :meth:`EndEffectorPlant.tick` is 1 ms. The FE needle is re-solved each ``fe_
 depth with the mean corrective force of the ticks in that step (which is what cut the path);
 between steps the needle is linear in the corrective force, so each step solves for F = 0
 and F = 1 and every tick superposes them, including the drive's contact at c2.
+
+With a tissue law that is not linear elastic (:class:`~firmware_sim.needle_fe.TissueLaw`)
+the tissue's state is settled at each step, and a relaxing tissue is re-solved every
+``RELAX_SOLVE_S`` of time as well, so that it relaxes while the stage stands still.
 """
 
 from __future__ import annotations
@@ -16,8 +20,8 @@ import numba
 import numpy as np
 
 from firmware_sim.drive import DriveParams, LinearDrive
-from firmware_sim.fbg_emulator import EmulatorParams, FbgEmulator
-from firmware_sim.needle_fe import FENeedle, FESolution, LayeredTissue
+from firmware_sim.fbg_emulator import EmulatorParams, FbgEmulator, FbgErrors, NeedleFbg
+from firmware_sim.needle_fe import FENeedle, FESolution, LayeredTissue, TissueLaw
 from hilctl.core.fbg import FbgLayout
 from hilctl.core.frames import WavelengthFrame
 
@@ -38,23 +42,42 @@ class PlantParams:
     tick_s: float = 0.001
     drive: DriveParams = field(default_factory=DriveParams)
     fbg: EmulatorParams = field(default_factory=EmulatorParams)
+    law: TissueLaw = field(default_factory=TissueLaw)
+    axial_friction_n_per_mm: float = 0.0
+    axial_rigidity_n: float = 1.4e5  # E·A of the needle's tube
+    fbg_errors: FbgErrors = field(default_factory=FbgErrors)
+
+
+#: A relaxing tissue is re-solved at least this often (s), the stage moving or not.
+RELAX_SOLVE_S = 0.02
 
 
 class EndEffectorPlant:
-    def __init__(self, params: PlantParams, layout: FbgLayout, seed: int = 0) -> None:
+    def __init__(
+        self, params: PlantParams, layout: FbgLayout, seed: int = 0, needle_seed: int | None = None
+    ) -> None:
+        """``seed`` draws this track (the bevel force, noise); ``needle_seed`` (default
+        ``seed``) draws the needle as built, which a fresh track on the same needle keeps."""
         self.p = params
         self.rng = np.random.default_rng(seed)
         self.layout = layout
         self.drive = LinearDrive(params.drive, seed=seed + 1)
-        self.fbg = FbgEmulator(layout, params.fbg, seed=seed + 2)
+        needle_seed = seed if needle_seed is None else needle_seed
+        self.needle_fbg = NeedleFbg.draw(layout, params.fbg_errors, needle_seed)
+        self.fbg = FbgEmulator(layout, params.fbg, seed=seed + 2, needle=self.needle_fbg)
         self.needle = FENeedle(
             params.flexural_rigidity_n_mm2,
             params.guide_to_tissue_mm,
             params.guide_to_force_mm,
             params.tissue,
             extra_nodes_mm=params.tissue.boundaries_mm(),
+            law=params.law,
         )
-        self._positions = np.asarray(layout.grating_positions_from_tip_mm, dtype=np.float64)
+        self._positions = self.needle_fbg.positions_from_tip_mm.copy()
+        self._axial: np.ndarray | None = (
+            np.zeros_like(self._positions) if params.axial_friction_n_per_mm else None
+        )
+        self._settled_at = 0.0
         self._z = np.zeros_like(self._positions)  # grating z, κₓ, κ_y: reused every tick
         self._kx = np.empty_like(self._positions)
         self._ky = np.zeros_like(self._positions)
@@ -72,6 +95,10 @@ class EndEffectorPlant:
         self._phase = self.rng.uniform(0, 2 * math.pi)
         self._base: FESolution
         self._unit: FESolution
+        self._fc = 0.0
+        self._kz: np.ndarray
+        self._k_base: np.ndarray
+        self._k_unit: np.ndarray
         self._solve_pair()
         # Load the per-tick kernel now, not on the first real-time tick.
         _curvature_at(self._z, self._kz, self._k_base, self._k_unit, 0.0, self._kx)
@@ -84,9 +111,9 @@ class EndEffectorPlant:
         )
         return p.cutting_force_n * wave + float(self.rng.normal(0.0, p.cutting_force_noise_n))
 
-    def _solve_pair(self) -> None:
+    def _solve_pair(self, redraw: bool = True) -> None:
         l = self.p.guide_to_tissue_mm + self._next_step_mm
-        fc = self.cutting_force_n(self._next_step_mm)
+        fc = self.cutting_force_n(self._next_step_mm) if redraw else self._fc
         self._fc = fc
         self._base, one = self.needle.solve_cases(l, [(0.0, fc), (1.0, fc)])
         self._unit = FESolution(one.z_mm, one.w_mm - self._base.w_mm, one.theta - self._base.theta)
@@ -102,14 +129,41 @@ class EndEffectorPlant:
         self._tip_base, self._tip_unit = self._base.tip_mm, self._unit.tip_mm
 
     def _advance_needle(self) -> None:
+        law = self.p.law
         while self.depth_mm >= self._next_step_mm - 1e-12:
             mean_force = self._force_sum / max(self._force_ticks, 1)
             l = self.p.guide_to_tissue_mm + self._next_step_mm
             # The step's solution is linear in the force: no third solve.
             self.needle.record_tip(l, self._tip_base + mean_force * self._tip_unit)
+            if not law.linear_elastic:
+                self._settle(mean_force)
             self._force_sum, self._force_ticks = 0.0, 0
             self._next_step_mm += self.p.fe_step_mm
             self._solve_pair()
+        if law.relaxation_fraction and self.time_s - self._settled_at >= RELAX_SOLVE_S:
+            self._settle(self.force_n)  # the tissue relaxes while the stage stands still
+            self._solve_pair(redraw=False)
+
+    def _settle(self, force_n: float) -> None:
+        """The tissue's state with the needle as it is now (base + F·unit)."""
+        now = FESolution(
+            self._base.z_mm,
+            self._base.w_mm + force_n * self._unit.w_mm,
+            self._base.theta + force_n * self._unit.theta,
+        )
+        self.needle.settle(now, self.time_s - self._settled_at)
+        self._settled_at = self.time_s
+
+    def axial_strain(self) -> np.ndarray | None:
+        """The compressive strain at each grating from the friction along the inserted
+        length distal to it: ε = −μ·min(p, d)/(E·A) (None: no friction)."""
+        if self._axial is None:
+            return None
+        distal = np.minimum(self._positions, self.depth_mm)
+        np.multiply(
+            distal, -self.p.axial_friction_n_per_mm / self.p.axial_rigidity_n, out=self._axial
+        )
+        return self._axial
 
     @property
     def free_length_mm(self) -> float:
@@ -151,7 +205,7 @@ class EndEffectorPlant:
         self.time_s += p.tick_s
         np.subtract(self.free_length_mm, self._positions, out=self._z)
         _curvature_at(self._z, self._kz, self._k_base, self._k_unit, self.force_n, self._kx)
-        return self.fbg.frames(self.time_s, self._kx, self._ky)
+        return self.fbg.frames(self.time_s, self._kx, self._ky, self.axial_strain())
 
 
 def _nodal(left: np.ndarray, right: np.ndarray) -> np.ndarray:

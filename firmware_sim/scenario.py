@@ -14,8 +14,8 @@ import math
 
 from firmware_sim.config import SimConfig, sim_config
 from firmware_sim.drive import DriveParams
-from firmware_sim.fbg_emulator import EmulatorParams
-from firmware_sim.needle_fe import LayeredTissue
+from firmware_sim.fbg_emulator import EmulatorParams, FbgErrors
+from firmware_sim.needle_fe import LayeredTissue, TissueLaw
 from firmware_sim.plant import PlantParams
 from hilctl.config import HilctlConfig
 
@@ -39,6 +39,19 @@ def plant_params(cfg: HilctlConfig, sim: SimConfig | None = None) -> PlantParams
         late_rate=sc.fbg_late_rate,
         nan_rate=sc.fbg_nan_rate,
     )
+    d = cfg.drive
+    drive = DriveParams(
+        **{
+            **d.model_dump(),
+            "time_constant_ms": d.time_constant_ms * p.drive_time_constant_factor,
+            "dead_time_ms": d.dead_time_ms * p.drive_dead_time_factor,
+            "contact_stiffness_n_per_mm": d.contact_stiffness_n_per_mm * p.contact_stiffness_factor,
+        },
+        load_cell_gain_error=p.load_cell_gain_error,
+        load_cell_drift_n_per_s=p.load_cell_drift_n_per_s,
+    )
+    n = cfg.needle
+    tube_mm2 = math.pi / 4.0 * (n.outer_diameter_mm**2 - n.inner_diameter_mm**2)
     return PlantParams(
         flexural_rigidity_n_mm2=cfg.needle.flexural_rigidity_n_mm2,
         guide_to_tissue_mm=l0,
@@ -50,6 +63,15 @@ def plant_params(cfg: HilctlConfig, sim: SimConfig | None = None) -> PlantParams
         max_depth_mm=cfg.needle.length_mm - l0,
         fe_step_mm=sc.fe_step_mm,
         tick_s=1.0 / cfg.drive.tick_hz,
-        drive=DriveParams(**cfg.drive.model_dump()),
+        drive=drive,
         fbg=fbg,
+        law=TissueLaw(p.stiffening_mm, p.relaxation_fraction, p.relaxation_time_s),
+        axial_friction_n_per_mm=p.axial_friction_n_per_mm,
+        axial_rigidity_n=n.youngs_modulus_mpa * tube_mm2,
+        fbg_errors=FbgErrors(
+            p.fbg_position_error_sd_mm,
+            p.fbg_angle_error_sd_deg,
+            p.fbg_gain_error_sd,
+            p.fbg_temperature_gradient_k,
+        ),
     )

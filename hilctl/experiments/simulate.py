@@ -258,6 +258,10 @@ def with_overrides(cfg: HilctlConfig, **sections: dict[str, Any]) -> HilctlConfi
 
 
 def replace_model(model: Any, values: dict[str, Any]) -> Any:
+    """A section with some keys replaced: a model's copy, or (a simulator's section, which
+    hilctl carries as written) the merged dict."""
+    if isinstance(model, dict):
+        return {**model, **values}
     return model.model_copy(update=values) if values else model
 
 
