@@ -1,13 +1,18 @@
 #!/usr/bin/env python3
-"""Closed-loop results: scenarios × controllers × seeds through ``hilctl simulate`` (lockstep).
+"""Closed-loop results: scenarios × strategies × controllers × seeds through ``hilctl
+simulate`` (lockstep), and the FBG calibration's effect on an uncalibrated needle.
 
-Writes docs/results.md (and prints it): a Markdown table of the final true tip, its
-reduction against ``none`` for the same seed, the mean seed error, the force overshoot, the
-command total variation and the wall time; and the runs as JSON.
+Writes docs/results.md (and prints it):
+- per scenario, ``none`` and each strategy ("replan", "paper") with PID and RL-APID: the
+  final true tip, its reduction against ``none`` for the same seed, the path RMS (the true
+  tip's distance from the desired line over the whole insertion), the mean seed error, the
+  cycles whose F* a removal rule zeroed, the force overshoot and the command total variation;
+- on ``physics-moderate`` with the replan and RL-APID, the same runs with the [fbg] that the
+  emulated jig and ``hilctl fbg calibrate`` give for each seed's needle.
+The runs go to ``--out`` as JSON.
 
 Usage: python tools/closed_loop_results.py [--seeds 5] [--jobs 2] [--out runs/closed_loop.json]
-       [--doc docs/results.md] [CONFIG ...]   (default: config/nominal.toml and
-       config/sessions/{layered-tissue,mismatch-30pct}.toml)
+       [--doc docs/results.md] [CONFIG ...]   (default: the six scenarios below)
 """
 
 from __future__ import annotations
@@ -28,18 +33,49 @@ DEFAULT = [
     "config/nominal.toml",
     "config/sessions/layered-tissue.toml",
     "config/sessions/mismatch-30pct.toml",
+    "config/sessions/mismatch-minus-30pct.toml",
+    "config/sessions/mismatch-mixed.toml",
+    "config/sessions/physics-moderate.toml",
 ]
-CONTROLLERS = ("none", "pid", "rl-apid")
+STRATEGIES = ("replan", "paper")
+CONTROLLERS = ("pid", "rl-apid")
+CALIBRATED = "physics-moderate"
 
 
-def _run(job: tuple[str, str, int]) -> dict[str, Any]:
-    from hilctl.config import load_config
-    from hilctl.experiments.simulate import simulate
+def _run(job: tuple[str, str, str, int, bool]) -> dict[str, Any]:
+    from firmware_sim.config import load_scenario
+    from hilctl.devtools.calibration import calibrated
+    from hilctl.experiments.simulate import simulate, with_overrides
 
-    path, controller, seed = job
-    out = simulate(load_config(path), controller, seed)
-    out["scenario"] = Path(path).stem
+    path, strategy, controller, seed, calibrate = job
+    cfg = with_overrides(load_scenario(ROOT / path)[0], loop={"strategy": strategy})
+    if calibrate:
+        cfg = calibrated(cfg, seed)
+    out = simulate(cfg, controller, seed)
+    out.update(scenario=Path(path).stem, strategy=strategy, calibrated=calibrate)
     return out
+
+
+def _row(label: str, rs: list[dict[str, Any]], base: dict[tuple[str, int], float]) -> str:
+    tip = np.array([r["tip_deflection_final_mm"] for r in rs])
+    red = np.array(
+        [
+            100 * (1 - abs(r["tip_deflection_final_mm"]) / abs(base[(r["scenario"], r["seed"])]))
+            for r in rs
+        ]
+    )
+    path = np.array([r["tip_path_rms_mm"] for r in rs])
+    seed_err = np.array([np.mean(r["seed_errors_mm"]) for r in rs])
+    removed = np.mean([r["force_removals"] for r in rs])
+    over = np.array([r["force_overshoot_pct"] for r in rs], dtype=float)
+    tv = np.array([r["command_total_variation"] for r in rs], dtype=float)
+    done = sum(r["state"] == "done" for r in rs)
+    return (
+        f"| {label} | {tip.mean():+.3f} ± {tip.std(ddof=1):.3f} | "
+        f"{red.mean():.1f} % (min {red.min():.1f}) | {path.mean():.2f} ± {path.std(ddof=1):.2f} "
+        f"| {seed_err.mean():.2f} ± {seed_err.std(ddof=1):.2f} | {removed:.0f} | "
+        f"{np.nanmean(over):.1f} | {np.nanmean(tv):.0f} | {done}/{len(rs)} |"
+    )
 
 
 def main() -> int:
@@ -50,7 +86,18 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("runs/closed_loop.json"))
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "results.md")
     args = ap.parse_args()
-    jobs = [(c, k, s) for c in args.configs for k in CONTROLLERS for s in range(args.seeds)]
+    seeds = range(args.seeds)
+    jobs = [(c, "replan", "none", s, False) for c in args.configs for s in seeds]
+    jobs += [
+        (c, st, k, s, False)
+        for c in args.configs
+        for st in STRATEGIES
+        for k in CONTROLLERS
+        for s in seeds
+    ]
+    jobs += [
+        (c, "replan", "rl-apid", s, True) for c in args.configs if CALIBRATED in c for s in seeds
+    ]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         results = list(pool.map(_run, jobs))
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -63,44 +110,79 @@ def main() -> int:
     rev = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
     ).stdout.strip()
+    header = (
+        "| run | final true tip (mm) | reduction vs none | path RMS (mm) | mean seed error (mm) "
+        "| F* removed (cycles) | force overshoot % | command TV (mm) | completed |\n"
+        "|---|---|---|---|---|---|---|---|---|"
+    )
     lines = [
         "# Closed-loop results",
         "",
         f"Generated by `python tools/closed_loop_results.py --seeds {args.seeds}` at revision "
         f"{rev}, {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC. Lockstep simulation against "
         "firmware_sim through the real CAN code path: 80 mm at 5 mm/s and 1 kHz, seeds at "
-        "16/32/48/64/80 mm, seeds 0…N−1 of each scenario. The reduction compares the final "
-        "true tip with `none` for the same seed (mean, and the worst seed). Mean ± s.d. over "
-        "the seeds.",
+        "16/32/48/64/80 mm, seeds 0…N−1 of each scenario. Mean ± s.d. over the seeds.",
         "",
-        "| scenario | controller | final true tip (mm) | reduction vs none | mean seed error "
-        "(mm) | force overshoot % | command TV (mm) | completed | wall (s) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "- *reduction*: the final true tip against `none` for the same seed (mean, and the "
+        "worst seed);",
+        "- *path RMS*: the true tip's distance from the desired line over the whole insertion, "
+        "which the final tip hides;",
+        "- *F\\* removed*: cycles whose F\\* a removal rule zeroed before d_l2 (over F_max, or "
+        "not finite).",
+        "",
+        "The strategies (docs/design.md): *replan* is the default, a shrinking-horizon MPC "
+        "every 2 mm on the online bevel-force estimate; *paper* is the paper's loop (Eq 18–19), "
+        "F\\* each cycle toward the preoperative plan 0.5 mm ahead.",
+        "",
     ]
-    for scen in dict.fromkeys(r["scenario"] for r in results):
-        for ctl in CONTROLLERS:
-            rs = [r for r in results if r["scenario"] == scen and r["controller"] == ctl]
+    for scen in dict.fromkeys(Path(c).stem for c in args.configs):
+        rows = [r for r in results if r["scenario"] == scen and not r["calibrated"]]
+        lines += [f"## {scen}", "", header]
+        lines.append(_row("none", [r for r in rows if r["controller"] == "none"], base))
+        for st in STRATEGIES:
+            for k in CONTROLLERS:
+                rs = [r for r in rows if r["strategy"] == st and r["controller"] == k]
+                lines.append(_row(f"{st}, {k}", rs, base))
+        lines.append("")
+    cal = [r for r in results if r["calibrated"]]
+    if cal:
+        plain = {
+            r["seed"]: r
+            for r in results
+            if r["scenario"] == CALIBRATED
+            and not r["calibrated"]
+            and r["strategy"] == "replan"
+            and r["controller"] == "rl-apid"
+        }
+        before = np.array([plain[r["seed"]]["tip_estimate_rms_error_mm"] for r in cal])
+        after = np.array([r["tip_estimate_rms_error_mm"] for r in cal])
+        lines += [
+            f"## FBG calibration on {CALIBRATED} (replan, RL-APID)",
+            "",
+            "Each seed's needle as built, uncalibrated (the nominal [fbg]) and after `python -m "
+            "firmware_sim.jig` and `hilctl fbg calibrate` (its λ₀ and per-grating matrix). The "
+            "jig's uniform curvature calibrates the fibres' angles and gains; it cannot show "
+            "where a grating sits, and the temperature gradient appears only in the body.",
+            "",
+            "| [fbg] | tip estimate RMS error (mm) | final true tip (mm) | path RMS (mm) | "
+            "mean seed error (mm) |",
+            "|---|---|---|---|---|",
+        ]
+        for label, rs, est in (
+            ("nominal (uncalibrated)", [plain[r["seed"]] for r in cal], before),
+            ("calibrated", cal, after),
+        ):
             tip = np.array([r["tip_deflection_final_mm"] for r in rs])
-            red = np.array(
-                [
-                    100 * (1 - abs(r["tip_deflection_final_mm"]) / abs(base[(scen, r["seed"])]))
-                    for r in rs
-                ]
-            )
+            path = np.array([r["tip_path_rms_mm"] for r in rs])
             seed_err = np.array([np.mean(r["seed_errors_mm"]) for r in rs])
-            over = np.array([r["force_overshoot_pct"] for r in rs], dtype=float)
-            tv = np.array([r["command_total_variation"] for r in rs], dtype=float)
-            done = sum(r["state"] == "done" for r in rs)
-            wall = np.mean([r["wall_s"] for r in rs])
             lines.append(
-                f"| {scen} | {ctl} | {tip.mean():+.3f} ± {tip.std(ddof=1):.3f} | "
-                f"{red.mean():.1f} % (min {red.min():.1f}) | {seed_err.mean():.2f} ± "
-                f"{seed_err.std(ddof=1):.2f} | {np.nanmean(over):.1f} | {np.nanmean(tv):.0f} "
-                f"| {done}/{len(rs)} | {wall:.1f} |"
+                f"| {label} | {est.mean():.3f} ± {est.std(ddof=1):.3f} | {tip.mean():+.3f} ± "
+                f"{tip.std(ddof=1):.3f} | {path.mean():.2f} | {seed_err.mean():.2f} |"
             )
+        lines.append("")
     lines += [
-        "",
-        "What gives these figures, and what was tried and dropped: [design.md](design.md).",
+        "What gives these figures, why the paper's strategy loses where it does, and what was "
+        "tried and dropped: [design.md](design.md).",
         "",
     ]
     text = "\n".join(lines)

@@ -44,6 +44,8 @@ def run_figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
         "can_rejected_frames": loop.codec.counters.rejected(),
         "fbg_bad_frames": loop.counters["fbg_bad"],
         "replans": loop.counters["replans"],
+        # Cycles whose F* a removal rule zeroed before d_l2 (over F_max, not finite).
+        "force_removals": loop.counters["removed"],
         "stiffness_estimate_n_per_mm2": loop.tissue_estimate.stiffness_n_per_mm2,
         "cutting_force_estimate_n": loop.tissue_estimate.cutting_force_n,
         "wall_s": wall_s,
