@@ -7,8 +7,9 @@ Writes docs/results.md (and prints it):
   final true tip, its reduction against ``none`` for the same seed, the path RMS (the true
   tip's distance from the desired line over the whole insertion), the mean seed error, the
   cycles whose F* a removal rule zeroed, the force overshoot and the command total variation;
-- on ``physics-moderate`` with the replan and RL-APID, the same runs with the [fbg] that the
-  emulated jig and ``hilctl fbg calibrate`` give for each seed's needle.
+- for two needles as built (``NEEDLES``), replan and RL-APID, the runs with the nominal
+  [fbg] and with the one that the emulated jig and ``hilctl fbg calibrate`` give for each
+  seed's needle.
 The runs go to ``--out`` as JSON.
 
 Usage: python tools/closed_loop_results.py [--seeds 5] [--jobs 2] [--out runs/closed_loop.json]
@@ -39,20 +40,30 @@ DEFAULT = [
 ]
 STRATEGIES = ("replan", "paper")
 CONTROLLERS = ("pid", "rl-apid")
-CALIBRATED = "physics-moderate"
+#: The needles calibrated: (label, scenario, [plant] overrides), replan and RL-APID.
+NEEDLES = (
+    ("physics-moderate, every error", "config/sessions/physics-moderate.toml", {}),
+    (
+        "nominal, fibres 3° and gains 5 % off",
+        "config/nominal.toml",
+        {"fbg_angle_error_sd_deg": 3.0, "fbg_gain_error_sd": 0.05},
+    ),
+)
+
+Job = tuple[str, str, str, int, bool, str, dict[str, float]]
 
 
-def _run(job: tuple[str, str, str, int, bool]) -> dict[str, Any]:
+def _run(job: Job) -> dict[str, Any]:
     from firmware_sim.config import load_scenario
     from hilctl.devtools.calibration import calibrated
     from hilctl.experiments.simulate import simulate, with_overrides
 
-    path, strategy, controller, seed, calibrate = job
-    cfg = with_overrides(load_scenario(ROOT / path)[0], loop={"strategy": strategy})
+    path, strategy, controller, seed, calibrate, needle, plant = job
+    cfg = with_overrides(load_scenario(ROOT / path)[0], loop={"strategy": strategy}, plant=plant)
     if calibrate:
         cfg = calibrated(cfg, seed)
     out = simulate(cfg, controller, seed)
-    out.update(scenario=Path(path).stem, strategy=strategy, calibrated=calibrate)
+    out.update(scenario=Path(path).stem, strategy=strategy, calibrated=calibrate, needle=needle)
     return out
 
 
@@ -87,16 +98,19 @@ def main() -> int:
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "results.md")
     args = ap.parse_args()
     seeds = range(args.seeds)
-    jobs = [(c, "replan", "none", s, False) for c in args.configs for s in seeds]
+    jobs: list[Job] = [(c, "replan", "none", s, False, "", {}) for c in args.configs for s in seeds]
     jobs += [
-        (c, st, k, s, False)
+        (c, st, k, s, False, "", {})
         for c in args.configs
         for st in STRATEGIES
         for k in CONTROLLERS
         for s in seeds
     ]
     jobs += [
-        (c, "replan", "rl-apid", s, True) for c in args.configs if CALIBRATED in c for s in seeds
+        (path, "replan", "rl-apid", s, cal, label, plant)
+        for label, path, plant in NEEDLES
+        for cal in (False, True)
+        for s in seeds
     ]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         results = list(pool.map(_run, jobs))
@@ -136,7 +150,7 @@ def main() -> int:
         "",
     ]
     for scen in dict.fromkeys(Path(c).stem for c in args.configs):
-        rows = [r for r in results if r["scenario"] == scen and not r["calibrated"]]
+        rows = [r for r in results if r["scenario"] == scen and not r["needle"]]
         lines += [f"## {scen}", "", header]
         lines.append(_row("none", [r for r in rows if r["controller"] == "none"], base))
         for st in STRATEGIES:
@@ -144,42 +158,33 @@ def main() -> int:
                 rs = [r for r in rows if r["strategy"] == st and r["controller"] == k]
                 lines.append(_row(f"{st}, {k}", rs, base))
         lines.append("")
-    cal = [r for r in results if r["calibrated"]]
-    if cal:
-        plain = {
-            r["seed"]: r
-            for r in results
-            if r["scenario"] == CALIBRATED
-            and not r["calibrated"]
-            and r["strategy"] == "replan"
-            and r["controller"] == "rl-apid"
-        }
-        before = np.array([plain[r["seed"]]["tip_estimate_rms_error_mm"] for r in cal])
-        after = np.array([r["tip_estimate_rms_error_mm"] for r in cal])
-        lines += [
-            f"## FBG calibration on {CALIBRATED} (replan, RL-APID)",
-            "",
-            "Each seed's needle as built, uncalibrated (the nominal [fbg]) and after `python -m "
-            "firmware_sim.jig` and `hilctl fbg calibrate` (its λ₀ and per-grating matrix). The "
-            "jig's uniform curvature calibrates the fibres' angles and gains; it cannot show "
-            "where a grating sits, and the temperature gradient appears only in the body.",
-            "",
-            "| [fbg] | tip estimate RMS error (mm) | final true tip (mm) | path RMS (mm) | "
-            "mean seed error (mm) |",
-            "|---|---|---|---|---|",
-        ]
-        for label, rs, est in (
-            ("nominal (uncalibrated)", [plain[r["seed"]] for r in cal], before),
-            ("calibrated", cal, after),
-        ):
+    lines += [
+        "## FBG calibration (replan, RL-APID)",
+        "",
+        "Each seed's needle as built, uncalibrated (the nominal [fbg]) and after `python -m "
+        "firmware_sim.jig` and `hilctl fbg calibrate` (its λ₀ and per-grating matrix). The "
+        "jig's uniform curvature calibrates the fibres' angles and gains; it cannot show "
+        "where a grating sits, and the temperature gradient appears only in the body.",
+        "",
+        "| needle | [fbg] | tip estimate RMS error (mm) | final true tip (mm) | path RMS (mm) | "
+        "mean seed error (mm) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, _, _ in NEEDLES:
+        for cal, name in ((False, "nominal (uncalibrated)"), (True, "calibrated")):
+            rs = [r for r in results if r["needle"] == label and r["calibrated"] == cal]
+            if not rs:
+                continue
+            est = np.array([r["tip_estimate_rms_error_mm"] for r in rs])
             tip = np.array([r["tip_deflection_final_mm"] for r in rs])
             path = np.array([r["tip_path_rms_mm"] for r in rs])
             seed_err = np.array([np.mean(r["seed_errors_mm"]) for r in rs])
             lines.append(
-                f"| {label} | {est.mean():.3f} ± {est.std(ddof=1):.3f} | {tip.mean():+.3f} ± "
-                f"{tip.std(ddof=1):.3f} | {path.mean():.2f} | {seed_err.mean():.2f} |"
+                f"| {label} | {name} | {est.mean():.3f} ± {est.std(ddof=1):.3f} | "
+                f"{tip.mean():+.3f} ± {tip.std(ddof=1):.3f} | {path.mean():.2f} | "
+                f"{seed_err.mean():.2f} |"
             )
-        lines.append("")
+    lines.append("")
     lines += [
         "What gives these figures, why the paper's strategy loses where it does, and what was "
         "tried and dropped: [design.md](design.md).",
