@@ -190,8 +190,10 @@ def main() -> int:
         "tried and dropped: [design.md](design.md).",
         "",
     ]
-    text = "\n".join(lines)
-    args.doc.write_text(text, encoding="utf-8")
+    from hilctl.devtools.docs import replace_section
+
+    text = "\n".join(lines[2:])  # the title is the file's
+    replace_section(args.doc, "closed-loop", text, title="# Closed-loop results")
     print(text)
     return 0
 

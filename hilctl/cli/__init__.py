@@ -18,6 +18,7 @@ from hilctl.cli.fbg import cmd_fbg
 from hilctl.cli.model import cmd_config_show, cmd_model_insert, cmd_plan
 from hilctl.cli.service import cmd_daemon, cmd_fault_reset, cmd_session_client
 from hilctl.cli.simulation import cmd_report, cmd_session_run, cmd_simulate
+from hilctl.cli.study import cmd_study_run
 from hilctl.config import CONTROLLER_NAMES
 from hilctl.errors import HilctlError, SessionInterrupted
 
@@ -80,8 +81,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="default: [controller] name",
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--strategy", choices=("replan", "paper"), help="default: [loop] strategy")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("study", help="Monte-Carlo studies over virtual patients, on Dask")
+    tsub = p.add_subparsers(dest="study_command", required=True, metavar="ACTION")
+    q = tsub.add_parser("run", help="run a study file: patients × arms, then report")
+    q.add_argument("study", metavar="STUDY.toml")
+    q.add_argument("--out", help="output directory (default: runs/ beside the study file)")
+    where = q.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, help="local workers (default: one per core)")
+    where.add_argument("--scheduler", metavar="ADDRESS", help="an existing dask scheduler")
+    q.add_argument("--resume", metavar="DIR", help="continue a study from its finished runs")
+    q.add_argument("--json", action="store_true", help="summary.json on stdout")
+    q.set_defaults(func=cmd_study_run)
 
     p = sub.add_parser("session", help="experiment sessions")
     ssub = p.add_subparsers(dest="session_command", required=True, metavar="ACTION")

@@ -14,6 +14,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from hilctl.experiments.simulate import simulate
 
     cfg = load_scenario(args.config)
+    if args.strategy:
+        from hilctl.experiments.simulate import with_overrides
+
+        cfg = with_overrides(cfg, loop={"strategy": args.strategy})
     out = simulate(cfg, args.controller, args.seed)
     if args.json:
         print_json(

@@ -35,6 +35,8 @@ class Replanner:
         self.force_n = 0.0
         self.replans = 0
         self.failed = 0
+        self.predicted_final_mm = float("nan")  # by the last replan that ran to its end
+        self.predicted_at_mm = float("nan")  # the depth it ran at
 
     def job(self, d: float, cut_now: CutPath, recorder: Recorder) -> Iterator[None]:
         """Replan from the state measured at depth ``d``: the force from here to d_l2,
@@ -102,3 +104,6 @@ class Replanner:
             self.force_n = 0.0
             return
         self.force_n = float(forces[0])
+        # What this replan expects the final tip to be (the model's error, once it is over).
+        self.predicted_final_mm = float(base[-1] + slopes[-1] @ forces)
+        self.predicted_at_mm = d

@@ -1,0 +1,81 @@
+"""``hilctl study run``: a Monte-Carlo study over virtual patients, on Dask."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from hilctl.cli.common import EXIT_INTERRUPTED, print_json
+
+
+def cmd_study_run(args: argparse.Namespace) -> int:
+    from hilctl.errors import HilctlError, SessionInterrupted
+    from hilctl.experiments.study import load_study, run_study
+
+    study = load_study(args.study)
+    resume = Path(args.resume) if args.resume else None
+    if resume is not None:
+        try:
+            started = json.loads((resume / "study.json").read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as err:
+            raise HilctlError(f"{resume}: not a study directory ({err})") from None
+        if started != json.loads(study.file.model_dump_json()):
+            raise HilctlError(f"{resume}: was started from another study file than {args.study}")
+    arms = len(study.file.arms) + 1
+
+    def run(progress: object = None) -> Path:
+        return run_study(
+            study,
+            out_root=Path(args.out) if args.out else None,
+            resume=resume,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            progress=progress,  # type: ignore[arg-type]
+        )
+
+    try:
+        if sys.stderr.isatty() and not args.json:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            columns = (
+                TextColumn("{task.description}"),
+                BarColumn(),
+                TextColumn("{task.completed:.0f}/{task.total:.0f} patients"),
+                TextColumn("{task.fields[rate]}"),
+                TimeRemainingColumn(),
+            )
+            with Progress(*columns, transient=True) as bar:
+                task = bar.add_task(study.file.study.name, total=None, rate="")
+
+                def progress(done: int, total: int, elapsed_s: float) -> None:
+                    per_min = done / arms / elapsed_s * 60.0 if elapsed_s > 0 else 0.0
+                    bar.update(
+                        task,
+                        completed=done / arms,
+                        total=total / arms,
+                        rate=f"{per_min:.1f} patients/min",
+                    )
+
+                root = run(progress)
+        else:
+            root = run()
+    except SessionInterrupted as err:
+        print(f"hilctl: interrupted: {err}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    summary = json.loads((root / "summary.json").read_text(encoding="utf-8"))
+    if args.json:
+        print_json(summary)
+        return 0
+    print(f"study written to {root}; report: {root / 'report.md'}")
+    for a in summary["arms"]:
+        red, seeds = a["reduction_pct_p50"], a["fraction_seed_error_le_1"]
+        print(
+            f"  {a['name']}: reduction p50 {red:.1f} %, "
+            f"{100 * (a['fraction_reduction_ge_90'] or 0):.0f} % of patients ≥ 90 %, "
+            f"{100 * (seeds or 0):.0f} % with seeds ≤ 1 mm"
+            if red is not None
+            else f"  {a['name']}: no complete run"
+        )
+    return 0

@@ -1,0 +1,146 @@
+"""A study's report.md and its plots: per arm the CDFs of the reduction, the path RMS and
+the seed error; scatter plots of the reduction against each drawn parameter; the 10 worst
+patients per arm with the command that re-runs each one alone."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from hilctl.experiments.study import Study
+
+WORST = 10
+
+
+def _finite(rows: list[dict[str, Any]], key: str) -> np.ndarray:
+    v = np.array([r[key] for r in rows], dtype=float)
+    return v[np.isfinite(v)]
+
+
+def write_study_report(
+    study: Study, root: Path, table: list[dict[str, Any]], summary: dict[str, Any]
+) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hilctl.experiments.study import BASELINE, patient_seed
+
+    arms = [a.name for a in study.file.arms]
+    figs = []
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for ax, key, label in zip(
+        axes,
+        ("reduction_pct", "path_rms_mm", "seed_error_mean_mm"),
+        ("final-tip reduction vs none (%)", "path RMS (mm)", "mean seed error (mm)"),
+        strict=True,
+    ):
+        for arm in ([BASELINE] if key != "reduction_pct" else []) + arms:
+            v = np.sort(_finite([r for r in table if r["arm"] == arm], key))
+            if v.size:
+                ax.step(v, np.arange(1, v.size + 1) / v.size, where="post", label=arm)
+        ax.set(xlabel=label, ylabel="fraction of patients")
+        ax.grid(alpha=0.3)
+    axes[0].axvline(90.0, color="grey", ls="--", lw=0.8)
+    axes[2].axvline(1.0, color="grey", ls="--", lw=0.8)
+    axes[2].legend(fontsize=8)
+    fig.suptitle(f"{study.file.study.name}: {study.file.study.patients} patients")
+    fig.tight_layout()
+    figs.append(_save(fig, root / "cdf.png", plt))
+
+    numeric = [
+        k for k in study.keys if all(isinstance(r.get(k), int | float) for r in table if k in r)
+    ]
+    if numeric and table:
+        cols = min(3, len(numeric))
+        rows_n = math.ceil(len(numeric) / cols)
+        fig, axes2 = plt.subplots(rows_n, cols, figsize=(4.3 * cols, 3.3 * rows_n), squeeze=False)
+        for ax, key in zip(axes2.ravel(), numeric, strict=False):
+            for arm in arms:
+                rs = [r for r in table if r["arm"] == arm]
+                ax.scatter([r[key] for r in rs], [r["reduction_pct"] for r in rs], s=8, label=arm)
+            ax.set(xlabel=key, ylabel="reduction (%)")
+            ax.grid(alpha=0.3)
+        for ax in axes2.ravel()[len(numeric) :]:
+            ax.set_visible(False)
+        axes2[0][0].legend(fontsize=7)
+        fig.tight_layout()
+        figs.append(_save(fig, root / "scatter.png", plt))
+
+    lines = [
+        f"# Study report: {study.file.study.name}",
+        "",
+        f"{study.file.study.patients} patients drawn from `{study.path.name}` (seed "
+        f"{study.file.study.seed}) on the scenario `{study.file.study.scenario}`; every patient "
+        f"also runs `{BASELINE}`, its own baseline. {summary['workers']} workers, "
+        f"{summary['wall_s']:.0f} s"
+        + (
+            f", {summary['patient_runs_per_min']:.1f} patient runs per minute."
+            if summary["patient_runs_per_min"]
+            else "."
+        ),
+        "",
+        "| arm | strategy | controller | complete | reduction p5 / p50 (%) | ≥ 90 % reduction | "
+        "seed error p50 / p95 (mm) | seeds ≤ 1 mm | path RMS p50 / p95 (mm) | overshoot p50 (%) "
+        "| command TV p50 (mm) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for a in [*summary["arms"], summary["baseline"]]:
+        lines.append(
+            f"| {a['name']} | {a['strategy']} | {a['controller']} | {a['runs_complete']} | "
+            f"{_f(a['reduction_pct_p5'], 1)} / {_f(a['reduction_pct_p50'], 1)} | "
+            f"{_pc(a['fraction_reduction_ge_90'])} | {_f(a['seed_error_mean_mm_p50'])} / "
+            f"{_f(a['seed_error_mean_mm_p95'])} | {_pc(a['fraction_seed_error_le_1'])} | "
+            f"{_f(a['path_rms_mm_p50'])} / {_f(a['path_rms_mm_p95'])} | "
+            f"{_f(a['force_overshoot_pct_p50'], 1)} | {_f(a['command_tv_mm_p50'], 0)} |"
+        )
+    lines += ["", "## Plots", "", *[f"![{f}]({f})" for f in figs], ""]
+    for arm in arms:
+        rs = sorted(
+            (r for r in table if r["arm"] == arm),
+            key=lambda r: r["reduction_pct"] if math.isfinite(r["reduction_pct"]) else -1e9,
+        )[:WORST]
+        lines += [
+            f"## The {len(rs)} worst patients of {arm}",
+            "",
+            "| patient | reduction (%) | final tip (mm) | seed error (mm) | state | re-run alone |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in rs:
+            seed = patient_seed(study.file.study.seed, r["patient"])
+            cmd = (
+                f"`hilctl simulate patients/{r['patient']:04d}.toml --strategy {r['strategy']} "
+                f"--controller {r['controller']} --seed {seed}`"
+            )
+            lines.append(
+                f"| {r['patient']} | {_f(r['reduction_pct'], 1)} | {_f(r['final_tip_mm'], 3)} | "
+                f"{_f(r['seed_error_mean_mm'])} | {r['state']} | {cmd} |"
+            )
+        lines.append("")
+    lines += [
+        "Per run: `results.csv` (one row per patient × arm, the drawn values included); "
+        "`patients/NNNN.toml` is each patient's resolved scenario; figures in `summary.json`.",
+        "",
+    ]
+    report = root / "report.md"
+    report.write_text("\n".join(lines), encoding="utf-8")
+    return report
+
+
+def _f(v: float | None, digits: int = 2) -> str:
+    return "—" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
+
+
+def _pc(v: float | None) -> str:
+    return "—" if v is None else f"{100 * v:.0f} %"
+
+
+def _save(fig: Any, path: Path, plt: Any) -> str:
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name

@@ -1,0 +1,270 @@
+#!/usr/bin/env python3
+"""The population study and its throughput, measured: writes the "population" section of
+docs/results.md.
+
+1. Runs the shipped robustness study (``hilctl study run config/studies/robustness.toml``,
+   ``--workers``) and reads its summary: per arm the goals (≥ 95 % of patients with ≥ 90 %
+   reduction, ≥ 95 % with a mean seed error ≤ 1 mm, path RMS p50 ≤ half the uncorrected
+   one), RL-APID against PID, and what limits the patients that miss: the force at the
+   replan's bound, the tip estimate's error, the model's error (the last replan's
+   prediction of the final tip against the truth).
+2. Throughput: the same study cut to ``--throughput-patients`` patients with ``--workers 1``,
+   ``--workers 2`` and through a real ``dask scheduler`` with two ``dask worker`` processes
+   on 127.0.0.1, one after the other.
+
+Usage: python tools/population_results.py [--study config/studies/robustness.toml]
+       [--workers 2] [--throughput-patients 10] [--out runs/studies] [--skip-study DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import datetime as dt
+import json
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _rows(root: Path) -> list[dict[str, Any]]:
+    with (root / "results.csv").open(encoding="utf-8") as f:
+        out = []
+        for r in csv.DictReader(f):
+            for k, v in r.items():
+                with contextlib.suppress(TypeError, ValueError):
+                    r[k] = float(v)  # type: ignore[assignment]
+            out.append(r)
+        return out
+
+
+def _study(path: Path, out: Path, *extra: str) -> Path:
+    """``hilctl study run`` in its own process; returns the study directory."""
+    before = set(out.glob("*")) if out.exists() else set()
+    subprocess.run(
+        [sys.executable, "-m", "hilctl", "study", "run", str(path), "--out", str(out), *extra],
+        check=True,
+        stdout=subprocess.DEVNULL,
+    )
+    (root,) = set(out.glob("*")) - before
+    return root
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _through_scheduler(path: Path, out: Path) -> Path:
+    dask = str(Path(sys.executable).parent / "dask")
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    procs = [
+        subprocess.Popen(
+            [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+            **quiet,  # type: ignore[arg-type]
+        )
+    ]
+    time.sleep(1.0)
+    procs += [
+        subprocess.Popen(
+            [dask, "worker", address, "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard"],
+            **quiet,  # type: ignore[arg-type]
+        )
+        for _ in range(2)
+    ]
+    try:
+        from dask.distributed import Client
+
+        with Client(address, timeout="30s") as client:
+            client.wait_for_workers(2, timeout=60)
+        return _study(path, out, "--scheduler", address)
+    finally:
+        for p in reversed(procs):
+            p.send_signal(signal.SIGTERM)
+        for p in procs:
+            p.wait(timeout=30)
+
+
+def _pct(v: list[float], q: float) -> float:
+    a = np.asarray([x for x in v if isinstance(x, float) and np.isfinite(x)])
+    return float(np.percentile(a, q)) if a.size else float("nan")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--study", type=Path, default=ROOT / "config" / "studies" / "robustness.toml")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--throughput-patients", type=int, default=10)
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "studies")
+    ap.add_argument("--skip-study", type=Path, help="use this finished study directory")
+    ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "results.md")
+    args = ap.parse_args()
+
+    root = args.skip_study or _study(args.study, args.out, "--workers", str(args.workers))
+    summary = json.loads((root / "summary.json").read_text(encoding="utf-8"))
+    rows = _rows(root)
+
+    # Throughput on a cut-down copy of the study (same arms and distributions).
+    with tempfile.TemporaryDirectory() as tmp:
+        small = Path(tmp) / args.study.name
+        text = args.study.read_text(encoding="utf-8")
+        text = text.replace(
+            f"patients = {summary['patients']}", f"patients = {args.throughput_patients}"
+        )
+        scenario = (args.study.parent / _scenario_of(text)).resolve()
+        small.write_text(text.replace(_scenario_of(text), str(scenario)), encoding="utf-8")
+        throughput = {}
+        for label, extra in (
+            ("--workers 1", ["--workers", "1"]),
+            ("--workers 2", ["--workers", "2"]),
+        ):
+            d = _study(small, Path(tmp) / "out", *extra)
+            throughput[label] = json.loads((d / "summary.json").read_text())["patient_runs_per_min"]
+            shutil.rmtree(d)
+        d = _through_scheduler(small, Path(tmp) / "out")
+        throughput["scheduler + 2 workers"] = json.loads((d / "summary.json").read_text())[
+            "patient_runs_per_min"
+        ]
+
+    ratio = throughput["--workers 2"] / throughput["--workers 1"]
+    rev = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
+    ).stdout.strip()
+    base = summary["baseline"]
+    lines = [
+        "## Population: the robustness study",
+        "",
+        f"Generated by `python tools/population_results.py` at revision {rev}, "
+        f"{dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC: `hilctl study run "
+        f"{_shown(args.study)}` ({summary['patients']} patients, {summary['workers']} "
+        f"workers, {summary['wall_s'] / 60:.1f} min), every patient's plant drawn over K and "
+        "F_c ±50 %, layers, heterogeneity, stiffening, relaxation, an uncalibrated FBG "
+        "needle and a drive off its tuning; the controller's model stays nominal.",
+        "",
+        "| arm | complete | reduction p5 / p50 | ≥ 90 % reduction | seed error p50 / p95 (mm) "
+        "| seeds ≤ 1 mm | path RMS p50 / p95 (mm) | overshoot p50 (%) | command TV p50 (mm) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for a in [*summary["arms"], base]:
+
+        def f(v: float | None, d: int = 2) -> str:
+            return "—" if v is None else f"{v:.{d}f}"
+
+        def pc(v: float | None) -> str:
+            return "—" if v is None else f"{100 * v:.1f} %"
+
+        lines.append(
+            f"| {a['name']} | {a['runs_complete']} | {f(a['reduction_pct_p5'], 1)} / "
+            f"{f(a['reduction_pct_p50'], 1)} % | {pc(a['fraction_reduction_ge_90'])} | "
+            f"{f(a['seed_error_mean_mm_p50'])} / {f(a['seed_error_mean_mm_p95'])} | "
+            f"{pc(a['fraction_seed_error_le_1'])} | {f(a['path_rms_mm_p50'])} / "
+            f"{f(a['path_rms_mm_p95'])} | {f(a['force_overshoot_pct_p50'], 1)} | "
+            f"{f(a['command_tv_mm_p50'], 0)} |"
+        )
+    best = max(summary["arms"], key=lambda a: a["fraction_reduction_ge_90"] or 0.0)
+    goals = [
+        ("≥ 95 % of patients reach ≥ 90 % reduction", best["fraction_reduction_ge_90"], 0.95),
+        ("≥ 95 % have a mean seed error ≤ 1.0 mm", best["fraction_seed_error_le_1"], 0.95),
+    ]
+    lines += ["", f"Goals, best arm ({best['name']}):", ""]
+    for text_, got, want in goals:
+        value = got or 0.0
+        verdict = "met" if value >= want else f"missed by {100 * (want - value):.1f} points"
+        lines.append(f"- {text_}: {100 * value:.1f} % ({verdict}).")
+    half, p50 = base["path_rms_mm_p50"] / 2, best["path_rms_mm_p50"]
+    verdict = "met" if p50 <= half else f"missed by {p50 - half:.2f} mm"
+    lines.append(
+        f"- path RMS p50 ≤ half the uncorrected one ({half:.2f} mm): {p50:.2f} mm ({verdict})."
+    )
+    # What limits the patients that miss, measured on the best arm.
+    arm = [r for r in rows if r["arm"] == best["name"] and r["state"] == "done"]
+    miss = [r for r in arm if r["reduction_pct"] < 90.0]
+    hit = [r for r in arm if r["reduction_pct"] >= 90.0]
+    lines += [
+        "",
+        f"What limits the {len(miss)} patients of {best['name']} under 90 % (median, against "
+        f"the {len(hit)} that reach it): *force at bound*, the share of the insertion before "
+        "d_l2 with the force reference at the replan's ±3.8 N; *estimate error*, the tip "
+        "estimate's RMS error against the truth (what the loop can observe); *model error*, "
+        "|true final tip − the last replan's prediction|; and the drawn values that differ most.",
+        "",
+        "| patients | force at bound (%) | estimate error (mm) | model error (mm) | "
+        "uncorrected tip (mm) |",
+        "|---|---|---|---|---|",
+    ]
+    for label, rs in (("under 90 %", miss), ("≥ 90 %", hit)):
+        if not rs:
+            continue
+        model = [abs(r["final_tip_mm"] - r["final_tip_predicted_mm"]) for r in rs]
+        lines.append(
+            f"| {label} ({len(rs)}) | {_pct([r['force_at_bound_pct'] for r in rs], 50):.0f} | "
+            f"{_pct([r['tip_estimate_rms_error_mm'] for r in rs], 50):.3f} | "
+            f"{_pct(model, 50):.3f} | {_pct([abs(r['final_tip_none_mm']) for r in rs], 50):.2f} |"
+        )
+    keys = [k for k in rows[0] if k.startswith("plant.") and isinstance(rows[0][k], float)]
+    if miss and hit:
+        lines += ["", "| drawn value | median under 90 % | median ≥ 90 % |", "|---|---|---|"]
+        for k in keys:
+            a, b = _pct([r[k] for r in miss], 50), _pct([r[k] for r in hit], 50)
+            lines.append(f"| `{k}` | {a:.3g} | {b:.3g} |")
+    pid = next((a for a in summary["arms"] if a["controller"] == "pid"), None)
+    rl = next(
+        (a for a in summary["arms"] if a["controller"] == "rl-apid" and a["strategy"] == "replan"),
+        None,
+    )
+    if pid and rl:
+        lines += [
+            "",
+            "RL-APID against PID (replan, the population's medians): force overshoot "
+            f"{rl['force_overshoot_pct_p50']:.1f} % against "
+            f"{pid['force_overshoot_pct_p50']:.1f} %, command TV "
+            f"{rl['command_tv_mm_p50']:.0f} mm against {pid['command_tv_mm_p50']:.0f} mm "
+            "(spec §8 asks RL-APID for less of both).",
+        ]
+    lines += [
+        "",
+        f"Throughput ({args.throughput_patients} patients × {len(summary['arms']) + 1} runs, "
+        "one after the other on this 2-core VM):",
+        "",
+        "| cluster | patient runs per minute |",
+        "|---|---|",
+        *[f"| {k} | {v:.1f} |" for k, v in throughput.items()],
+        "",
+        f"`--workers 2` against `--workers 1`: ×{ratio:.2f}.",
+    ]
+    from hilctl.devtools.docs import replace_section
+
+    text = "\n".join(lines)
+    replace_section(args.doc, "population", text, title="# Closed-loop results")
+    print(text)
+    print(f"study: {root}", file=sys.stderr)
+    return 0
+
+
+def _shown(path: Path) -> str:
+    p = path.resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
+
+
+def _scenario_of(study_text: str) -> str:
+    import tomllib
+
+    return str(tomllib.loads(study_text)["study"]["scenario"])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
