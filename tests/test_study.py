@@ -250,3 +250,20 @@ def test_a_bad_distribution_is_one_line_naming_its_key(
     assert err.count("\n") == 1 and err.startswith(f"hilctl: error: {path}: "), err
     assert says in err, err
     assert not (tmp_path / "out").exists()  # nothing started
+
+
+def test_the_parameters_that_matter_are_ranked_by_their_correlation(
+    local: tuple[Path, Path],
+) -> None:
+    from hilctl.experiments.study_report import parameters_that_matter
+
+    path, _ = local
+    study = load_study(path)
+    table = [
+        {"arm": "a", "plant.stiffness_n_per_mm2": k, "plant.cutting_force_n": c,
+         "reduction_pct": 100.0 - 1000.0 * k}
+        for k, c in ((0.03, 0.3), (0.05, 0.1), (0.07, 0.2), (0.04, 0.5))
+    ]  # fmt: skip
+    ranked = parameters_that_matter(study, table, "a")
+    assert ranked[0] == ("plant.stiffness_n_per_mm2", pytest.approx(-1.0))
+    assert [k for k, _ in ranked] == ["plant.stiffness_n_per_mm2", "plant.cutting_force_n"]

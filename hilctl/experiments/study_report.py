@@ -53,22 +53,32 @@ def write_study_report(
     fig.tight_layout()
     figs.append(_save(fig, root / "cdf.png", plt))
 
-    numeric = [
-        k for k in study.keys if all(isinstance(r.get(k), int | float) for r in table if k in r)
-    ]
-    if numeric and table:
-        cols = min(3, len(numeric))
-        rows_n = math.ceil(len(numeric) / cols)
-        fig, axes2 = plt.subplots(rows_n, cols, figsize=(4.3 * cols, 3.3 * rows_n), squeeze=False)
-        for ax, key in zip(axes2.ravel(), numeric, strict=False):
-            for arm in arms:
-                rs = [r for r in table if r["arm"] == arm]
-                ax.scatter([r[key] for r in rs], [r["reduction_pct"] for r in rs], s=8, label=arm)
-            ax.set(xlabel=key, ylabel="reduction (%)")
-            ax.grid(alpha=0.3)
-        for ax in axes2.ravel()[len(numeric) :]:
-            ax.set_visible(False)
+    matter = parameters_that_matter(study, table, arms[0])
+    if matter:
+        outcomes = (
+            ("reduction_pct", "reduction (%)"),
+            ("path_rms_mm", "path RMS (mm)"),
+            ("seed_error_mean_mm", "seed error (mm)"),
+        )
+        fig, axes2 = plt.subplots(
+            len(outcomes),
+            len(matter),
+            figsize=(3.6 * len(matter), 2.8 * len(outcomes)),
+            squeeze=False,
+        )
+        for i, (outcome, label) in enumerate(outcomes):
+            for j, (key, rho) in enumerate(matter):
+                ax = axes2[i][j]
+                for arm in arms:
+                    rs = [r for r in table if r["arm"] == arm]
+                    ax.scatter([r[key] for r in rs], [r[outcome] for r in rs], s=6, label=arm)
+                if i == len(outcomes) - 1:
+                    ax.set_xlabel(f"{key} (ρ = {rho:+.2f})", fontsize=8)
+                if j == 0:
+                    ax.set_ylabel(label)
+                ax.grid(alpha=0.3)
         axes2[0][0].legend(fontsize=7)
+        fig.suptitle(f"Against the drawn values that matter most for {arms[0]} (Spearman ρ)")
         fig.tight_layout()
         figs.append(_save(fig, root / "scatter.png", plt))
 
@@ -130,6 +140,25 @@ def write_study_report(
     report = root / "report.md"
     report.write_text("\n".join(lines), encoding="utf-8")
     return report
+
+
+def parameters_that_matter(
+    study: Study, table: list[dict[str, Any]], arm: str, most: int = 4
+) -> list[tuple[str, float]]:
+    """The numeric drawn values with the largest |Spearman ρ| against the reduction of
+    ``arm`` (at most ``most``), with ρ."""
+    from scipy.stats import spearmanr
+
+    rs = [r for r in table if r["arm"] == arm and math.isfinite(r["reduction_pct"])]
+    out = []
+    for key in study.keys:
+        x = [r.get(key) for r in rs]
+        if len(rs) < 3 or not all(isinstance(v, int | float) for v in x) or len(set(x)) < 2:
+            continue
+        rho = float(spearmanr(x, [r["reduction_pct"] for r in rs]).statistic)
+        if math.isfinite(rho):
+            out.append((key, rho))
+    return sorted(out, key=lambda kv: -abs(kv[1]))[:most]
 
 
 def _f(v: float | None, digits: int = 2) -> str:
