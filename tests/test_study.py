@@ -267,3 +267,17 @@ def test_the_parameters_that_matter_are_ranked_by_their_correlation(
     ranked = parameters_that_matter(study, table, "a")
     assert ranked[0] == ("plant.stiffness_n_per_mm2", pytest.approx(-1.0))
     assert [k for k, _ in ranked] == ["plant.stiffness_n_per_mm2", "plant.cutting_force_n"]
+
+
+def test_an_unreachable_scheduler_is_one_line_and_starts_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = _study(tmp_path, patients=1)
+    address = f"tcp://127.0.0.1:{_free_port()}"  # nothing listens there
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    assert main(["study", "run", str(path), "--out", str(out), "--scheduler", address]) == 2
+    assert time.monotonic() - t0 < 60  # no wait without end
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot reach the dask scheduler" in err, err
+    assert not out.exists()

@@ -289,12 +289,30 @@ def run_study(
 ) -> Path:
     """Run (or continue) the study; returns its directory. SIGINT or SIGTERM: the runs
     under way are cancelled, what finished is kept, SessionInterrupted is raised."""
-    from dask.distributed import Client, LocalCluster, as_completed
-
     if resume is not None:
         root = resume
         if not (root / "study.json").exists():
             raise HilctlError(f"{root}: not a study directory (no study.json)")
+    client, cluster = connect(scheduler, workers)
+    try:
+        return _run(study, resume, out_root, client, progress)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _run(
+    study: Study,
+    resume: Path | None,
+    out_root: Path | None,
+    client: Any,
+    progress: Callable[[int, int, float], None] | None,
+) -> Path:
+    from dask.distributed import as_completed
+
+    if resume is not None:
+        root = resume
     else:
         stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
         base = out_root if out_root is not None else study.path.parent / "runs"
@@ -317,58 +335,107 @@ def run_study(
     total = study.file.study.patients * len(arms)
     stop = _StopFlag()
     t0 = time.perf_counter()
-    cluster = None
-    if scheduler:
-        client = Client(scheduler, timeout="20s")
-    else:
-        n = workers or _cores()
-        cluster = LocalCluster(
-            n_workers=n,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address=None,
-        )
-        client = Client(cluster)
     n_workers = len(client.scheduler_info().get("workers", {}))
     finished = len(done)
-    try:
-        with stop.installed(), (root / "runs.jsonl").open("a", encoding="utf-8") as log:
-            futures = {
-                client.submit(
-                    run_one,
-                    scenario,
-                    strategy,
-                    controller,
-                    patient_seed(study.file.study.seed, patient),
-                    pure=False,
-                    key=f"{_slug(study.file.study.name)}-{patient:04d}-{_slug(arm)}",
-                ): (patient, arm)
-                for patient, arm, strategy, controller, scenario in todo
-            }
-            for future in as_completed(futures):
-                patient, arm = futures[future]
-                if stop.reason:
-                    break
-                row = {"patient": patient, "arm": arm, **future.result()}
+    with stop.installed(), (root / "runs.jsonl").open("a", encoding="utf-8") as log:
+        futures = {
+            client.submit(
+                run_one,
+                scenario,
+                strategy,
+                controller,
+                patient_seed(study.file.study.seed, patient),
+                pure=False,
+            ): (patient, arm)
+            for patient, arm, strategy, controller, scenario in todo
+        }
+        for future in as_completed(futures):
+            patient, arm = futures[future]
+            if stop.reason:
+                break
+            try:
+                result = future.result()
+            except Exception as err:  # a worker lost, a bug: counted, the study goes on
+                result = _failed(f"{type(err).__name__}: {err}")
+            row = {"patient": patient, "arm": arm, **result}
+            if row["state"] != "error":  # a lost run is not kept: --resume runs it again
                 log.write(json.dumps(row) + "\n")
                 log.flush()
-                done[(patient, arm)] = row
-                finished += 1
-                if progress is not None:
-                    progress(finished, total, time.perf_counter() - t0)
-            if stop.reason:
-                for f in futures:
-                    f.cancel()
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+            done[(patient, arm)] = row
+            finished += 1
+            if progress is not None:
+                progress(finished, total, time.perf_counter() - t0)
+        if stop.reason:
+            for f in futures:
+                f.cancel()
     wall = time.perf_counter() - t0
     write_outputs(study, root, done, n_workers, wall, len(todo) - (total - finished))
     if stop.reason:
         raise SessionInterrupted(f"{stop.reason}: resume with --resume {root}")
     return root
+
+
+def connect(scheduler: str | None, workers: int | None) -> tuple[Any, Any]:
+    """(client, local cluster or None): the scheduler at ``scheduler`` (with at least one
+    worker), else an in-process cluster of ``workers`` processes (default: one per core) on
+    127.0.0.1. HilctlError (one line) when the scheduler cannot be reached or has no
+    worker, rather than a wait without end."""
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        _probe(scheduler)
+        try:
+            client = Client(scheduler, timeout="20s")
+        except (OSError, TimeoutError, ValueError) as err:
+            raise HilctlError(f"cannot reach the dask scheduler at {scheduler}: {err}") from None
+        try:
+            client.wait_for_workers(1, timeout=60)
+        except TimeoutError:
+            client.close()
+            raise HilctlError(f"the dask scheduler at {scheduler} has no worker") from None
+        return client, None
+    cluster = LocalCluster(
+        n_workers=workers or _cores(),
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+    )
+    return Client(cluster), cluster
+
+
+def _probe(address: str) -> None:
+    """A TCP connect to the scheduler first: nothing listening is one line at once (and no
+    client left half made)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    if parts.scheme not in ("tcp", "tls") or not parts.hostname or not parts.port:
+        raise HilctlError(f"{address!r}: a scheduler address is tcp://HOST:PORT")
+    try:
+        socket.create_connection((parts.hostname, parts.port), timeout=5.0).close()
+    except OSError as err:
+        raise HilctlError(
+            f"cannot reach the dask scheduler at {address}: {err.strerror or err}"
+        ) from None
+
+
+def _failed(why: str) -> dict[str, Any]:
+    """The row of a run that raised instead of returning (its figures NaN)."""
+    nan = math.nan
+    return {
+        "final_tip_mm": nan,
+        "seed_error_mean_mm": nan,
+        "path_rms_mm": nan,
+        "force_overshoot_pct": nan,
+        "command_tv_mm": nan,
+        "state": "error",
+        "stop_reason": why,
+        "force_at_bound_pct": nan,
+        "tip_estimate_rms_error_mm": nan,
+        "final_tip_predicted_mm": nan,
+    }
 
 
 def _cores() -> int:
