@@ -242,8 +242,19 @@ def test_a_relative_path_in_a_config_resolves_against_the_file(tmp_path: Path) -
 SHIPPED = sorted(
     p
     for p in (NOMINAL.parent).rglob("*.toml")
-    if "sessions" not in p.parts or "[session]" not in p.read_text(encoding="utf-8")
+    if "studies" not in p.parts
+    and ("sessions" not in p.parts or "[session]" not in p.read_text(encoding="utf-8"))
 )
+STUDIES = sorted((NOMINAL.parent / "studies").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", STUDIES, ids=lambda p: p.name)
+def test_every_shipped_study_loads(path: Path) -> None:
+    """Every value each distribution can give is a valid scenario (load_study checks)."""
+    from hilctl.experiments.study import load_study
+
+    study = load_study(path)
+    assert study.file.study.patients >= 200 and study.keys
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
