@@ -99,6 +99,72 @@ def _through_scheduler(path: Path, out: Path) -> Path:
             p.wait(timeout=30)
 
 
+def _throughput(study: Path, patients: int, small_patients: int) -> dict[str, float]:
+    """Patient runs per minute: --workers 1, --workers 2, a scheduler with two workers."""
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        small = Path(tmp) / study.name
+        text = study.read_text(encoding="utf-8")
+        text = text.replace(f"patients = {patients}", f"patients = {small_patients}")
+        scenario = (study.parent / _scenario_of(text)).resolve()
+        small.write_text(text.replace(_scenario_of(text), str(scenario)), encoding="utf-8")
+        for label, extra in (
+            ("--workers 1", ["--workers", "1"]),
+            ("--workers 2", ["--workers", "2"]),
+        ):
+            d = _study(small, Path(tmp) / "out", *extra)
+            out[label] = json.loads((d / "summary.json").read_text())["patient_runs_per_min"]
+            shutil.rmtree(d)
+        d = _through_scheduler(small, Path(tmp) / "out")
+        out["scheduler + 2 workers"] = json.loads((d / "summary.json").read_text())[
+            "patient_runs_per_min"
+        ]
+    return out
+
+
+def _rerun(job: tuple[Path, str, str, int, float]) -> float:
+    from hilctl.config import load_config
+    from hilctl.experiments.simulate import simulate, with_overrides
+
+    path, strategy, controller, seed, factor = job
+    cfg = with_overrides(load_config(path), loop={"strategy": strategy})
+    cfg = with_overrides(cfg, plan={"max_force_n": cfg.plan.max_force_n * factor})
+    return float(simulate(cfg, controller, seed)["tip_deflection_final_mm"])
+
+
+def _more_force(
+    root: Path, rows: list[dict[str, Any]], summary: dict[str, Any], factor: float
+) -> dict[str, Any]:
+    """The force bound as a limit, measured: the best arm's 10 worst patients again with
+    F_max × ``factor`` (the plan and the replan's bound with it), same seeds."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from hilctl.experiments.study import patient_seed
+
+    best = max(summary["arms"], key=lambda a: a["fraction_reduction_ge_90"] or 0.0)
+    study = json.loads((root / "study.json").read_text(encoding="utf-8"))
+    worst = sorted((r for r in rows if r["arm"] == best["name"]), key=lambda r: r["reduction_pct"])[
+        :10
+    ]
+    jobs = [
+        (
+            root / "patients" / f"{int(r['patient']):04d}.toml",
+            best["strategy"],
+            best["controller"],
+            patient_seed(study["study"]["seed"], int(r["patient"])),
+            factor,
+        )
+        for r in worst
+    ]
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        tips = list(pool.map(_rerun, jobs))
+    before = [r["reduction_pct"] for r in worst]
+    after = [
+        100 * (1 - abs(t) / abs(r["final_tip_none_mm"])) for t, r in zip(tips, worst, strict=True)
+    ]
+    return {"arm": best["name"], "factor": factor, "before": before, "after": after}
+
+
 def _pct(v: list[float], q: float) -> float:
     a = np.asarray([x for x in v if isinstance(x, float) and np.isfinite(x)])
     return float(np.percentile(a, q)) if a.size else float("nan")
@@ -118,27 +184,15 @@ def main() -> int:
     summary = json.loads((root / "summary.json").read_text(encoding="utf-8"))
     rows = _rows(root)
 
-    # Throughput on a cut-down copy of the study (same arms and distributions).
-    with tempfile.TemporaryDirectory() as tmp:
-        small = Path(tmp) / args.study.name
-        text = args.study.read_text(encoding="utf-8")
-        text = text.replace(
-            f"patients = {summary['patients']}", f"patients = {args.throughput_patients}"
-        )
-        scenario = (args.study.parent / _scenario_of(text)).resolve()
-        small.write_text(text.replace(_scenario_of(text), str(scenario)), encoding="utf-8")
-        throughput = {}
-        for label, extra in (
-            ("--workers 1", ["--workers", "1"]),
-            ("--workers 2", ["--workers", "2"]),
-        ):
-            d = _study(small, Path(tmp) / "out", *extra)
-            throughput[label] = json.loads((d / "summary.json").read_text())["patient_runs_per_min"]
-            shutil.rmtree(d)
-        d = _through_scheduler(small, Path(tmp) / "out")
-        throughput["scheduler + 2 workers"] = json.loads((d / "summary.json").read_text())[
-            "patient_runs_per_min"
-        ]
+    # Throughput on a cut-down copy of the study (same arms and distributions); kept in the
+    # study's directory, so that --skip-study reuses it.
+    saved = root / "throughput.json"
+    if saved.exists():
+        throughput = json.loads(saved.read_text(encoding="utf-8"))
+    else:
+        throughput = _throughput(args.study, summary["patients"], args.throughput_patients)
+        saved.write_text(json.dumps(throughput), encoding="utf-8")
+    counterfactual = _more_force(root, rows, summary, factor=1.5)
 
     ratio = throughput["--workers 2"] / throughput["--workers 1"]
     rev = subprocess.run(
@@ -221,6 +275,14 @@ def main() -> int:
         for k in keys:
             a, b = _pct([r[k] for r in miss], 50), _pct([r[k] for r in hit], 50)
             lines.append(f"| `{k}` | {a:.3g} | {b:.3g} |")
+    lines += [
+        "",
+        f"The force bound, measured: the {len(counterfactual['before'])} worst patients of "
+        f"{counterfactual['arm']} again with F_max × {counterfactual['factor']:g}, same "
+        "seeds: reduction median "
+        f"{np.median(counterfactual['before']):.1f} % → {np.median(counterfactual['after']):.1f} %"
+        f" (worst {min(counterfactual['before']):.1f} % → {min(counterfactual['after']):.1f} %).",
+    ]
     pid = next((a for a in summary["arms"] if a["controller"] == "pid"), None)
     rl = next(
         (a for a in summary["arms"] if a["controller"] == "rl-apid" and a["strategy"] == "replan"),
