@@ -14,6 +14,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hilctl.cli import main
@@ -281,3 +282,15 @@ def test_an_unreachable_scheduler_is_one_line_and_starts_nothing(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "cannot reach the dask scheduler" in err, err
     assert not out.exists()
+
+
+def test_a_run_is_lockstep_in_process_whatever_the_scenarios_bus(local: tuple[Path, Path]) -> None:
+    """A study drawn from a daemon's scenario (udp_multicast) still runs each patient in
+    this worker's process, on a virtual bus."""
+    from hilctl.experiments.study import patient_scenario, run_one
+
+    path, _ = local
+    scenario = patient_scenario(load_study(path), 0)
+    scenario["can"] = {**scenario["can"], "interface": "udp_multicast"}
+    row = run_one(scenario, "replan", "pid", patient_seed(3, 0))
+    assert row["state"] == "done" and np.isfinite(row["final_tip_mm"])

@@ -239,7 +239,10 @@ def run_one(scenario: dict[str, Any], strategy: str, controller: str, seed: int)
     from hilctl.config import parse_config
     from hilctl.experiments.simulate import simulate, with_overrides
 
-    cfg = with_overrides(parse_config(scenario), loop={"strategy": strategy})
+    # In-process lockstep whatever the scenario's [can] says (a daemon's udp_multicast).
+    cfg = with_overrides(
+        parse_config(scenario), loop={"strategy": strategy}, can={"interface": "virtual"}
+    )
     keep: dict[str, Any] = {}
     out = simulate(cfg, controller, seed, keep=keep)
     seeds = out.get("seed_errors_mm") or []
