@@ -17,15 +17,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
-from hilctl.config import (
-    SIMULATOR_SECTIONS,
-    HilctlConfig,
-    describe_error,
-    first_error,
-    load_config,
-)
+from hilctl.config import SIMULATOR_SECTIONS, HilctlConfig, load_config, validated
 from hilctl.errors import ConfigError
 
 
@@ -125,14 +119,7 @@ class SimConfig(_Section):
 def sim_config(cfg: HilctlConfig, source: str = "<config>") -> SimConfig:
     """The simulator's sections of ``cfg`` (carried unread by hilctl), validated; raises
     :class:`ConfigError` with one line, ``SOURCE: section.key: what is wrong``."""
-    data = {name: getattr(cfg, name) for name in SIMULATOR_SECTIONS}
-    try:
-        sim = SimConfig.model_validate(data)
-    except ValidationError as err:
-        path, msg = describe_error(first_error(err.errors()), SimConfig)
-        more = len(err.errors()) - 1
-        extra = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
-        raise ConfigError(f"{source}: {path}: {msg}{extra}") from None
+    sim = validated(SimConfig, {name: getattr(cfg, name) for name in SIMULATOR_SECTIONS}, source)
     ee, period = sim.end_effector, cfg.can.heartbeat_period_ms
     if ee.heartbeat_timeout_ms < 2.0 * period:
         raise ConfigError(

@@ -15,7 +15,7 @@ import json
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, Literal, TypeVar, get_args
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -476,15 +476,42 @@ def _known_keys(model: type[BaseModel], path: list[str]) -> list[str]:
     return list(current.model_fields) if hasattr(current, "model_fields") else []
 
 
-def parse_config(data: dict[str, Any], source: str = "<config>") -> HilctlConfig:
-    """Validate a decoded TOML document; raises :class:`ConfigError` (one line)."""
+_M = TypeVar("_M", bound=BaseModel)
+
+
+def validated(model: type[_M], data: Any, source: str) -> _M:
+    """``data`` as ``model``, or :class:`ConfigError` with one line,
+    ``SOURCE: section.key: what is wrong (and N more problems)``."""
     try:
-        cfg = HilctlConfig.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as err:
-        path, msg = describe_error(first_error(err.errors()), HilctlConfig)
+        path, msg = describe_error(first_error(err.errors()), model)
         more = len(err.errors()) - 1
         extra = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
         raise ConfigError(f"{source}: {path}: {msg}{extra}") from None
+
+
+def read_text(path: Path) -> str:
+    """A config, session or study file's text; ConfigError (one line) if it cannot be read."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: cannot read: {err}") from None
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """A TOML file, decoded; ConfigError (one line) on a read or syntax error."""
+    try:
+        return tomllib.loads(read_text(path))
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: TOML syntax: {err}") from None
+
+
+def parse_config(data: dict[str, Any], source: str = "<config>") -> HilctlConfig:
+    """Validate a decoded TOML document; raises :class:`ConfigError` (one line)."""
+    cfg = validated(HilctlConfig, data, source)
     problems = _cross_checks(cfg)
     if problems:
         path, msg = problems[0]
@@ -511,20 +538,10 @@ def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
 def load_config(path: str | Path) -> HilctlConfig:
     """Read and validate a TOML config file; raises :class:`ConfigError` (one line)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{p}: cannot read: {err}") from None
     if p.suffix == ".json":  # what hilctl hands a process it starts (the resolved config)
         try:
-            data = json.loads(text)
+            data = json.loads(read_text(p))
         except json.JSONDecodeError as err:
             raise ConfigError(f"{p}: JSON syntax: {err}") from None
         return parse_config(data, str(p))
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p}: TOML syntax: {err}") from None
-    return parse_config(_resolve_paths(data, p.resolve().parent), str(p))
+    return parse_config(_resolve_paths(read_toml(p), p.resolve().parent), str(p))

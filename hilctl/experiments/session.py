@@ -32,7 +32,6 @@ import re
 import signal
 import subprocess
 import sys
-import tomllib
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Literal
@@ -43,7 +42,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from firmware_sim.config import load_scenario, resolved_dump
 from hilctl import __version__
-from hilctl.config import ControllerName, HilctlConfig, describe_error, first_error
+from hilctl.config import ControllerName, HilctlConfig, describe_error, first_error, read_toml
 from hilctl.control.loop import ControlLoop
 from hilctl.control.recorder import COLUMNS
 from hilctl.errors import ConfigError, HilctlError, SessionInterrupted
@@ -79,14 +78,7 @@ class SessionFile(_Section):
 def load_session(path: str | Path) -> tuple[SessionFile, HilctlConfig]:
     """The session and its scenario config; ConfigError (one line) on any problem."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{p}: cannot read: {err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p}: TOML syntax: {err}") from None
+    data = read_toml(p)
     try:
         session = SessionFile.model_validate(data)
     except ValidationError as err:

@@ -19,7 +19,6 @@ import json
 import math
 import signal
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +27,14 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from hilctl.config import CONTROLLER_NAMES, ControllerName, Strategy, describe_error, first_error
+from hilctl.config import (
+    CONTROLLER_NAMES,
+    ControllerName,
+    Strategy,
+    describe_error,
+    first_error,
+    read_toml,
+)
 from hilctl.errors import ConfigError, HilctlError, SessionInterrupted
 
 #: The baseline every patient runs, for the reduction.
@@ -146,14 +152,7 @@ def load_study(path: str | Path) -> Study:
     from firmware_sim.config import load_scenario, resolved_dump
 
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{p}: cannot read: {err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p}: TOML syntax: {err}") from None
+    data = read_toml(p)
     try:
         file = StudyFile.model_validate(data)
     except ValidationError as err:
