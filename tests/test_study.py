@@ -294,3 +294,32 @@ def test_a_run_is_lockstep_in_process_whatever_the_scenarios_bus(local: tuple[Pa
     scenario["can"] = {**scenario["can"], "interface": "udp_multicast"}
     row = run_one(scenario, "replan", "pid", patient_seed(3, 0))
     assert row["state"] == "done" and np.isfinite(row["final_tip_mm"])
+
+
+def test_at_a_terminal_a_progress_bar_shows_patients_per_minute(tmp_path: Path) -> None:
+    import os
+    import pty
+
+    path = _study(tmp_path, patients=2)
+    leader, follower = pty.openpty()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hilctl", "study", "run", str(path), "--out",
+         str(tmp_path / "out"), "--workers", "1"],
+        stdin=follower, stdout=follower, stderr=follower, close_fds=True,
+        env={**os.environ, "COLUMNS": "160", "TERM": "xterm"},
+    )  # fmt: skip
+    os.close(follower)
+    seen = b""
+    while True:
+        try:
+            chunk = os.read(leader, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        seen += chunk
+    assert proc.wait(timeout=120) == 0
+    os.close(leader)
+    text = seen.decode("utf-8", "replace")
+    assert "patients/min" in text and "patients" in text, text[-2000:]
+    assert "study written to" in text

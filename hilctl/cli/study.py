@@ -47,7 +47,9 @@ def cmd_study_run(args: argparse.Namespace) -> int:
                 TimeRemainingColumn(),
             )
             with Progress(*columns, transient=True) as bar:
-                task = bar.add_task(study.file.study.name, total=None, rate="")
+                # The total from the start: the columns format it (found by the pty test).
+                total = study.file.study.patients
+                task = bar.add_task(study.file.study.name, total=total, completed=0, rate="")
 
                 def progress(done: int, total: int, elapsed_s: float) -> None:
                     per_min = done / arms / elapsed_s * 60.0 if elapsed_s > 0 else 0.0
