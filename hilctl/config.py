@@ -254,6 +254,7 @@ class LoopConfig(_Section):
     path_weight_per_mm: float = Field(0.0, ge=0)
     cut_path_spacing_mm: float = Field(0.25, gt=0)
     fbg_silence_cycles: int = Field(10, ge=1)
+    overrun_budget_ms: float = Field(20.0, gt=0)  # real time: no FBG frame for this long: stop
     fbg_bad_frames_to_stop: int = Field(1, ge=1)
     force_margin_n: float = Field(1.0, ge=0)
     depth_margin_mm: float = Field(1.0, ge=0)

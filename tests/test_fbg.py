@@ -7,11 +7,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_sim.needle_fe import FENeedle, LayeredTissue
 from hilctl.cli import main
 from hilctl.config import HilctlConfig
-from hilctl.core.fbg import CurvatureDecoder, TipEstimator, frame_fault, wavelengths_nm
+from hilctl.core.fbg import (
+    CurvatureDecoder,
+    TipEstimator,
+    checked_tip,
+    frame_fault,
+    wavelengths_nm,
+)
 from hilctl.core.frames import WavelengthFrame, encode_serial
 from hilctl.core.needle import ForceProfile, depth_grid
 
@@ -39,6 +47,35 @@ def test_frame_faults() -> None:
         bad[1, 2] = value
         assert why in frame_fault(bad, LAYOUT, 2.5)
     assert "shape" in frame_fault(wl[:2], LAYOUT, 2.5)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    depth=st.floats(0.0, 81.0),
+    force=st.floats(-5.0, 5.0),
+    shift_pm=st.floats(-3000.0, 3000.0),
+    bad=st.sampled_from(["", "nan", "zero", "band"]),
+    seed=st.integers(0, 2**16),
+)
+def test_the_compiled_check_and_tip_is_the_estimator(
+    depth: float, force: float, shift_pm: float, bad: str, seed: int
+) -> None:
+    """checked_tip (the loop's one compiled pass) against frame_fault, curvature_x and
+    tip_x (the estimator as written out): the same tip, NaN exactly for the frames that
+    frame_fault refuses."""
+    rng = np.random.default_rng(seed)
+    dec, est = CurvatureDecoder(LAYOUT), TipEstimator(LAYOUT, EI, 40.0, 20.0)
+    wl = LAYOUT.center_wavelengths_nm + rng.normal(0.0, 0.3, LAYOUT.shape) + shift_pm * 1e-3 / 10
+    if bad:
+        wl[rng.integers(LAYOUT.shape[0]), rng.integers(LAYOUT.shape[1])] = {
+            "nan": np.nan, "zero": 0.0, "band": LAYOUT.center_wavelengths_nm[0, 0] + 9.0
+        }[bad]  # fmt: skip
+    tip = checked_tip(wl, dec, est.tip_weights(40.0 + depth), 2.5, force)
+    if frame_fault(wl, LAYOUT, 2.5):
+        assert np.isnan(tip)
+    else:
+        expected = est.tip_x(40.0 + depth, dec.curvature_x(wl), force)
+        assert tip == pytest.approx(expected, rel=1e-12, abs=1e-12)
 
 
 def _fe_cases(noise_pm: float, delta_t_k: float, seed: int = 0) -> np.ndarray:

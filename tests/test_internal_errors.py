@@ -82,7 +82,7 @@ def _enabled_drive_command(codec: Codec, name: str, signals: dict[str, Any]) -> 
 
 PARTS: dict[str, tuple[Any, str, int, Callable[..., bool]]] = {
     "status decode": (Codec, "receive", AFTER_CALLS, _strict),
-    "estimator": (TipEstimator, "tip_x", AFTER_CALLS, lambda *a, **k: True),
+    "estimator": (TipEstimator, "tip_weights", AFTER_CALLS, lambda *a, **k: True),
     "reverse model": (RitzModel, "predict_and_reverse", AFTER_CALLS, lambda *a, **k: True),
     # The replan's model runs: the replanner module's insert_from (the first replan after the
     # activation, at 2 mm).

@@ -9,7 +9,7 @@ from hilctl.cli.common import load_scenario, print_json, table
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from hilctl.config import HilctlConfig
-    from hilctl.devtools import bench
+    from hilctl.devtools import bench, realtime_bench
 
     cfg = load_scenario(args.config) if args.config else HilctlConfig()
     if args.bench_command == "model":
@@ -17,7 +17,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.bench_command == "fbg":
         out = bench.bench_fbg(cfg, frames=args.frames)
     elif args.bench_command == "realtime":
-        out = bench.bench_realtime(cfg, seconds=args.seconds)
+        out = realtime_bench.bench_realtime(cfg, seconds=args.seconds)
     elif args.bench_command == "lockstep":
         out = bench.bench_lockstep(cfg, runs=args.runs, controller=args.controller)
     else:

@@ -211,7 +211,7 @@ class ControlLoop:
         """One control cycle (never raises: a failure of any part is a safe stop)."""
         if self.state != LoopState.ACTIVE:
             return
-        self._part = "frame check"
+        self._part = "frame check and estimator"
         try:
             self._cycle(frame)
         except Exception as err:
@@ -222,15 +222,13 @@ class ControlLoop:
         assert pipe is not None  # ACTIVE: configured
         self._last_frame_tick = self.ticks
         self.counters["fbg_frames"] += 1
-        why = pipe.frame_fault(frame.wavelengths_nm)
+        why, tip = pipe.measure(frame.wavelengths_nm, st.depth_mm, st.force_n)
         self.counters["fbg_bad"] += bool(why)
         self._bad_frames_in_row = self._bad_frames_in_row + 1 if why else 0
         d, bad_in_row = st.depth_mm, self._bad_frames_in_row
         inputs = Inputs.frame(why, frame.sequence, bad_in_row, d, st.force_n)
         if self._supervise(inputs) or why:
             return  # a bad frame is no control input, stop or not
-        self._part = "estimator"
-        tip = pipe.tip(frame.wavelengths_nm, d, st.force_n)
         self._part = "replan"
         self.counters["replans"] += pipe.start_replan(d, self.recorder)
         self._part = "reverse model"

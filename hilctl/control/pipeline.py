@@ -24,22 +24,21 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from hilctl.config import HilctlConfig
 from hilctl.control.recorder import Recorder
 from hilctl.control.replanner import Replanner
-from hilctl.core.fbg import CurvatureDecoder, TipEstimator, frame_fault
+from hilctl.core.fbg import CurvatureDecoder, TipEstimator, checked_tip, frame_fault
 from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from
 from hilctl.core.pid import ForceController
 from hilctl.core.planner import Plan
 from hilctl.core.reverse import RemovalRules, ReverseModel
 
 
-@dataclass(frozen=True)
-class Reference:
+class Reference(NamedTuple):
     """One cycle's force reference: F* as the reverse model gave it, the reference after
     the removal rules and the slew, and the removal rule that acted ("" if none)."""
 
@@ -89,6 +88,25 @@ class Pipeline:
         self.replan_at = self.cfg.loop.replan_mm
         return True
 
+    def measure(
+        self, wavelengths_nm: np.ndarray, depth_mm: float, force_n: float
+    ) -> tuple[str, float]:
+        """A frame's check and its tip estimate: (why it is no control input, "" if it is one;
+        the tip in mm, NaN for a bad frame). One compiled pass (:func:`checked_tip`) for the
+        common frame; a calibrated decoder, a frame of the wrong shape and a bad frame's
+        reason take the general path. A good frame extends the cut path as :meth:`tip`."""
+        l = self.l0 + depth_mm
+        if self.decoder.calibration is not None or wavelengths_nm.shape != self.layout.shape:
+            why = self.frame_fault(wavelengths_nm)
+            return (why, math.nan) if why else ("", self.tip(wavelengths_nm, depth_mm, force_n))
+        weights = self.estimator.tip_weights(l)
+        tip = checked_tip(wavelengths_nm, self.decoder, weights, self.cfg.fbg.band_nm, force_n)
+        if tip != tip:  # NaN: a bad frame
+            return self.frame_fault(wavelengths_nm) or "non-finite tip estimate", math.nan
+        if l >= self.cut.last[0] + self.cfg.loop.cut_path_spacing_mm:
+            self.cut.append(l, tip)
+        return "", tip
+
     def tip(self, wavelengths_nm: np.ndarray, depth_mm: float, force_n: float) -> float:
         """The tip estimate (mm) at ``depth_mm`` with the measured force; the cut path is
         extended with it every ``cut_path_spacing_mm``."""
@@ -116,9 +134,9 @@ class Pipeline:
                 raw = self.model.reverse_to(self.l0 + ahead, self.cut, target)
             except (ValueError, ArithmeticError, np.linalg.LinAlgError):
                 raw = math.nan
-            ref = self.reverse.apply(raw, ahead)
-            self._force_ref = ref.force_n
-            return Reference(ref.raw_force_n, ref.force_n, ref.removal)
+            force, removal = self.reverse.rules.apply(raw, ahead)
+            self._force_ref = force
+            return Reference(raw, force, removal)
         # δ_e: what the model predicts, from the measured state now, for the tip one
         # look-ahead on under the replanned force. Late in the insertion the tissue holds
         # the needle and the tip hardly answers a force at c2; a δ_e taken from a path
@@ -129,16 +147,16 @@ class Pipeline:
             _, raw = self.model.predict_and_reverse(self.l0 + ahead, self.cut, force_ahead)
         except (ValueError, ArithmeticError, np.linalg.LinAlgError):
             raw = math.nan  # a singular system: F* is removed (not_finite)
-        ref = self.reverse.apply(raw, ahead)
+        force, removal = self.reverse.rules.apply(raw, ahead)
         # The reference moves at most force_reference_slew_n_per_s (a step from −F to +F at
         # a segment of the replan made the force loop overshoot by ~20 %); a removal rule
         # acts at once.
-        if ref.removal:
-            self._force_ref = ref.force_n
+        if removal:
+            self._force_ref = force
         else:
             most = lp.force_reference_slew_n_per_s * elapsed_s
-            self._force_ref += min(max(ref.force_n - self._force_ref, -most), most)
-        return Reference(ref.raw_force_n, self._force_ref, ref.removal)
+            self._force_ref += min(max(force - self._force_ref, -most), most)
+        return Reference(raw, self._force_ref, removal)
 
     def step_replan(self) -> None:
         """One model run of the running replan, if any."""
@@ -155,6 +173,8 @@ class Pipeline:
         cfg = self.cfg
         lam0 = np.asarray(self.layout.center_wavelengths_nm, dtype=np.float64)
         self.frame_fault(lam0)
+        self.measure(lam0.copy(), 0.0, 0.0)
+        self.measure(np.full_like(lam0, np.nan), 0.0, 0.0)
         kx = self.decoder.curvature_x(lam0)
         # The estimator's weights for every free length of the insertion, computed now
         # rather than one every 0.2 mm during it (~0.1 ms each).

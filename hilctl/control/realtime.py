@@ -9,14 +9,30 @@ status frames are drained first so that the cycle sees the newest force and dept
 Before the run a StageCommand with Reset asks the end effector for a fresh needle track at
 depth 0 (firmware_sim: a new needle in fresh tissue). ``stop()`` is asked every iteration: a
 reason (SIGTERM, an operator's abort) stops the run safely at once.
+
+Overruns, as ros2_control's controller manager and LinuxCNC treat them: when this process
+falls behind (its own cycle, a stall of the host), the loop skips ahead to the present
+without catch-up cycles. It takes the newest FBG frame and counts the ones that waited behind
+it as late frames, counts the wake-up as an overrun, and warns at most once a second with
+the counts (an ``overrun`` event). It does not stop for that. Its own stop rule is a budget in
+milliseconds, ``[loop] overrun_budget_ms``: no FBG frame to act on for that long. The end
+effector's watchdogs are the hard stop: a pause longer than its ``watchdog_ms`` trips it,
+and the loop stops on the fault the drive then reports. The counts are in the run's figures
+(``overruns``, ``late_frames``, ``late_ticks``) and live in :class:`Overruns`.
+
+Every wait is ``select()``: epoll (``selectors.DefaultSelector``) rounds a sub-millisecond
+timeout up to a whole millisecond, which would make the 1 ms tick late by up to a period.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import gc
+import math
 import selectors
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import can
@@ -33,6 +49,49 @@ from hilctl.io.demodulators import Demodulator
 #: How often (ticks) the caller's ``poll`` runs during an insertion: its control socket and
 #: watchdog. 10 ms is well inside any watchdog and a human's patience.
 POLL_TICKS = 10
+#: At most one overrun warning per this many seconds.
+WARN_PERIOD_S = 1.0
+
+
+@dataclass
+class Overruns:
+    """The run's lateness, and its rate-limited warning (an ``overrun`` event)."""
+
+    overruns: int = 0  # wake-ups more than one period after the tick was due
+    late_ticks: int = 0  # the periods those skipped
+    late_frames: int = 0  # FBG frames that waited behind a newer one (not acted on)
+    longest_ms: float = 0.0  # the longest lateness of a wake-up
+    _warned: tuple[int, int] = (0, 0)
+    _warned_at: float = -math.inf
+
+    def woke(self, skipped_ticks: int, late_s: float) -> None:
+        if skipped_ticks > 0:
+            self.overruns += 1
+            self.late_ticks += skipped_ticks
+            self.longest_ms = max(self.longest_ms, late_s * 1e3)
+
+    def warning(self, now: float) -> dict[str, object] | None:
+        """The warning's fields if there is news and none was given in the last second."""
+        counts = (self.overruns, self.late_frames)
+        if counts == self._warned or now - self._warned_at < WARN_PERIOD_S:
+            return None
+        new = (counts[0] - self._warned[0], counts[1] - self._warned[1])
+        self._warned, self._warned_at = counts, now
+        return {
+            "overruns": self.overruns,
+            "late_frames": self.late_frames,
+            "new_overruns": new[0],
+            "new_late_frames": new[1],
+            "longest_ms": round(self.longest_ms, 2),
+        }
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "overruns": self.overruns,
+            "late_ticks": self.late_ticks,
+            "late_frames": self.late_frames,
+            "longest_overrun_ms": round(self.longest_ms, 3),
+        }
 
 
 def run_insertion(
@@ -65,12 +124,17 @@ def run_insertion(
         cfg, bus, make_controller(cfg, controller), plan, codec=codec, on_event=on_event
     )
     loop.trace = trace
+    # Real time: the FBG silence rule is the overrun budget in milliseconds.
+    budget = math.ceil(cfg.loop.overrun_budget_ms * cfg.drive.tick_hz / 1000.0)
+    loop.limits = dataclasses.replace(loop.limits, fbg_silence_cycles=budget)
+    lateness = Overruns()
     if keep is not None:
         keep["loop"] = loop
+        keep["overruns"] = lateness
     loop.configure()
     if loop.state == LoopState.SAFE_STOP:
         return run_figures(loop, 0.0)
-    sel = selectors.DefaultSelector()
+    sel = selectors.SelectSelector()
     for f in (bus.fileno(), demod.fileno()):
         if f >= 0:
             sel.register(f, selectors.EVENT_READ)
@@ -79,8 +143,6 @@ def run_insertion(
     # heap (numba, cantools, pytest...) is tens of ms, longer than the drive's watchdog.
     gc.collect()
     gc.freeze()
-    late_ticks = 0
-    skipped = 0
     t0 = time.monotonic()
     limit = max_seconds or (cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * 1.5 + 10.0)
     try:
@@ -107,7 +169,7 @@ def run_insertion(
                 # effector.
                 now = time.monotonic()
                 elapsed = int((now - t_run) / period)
-                late_ticks += max(0, elapsed - loop.ticks - 1)
+                lateness.woke(elapsed - loop.ticks - 1, now - next_tick)
                 loop.set_clock(elapsed - 1)
                 try:
                     frames = demod.read_available()
@@ -120,7 +182,7 @@ def run_insertion(
                     # drive). The cycle runs before the bus is drained: the force and depth it
                     # uses are then up to one status period (1 ms) old, and the command goes
                     # out sooner.
-                    skipped += len(frames) - 1
+                    lateness.late_frames += len(frames) - 1
                     loop.on_fbg(frames[-1])
                 loop.on_bus()
                 if elapsed > loop.ticks:
@@ -129,6 +191,8 @@ def run_insertion(
                 why = stop()
                 if why:
                     loop.safe_stop(why)
+                if warning := lateness.warning(now):
+                    loop.events.emit("overrun", warning)
                 if loop.state == LoopState.ACTIVE and now - t0 > limit:
                     loop.safe_stop(f"insertion did not finish within {limit:.0f} s")
                 if loop.state != LoopState.ACTIVE:
@@ -155,8 +219,7 @@ def run_insertion(
     finally:
         sel.close()
     out = run_figures(loop, time.monotonic() - t0)
-    out["late_ticks"] = late_ticks
-    out["stale_frames_skipped"] = skipped
+    out.update(lateness.as_dict())
     return out
 
 

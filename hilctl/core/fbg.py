@@ -87,6 +87,7 @@ class CurvatureDecoder:
         a = np.stack([np.ones_like(th), -r * np.cos(th), -r * np.sin(th)], axis=1)  # (C, 3)
         self._pinv = np.linalg.pinv(a)  # (3, C): [ε̄, κₓ, κ_y]
         self._scale = 1.0 / (layout.center_wavelengths_nm * (1.0 - layout.photoelastic_coefficient))
+        self.kx_row = np.ascontiguousarray(self._pinv[1])  # κₓ per unit of each fibre's strain
         self.calibration = calibration
 
     def strains(self, wavelengths_nm: FloatArray) -> FloatArray:
@@ -176,6 +177,7 @@ class TipEstimator:
         # sessions) all walk the same free lengths.
         geometry = (tuple(self.positions.tolist()), self.EI, self.l0, self.c2)
         self._cache = _WEIGHTS.setdefault(geometry, {})
+        self._index_cache: dict[int, tuple[NDArray[np.intp], FloatArray, float]] = {}
 
     def _basis(self, z: FloatArray, order: int) -> FloatArray:
         t = z - self.l0
@@ -229,6 +231,15 @@ class TipEstimator:
         tip_y = float(w @ kappa_y[mask])
         return TipEstimate(tip_x, tip_y)
 
+    def tip_weights(self, free_length_mm: float) -> tuple[NDArray[np.intp], FloatArray, float]:
+        """:meth:`weights` with the mask as grating indices, for :func:`checked_tip`."""
+        key = round(free_length_mm / WEIGHT_QUANTUM_MM)
+        hit = self._index_cache.get(key)
+        if hit is None:
+            mask, w, per_force = self.weights(free_length_mm)
+            hit = self._index_cache[key] = (np.flatnonzero(mask), w, per_force)
+        return hit
+
     def tip_x(self, free_length_mm: float, kappa_x: FloatArray, corrective_force_n: float) -> float:
         """:meth:`estimate`'s tip_x_mm for one frame (the control loop's need)."""
         mask, w, per_force = self.weights(free_length_mm)
@@ -244,6 +255,46 @@ class TipEstimator:
         """Vectorised :meth:`estimate` for frames × gratings arrays at one depth and force."""
         mask, w, per_force = self.weights(free_length_mm)
         return (kappa_x[:, mask] @ w + per_force * corrective_force_n, kappa_y[:, mask] @ w)
+
+
+def checked_tip(
+    wavelengths_nm: FloatArray,
+    decoder: CurvatureDecoder,
+    weights: tuple[NDArray[np.intp], FloatArray, float],
+    band_nm: float,
+    corrective_force_n: float,
+) -> float:
+    """The frame check and the tip estimate in one compiled pass over a frame, for the 1 kHz
+    loop: :func:`frame_fault` 's band test, then :meth:`CurvatureDecoder.curvature_x` and
+    :meth:`TipEstimator.tip_x` with ``weights`` (:meth:`TipEstimator.tip_weights`). NaN when
+    the frame is not a control input (a NaN or a wavelength out of band: ask
+    :func:`frame_fault` why). Geometric decoding only (no calibration); the frame must have
+    the layout's shape."""
+    idx, w, per_force = weights
+    lam0 = decoder.layout.center_wavelengths_nm
+    return float(
+        _checked_tip(
+            wavelengths_nm, lam0, band_nm, decoder._scale, decoder.kx_row, idx, w, per_force,
+            corrective_force_n,
+        )
+    )  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _checked_tip(
+    wl: FloatArray, lam0: FloatArray, band: float, scale: FloatArray, pinv_kx: FloatArray,
+    idx: NDArray[np.intp], w: FloatArray, per_force: float, force: float,
+) -> float:  # fmt: skip
+    if not _max_deviation(wl, lam0) <= band:
+        return np.nan
+    tip = per_force * force
+    for k in range(idx.size):
+        g = idx[k]
+        kx = 0.0
+        for c in range(wl.shape[0]):
+            kx += pinv_kx[c] * ((wl[c, g] - lam0[c, g]) * scale[c, g])
+        tip += w[k] * kx
+    return tip
 
 
 @numba.njit(cache=True)

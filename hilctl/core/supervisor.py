@@ -16,7 +16,7 @@ from __future__ import annotations
 import enum
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 
 class Supervision(enum.StrEnum):
@@ -36,8 +36,7 @@ class Limits:
     force_limit_n: float  # plan.max_force_n + loop.force_margin_n
 
 
-@dataclass(frozen=True)
-class Inputs:
+class Inputs(NamedTuple):
     """What the loop measured at this event. ``drive_fault``: the drive's fault bits as
     text when the drive reports the fault state, else ""; ``frame_fault``: why the frame is
     not usable, else ""."""

@@ -71,6 +71,7 @@ class Daemon:
         self.codec = Codec.load()
         self.devices = Devices(self.codec, self.log)
         self._terminate, self._abort = "", ""
+        self._realtime_keep: dict[str, Any] = {}  # the running or last realtime run's parts
         self._reload = self._fault_reset = False
         self.sessions = SessionQueue(self.log, self.notifier)
         self.privileges: dict[str, str] = {}
@@ -216,8 +217,14 @@ class Daemon:
                 "dropped": control.dropped if control else 0,
             },
             "privileges": self.privileges,
+            "realtime": self._realtime_counts(),
             "pid": os.getpid(),
         }
+
+    def _realtime_counts(self) -> dict[str, Any] | None:
+        """The running (or last) realtime run's overruns and late frames; None before one."""
+        overruns = self._realtime_keep.get("overruns")
+        return None if overruns is None else overruns.as_dict()
 
     # ------------------------------------------------------------------ sessions
     def _run_pending(self) -> None:
@@ -249,6 +256,7 @@ class Daemon:
     def _realtime_runner(
         self, cfg: HilctlConfig, controller: str, seed: int, plan: Any, trace: Any, keep: Any
     ) -> dict[str, Any]:
+        self._realtime_keep = keep  # the status reads the run's overrun counts from it
         out = runners.realtime(
             cfg,
             controller,

@@ -69,6 +69,8 @@ def realtime(
             limited.warning(str(fields.get("kind")), "can fault", **fields)
         elif name == "internal_error":
             log.error(name, **fields)
+        elif name == "overrun":  # at most once a second (realtime.Overruns)
+            log.warning(name, **fields)
         else:
             log.info(name, **fields)
 

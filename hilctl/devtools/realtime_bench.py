@@ -1,0 +1,209 @@
+"""``hilctl bench realtime``: the daemon's real-time loop against its floor on this machine.
+
+One invocation runs three insertions of ``seconds`` each against ``python -m firmware_sim
+--clock realtime`` (its own process, a fresh one per run) over udp_multicast on the ff11
+group, FBG frames on its Hyperion stream, at 1 kHz: a null controller, hilctl's loop
+(:func:`hilctl.control.realtime.run_insertion`, this process), and the null controller again.
+The null controller answers each FBG frame with a fixed DriveCommand through the same codec,
+bus and demodulator client, drains the bus undecoded, and does nothing else: what any
+controller needs here, on this host, in this hour. The host's speed moves from hour to hour,
+so hilctl is judged against the null runs around it (spec §8), not against absolute figures.
+
+The latency is spec §7's, stamped in firmware_sim: an FBG frame handed to the stream → the
+DriveCommand that answers it (its FrameTick). A frame with no command before the next is a
+missed cycle.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import random
+import resource
+import select
+import socket
+import time
+from typing import Any
+
+import numpy as np
+
+from hilctl.config import HilctlConfig
+
+#: The figures of one run that the JSON reports for hilctl's run and for the null runs.
+_FIGURES = ("latency_us_p50", "latency_us_p99", "latency_us_max", "missed_cycles", "frames")
+
+
+def bench_realtime(cfg: HilctlConfig, seconds: float = 60.0) -> dict[str, Any]:
+    """Null, hilctl, null: the top level is hilctl's run (spec §7's keys), beside the null
+    runs' mean (``null_*``), the difference (``overhead_us_*``) and the longest pause of the
+    host that the null runs saw (``host_stall_ms_max``). SCHED_FIFO for both processes where
+    the config asks for it (``[daemon] realtime_priority``, as the daemon) and it is
+    permitted."""
+    prio = cfg.daemon.realtime_priority
+    fifo = prio > 0 and _fifo_permitted()
+    runs = [
+        _run(cfg, seconds, fifo, null=True),
+        _run(cfg, seconds, fifo, null=False),
+        _run(cfg, seconds, fifo, null=True),
+    ]
+    hilctl, nulls = runs[1], (runs[0], runs[2])
+    out = dict(hilctl)
+    for key in _FIGURES:
+        out[f"null_{key}"] = float(np.mean([float(r[key]) for r in nulls]))
+    for q in ("p50", "p99"):
+        out[f"overhead_us_{q}"] = out[f"latency_us_{q}"] - out[f"null_latency_us_{q}"]
+    out["host_stall_ms_max"] = max(float(r["host_stall_ms_max"]) for r in nulls)
+    out["missed_over_null_pct"] = (
+        100.0 * (out["missed_cycles"] - out["null_missed_cycles"]) / max(out["frames"], 1)
+    )
+    out["runs"] = runs
+    return out
+
+
+def _fifo_permitted() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except OSError:
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+def _bench_config(cfg: HilctlConfig, seconds: float) -> HilctlConfig:
+    """``cfg`` on a fresh udp_multicast port and loopback Hyperion port, its insertion slowed
+    to last ``seconds``."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        tcp_port = int(s.getsockname()[1])
+    depth = cfg.insertion.depth_mm
+    can_cfg = cfg.can.model_copy(
+        update={
+            "interface": "udp_multicast",
+            "channel": "",
+            "udp_port": random.randint(40000, 60000),
+        }
+    )
+    demod = cfg.demodulator.model_copy(
+        update={"kind": "hyperion", "host": "127.0.0.1", "tcp_port": tcp_port}
+    )
+    insertion = cfg.insertion.model_copy(update={"speed_mm_s": depth / seconds})
+    return cfg.model_copy(update={"can": can_cfg, "demodulator": demod, "insertion": insertion})
+
+
+def _run(cfg: HilctlConfig, seconds: float, fifo: bool, null: bool) -> dict[str, Any]:
+    from hilctl.experiments.fwsim_process import FirmwareSim
+    from hilctl.experiments.simulate import nominal_plan
+    from hilctl.io.bus import make_bus
+    from hilctl.io.demodulators import make_demodulator
+
+    cfg = _bench_config(cfg, seconds)
+    plan = None if null else nominal_plan(cfg)
+    with FirmwareSim(cfg, "realtime") as sim:
+        prio = os.sched_param(cfg.daemon.realtime_priority or 50)
+        if fifo:
+            os.sched_setscheduler(sim.pid, os.SCHED_FIFO, prio)
+            os.sched_setscheduler(0, os.SCHED_FIFO, prio)
+        try:
+            bus = make_bus(cfg.can)
+            demod = make_demodulator(cfg)
+            demod.open()
+            gc.collect()
+            gc.freeze()
+            r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
+            if plan is None:
+                result = null_controller(cfg, bus, demod, seconds)
+            else:
+                from hilctl.control.realtime import run_insertion
+
+                result = run_insertion(cfg, bus, demod, "rl-apid", plan, max_seconds=seconds + 15)
+            r1, t1 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
+            demod.close()
+            bus.shutdown()
+        finally:
+            if fifo:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    lat = sim.report.get("latency", {})
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    out: dict[str, Any] = {
+        "controller": "null" if null else "hilctl",
+        "sched": "SCHED_FIFO" if fifo else "SCHED_OTHER",
+        "seconds": round(t1 - t0, 2),
+        "cycles": lat.get("answered", 0),
+        "frames": lat.get("frames", 0),
+        "missed_cycles": lat.get("missed_cycles", 0),
+        "latency_us_p50": lat.get("latency_us_p50"),
+        "latency_us_p99": lat.get("latency_us_p99"),
+        "latency_us_max": lat.get("latency_us_max"),
+        "daemon_cpu_share": round(cpu / max(t1 - t0, 1e-9), 3),
+        "fwsim_tick_late_ms_max": sim.report.get("max_tick_late_ms"),
+        "fwsim_watchdog_trips": sim.report.get("watchdog_trips"),
+    }
+    if null:
+        out["host_stall_ms_max"] = result["host_stall_ms_max"]
+    else:
+        out.update(
+            run_state=result["state"],
+            stop_reason=result["stop_reason"],
+            late_ticks=result["late_ticks"],
+            overruns=result["overruns"],
+            late_frames=result["late_frames"],
+        )
+    return out
+
+
+def null_controller(cfg: HilctlConfig, bus: Any, demod: Any, seconds: float) -> dict[str, Any]:
+    """The floor: a fresh track, the drive enabled and the stage started (as a run does,
+    outside the timing), then for ``seconds``
+    answer each FBG frame (the newest, if several waited) with DriveCommand setpoint 0
+    through the codec, and drain the bus without decoding it; then disable and stop.
+
+    Returns ``host_stall_ms_max``: the longest gap between two FBG frames arriving here,
+    beyond one period: a pause of this process, of firmware_sim, or of the host between them.
+    """
+    from hilctl.io.can_protocol import Codec
+    from hilctl.io.drive_link import DriveLink
+
+    codec, link = Codec.load(), DriveLink()
+    fds = [f for f in (bus.fileno(), demod.fileno()) if f >= 0]
+    period = 1.0 / cfg.drive.tick_hz
+
+    def send(commands: list[tuple[str, dict[str, Any]]]) -> None:
+        for name, signals in commands:
+            bus.send(codec.encode(name, signals))
+
+    _fresh_track(codec, link, bus, demod, send)
+    send(link.start(cfg.insertion.speed_mm_s, cfg.insertion.depth_mm))
+    end = time.monotonic() + seconds
+    last_frame, gap = None, 0.0
+    now = time.monotonic()
+    while now < end:
+        select.select(fds, [], [], period)
+        frames = demod.read_available()
+        now = time.monotonic()
+        if frames:
+            tick = (frames[-1].timestamp_ns // 1_000_000) & 0xFFFF
+            send([link.drive(0.0, tick)])
+            if last_frame is not None:
+                gap = max(gap, now - last_frame)
+            last_frame = now
+        while bus.recv(0.0) is not None:
+            pass
+    send(link.stop(0.0))
+    return {"host_stall_ms_max": max(0.0, gap - period) * 1e3}
+
+
+def _fresh_track(codec: Any, link: Any, bus: Any, demod: Any, send: Any) -> None:
+    """As :func:`hilctl.control.realtime.run_insertion` before its run: a Reset, then three
+    StageStatus at depth 0 (firmware_sim has made its new plant and ticks it)."""
+    from hilctl.errors import DeviceLostError
+
+    send(link.reset())
+    seen, deadline = 0, time.monotonic() + 5.0
+    while seen < 3:
+        if time.monotonic() > deadline:
+            raise DeviceLostError("firmware_sim did not report a fresh track within 5 s")
+        frame = bus.recv(0.01)
+        demod.read_available()
+        decoded = codec.receive(frame) if frame is not None else None
+        if decoded is not None and decoded[0] == "StageStatus" and decoded[1]["DepthMm"] <= 1e-6:
+            seen += 1

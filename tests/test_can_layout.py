@@ -1,0 +1,87 @@
+"""The codec's precompiled layouts against cantools, the reference: every message of the DBC,
+the whole range of every signal, arbitrary payloads."""
+
+from __future__ import annotations
+
+import math
+
+import cantools
+import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
+
+from hilctl.io.can_protocol import Codec, _shipped_database, pack, profile2_crc, unpack
+
+DB = _shipped_database()
+MESSAGES = [m.name for m in DB.messages]
+CODEC = Codec.load()
+
+
+def _values(draw: st.DrawFn, name: str) -> dict[str, float]:
+    """Physical values for every signal of ``name``: anywhere in the DBC's range (floats,
+    which cantools rounds), or exactly on a raw step, or on the range's ends."""
+    out: dict[str, float] = {}
+    for sig in DB.get_message_by_name(name).signals:
+        lo, hi = float(sig.minimum), float(sig.maximum)
+        raw_lo = math.ceil((lo - sig.offset) / sig.scale)
+        raw_hi = math.floor((hi - sig.offset) / sig.scale)
+        out[sig.name] = draw(
+            st.one_of(
+                st.floats(lo, hi, allow_nan=False),
+                st.integers(raw_lo, raw_hi).map(lambda r, s=sig: r * s.scale + s.offset),
+                st.sampled_from([lo, hi]),
+            )
+        )
+    return out
+
+
+@settings(max_examples=400, deadline=None)
+@given(data=st.data(), name=st.sampled_from(MESSAGES))
+def test_pack_is_cantools_encode(data: st.DataObject, name: str) -> None:
+    msg = DB.get_message_by_name(name)
+    values = _values(data.draw, name)
+    entry = CODEC._by_name[name]
+    assert bytes(pack(entry.layout, values, msg.length)) == msg.encode(values, strict=False)
+
+
+@settings(max_examples=400, deadline=None)
+@given(payload=st.binary(min_size=8, max_size=8), name=st.sampled_from(MESSAGES))
+@example(payload=b"\xff" * 8, name="DriveCommand")  # every signed field at its minimum raw
+@example(payload=b"\x00\x00\x00\x00\x00\x80\xff\xff", name="DriveStatus")
+def test_unpack_is_cantools_decode(payload: bytes, name: str) -> None:
+    msg = DB.get_message_by_name(name)
+    ours = unpack(CODEC._by_name[name].layout, payload)
+    theirs = msg.decode(payload, decode_choices=False, scaling=True)
+    assert ours == theirs
+    assert [type(v) for v in ours.values()] == [type(theirs[k]) for k in ours]
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data(), name=st.sampled_from(MESSAGES))
+def test_codec_frames_are_the_ones_cantools_makes(data: st.DataObject, name: str) -> None:
+    """A whole frame (counter and CRC included) as cantools would encode it, and its
+    receipt gives back the values cantools decodes."""
+    values = {k: v for k, v in _values(data.draw, name).items() if k not in ("Crc", "Counter")}
+    tx, rx = Codec.load(), Codec.load()
+    frame = tx.encode(name, values)
+    msg = DB.get_message_by_name(name)
+    expected = bytearray(msg.encode({**values, "Crc": 0, "Counter": 0}, strict=False))
+    expected[0] = profile2_crc(expected, tx._by_name[name].data_id)
+    assert bytes(frame.data) == bytes(expected)
+    got = rx.receive(frame)
+    decoded = msg.decode(bytes(frame.data), decode_choices=False)
+    if got is None:  # refused only for a value the DBC's value table does not list
+        assert rx.counters.unknown_value == 1
+    else:
+        assert got == (name, decoded)
+
+
+def test_a_value_its_field_cannot_hold_is_refused() -> None:
+    entry = CODEC._by_name["DriveCommand"]
+    values = {"Crc": 0, "Counter": 0, "Enable": 1, "FaultReset": 0, "FrameTick": 0}
+    with pytest.raises(cantools.database.EncodeError):
+        pack(
+            entry.layout, {**values, "SetpointMm": 90.0}, 8
+        )  # 24 signed bits (cantools: OverflowError)
+    with pytest.raises(ValueError):
+        pack(entry.layout, {**values, "SetpointMm": math.nan}, 8)
