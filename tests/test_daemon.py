@@ -398,6 +398,10 @@ def test_a_realtime_session_completes_with_its_report_and_the_daemon_goes_on(lab
     meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
     assert meta["complete"] and meta["result"]["state"] == "done"
     assert meta["result"]["depth_final_mm"] == pytest.approx(4.0, abs=0.01)
+    # The overrun counts, in the run's meta.json and in the daemon's status.
+    lateness = {k: meta["result"][k] for k in ("overruns", "late_ticks", "late_frames")}
+    assert all(isinstance(v, int) and v >= 0 for v in lateness.values()), meta["result"]
+    assert {k: status["realtime"][k] for k in lateness} == lateness, status
     summary = json.loads((root / "summary.json").read_text(encoding="utf-8"))
     group = summary["groups"]["RL-APID"]
     assert group["tip_source"] == "FBG estimate" and group["runs"] == 1

@@ -29,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import gc
 import math
-import selectors
+import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -134,10 +134,11 @@ def run_insertion(
     loop.configure()
     if loop.state == LoopState.SAFE_STOP:
         return run_figures(loop, 0.0)
-    sel = selectors.SelectSelector()
-    for f in (bus.fileno(), demod.fileno()):
-        if f >= 0:
-            sel.register(f, selectors.EVENT_READ)
+    # A source without a descriptor (-1) is read every time; a lost demodulator's (None) is
+    # no longer waited on (select() refuses a closed descriptor).
+    bus_fd = bus.fileno()
+    demod_fd: int | None = demod.fileno()
+    fds = [f for f in (bus_fd, demod_fd) if f is not None and f >= 0]
     period = 1.0 / cfg.drive.tick_hz
     # Everything alive now out of the cyclic collector's way: a full collection over a big
     # heap (numba, cantools, pytest...) is tens of ms, longer than the drive's watchdog.
@@ -147,11 +148,12 @@ def run_insertion(
     limit = max_seconds or (cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * 1.5 + 10.0)
     try:
         try:
-            reason = _fresh_track(cfg, loop, demod, sel, stop)
+            reason = _fresh_track(cfg, loop, demod, fds, stop)
             if reason:
                 loop.safe_stop(reason)
             else:
                 loop.activate()
+                demod.read_available()  # what came before the activation is no cycle
         except Exception as err:
             loop.internal_error("fresh track", err)
         t_run = time.monotonic()
@@ -160,9 +162,10 @@ def run_insertion(
         polled = 0
         while True:
             try:
+                # Only what is ready is read: a read of an idle source is a system call and,
+                # for the demodulator's socket, an exception. Late (no time left), both are.
                 timeout = next_tick - time.monotonic()
-                if timeout > 0:
-                    sel.select(timeout)
+                ready = select.select(fds, [], [], timeout)[0] if timeout > 0 else fds
                 # The tick count is the elapsed time. It is set before this instant's inputs
                 # are handled and checked after them, so that a pause of this process (frames
                 # waiting in the socket meanwhile) is not taken for silence of the end
@@ -171,11 +174,14 @@ def run_insertion(
                 elapsed = int((now - t_run) / period)
                 lateness.woke(elapsed - loop.ticks - 1, now - next_tick)
                 loop.set_clock(elapsed - 1)
-                try:
-                    frames = demod.read_available()
-                except DeviceLostError as err:
-                    loop.safe_stop(f"demodulator: {err}")
-                    frames = []
+                frames = []
+                if demod_fd is not None and (demod_fd < 0 or demod_fd in ready):
+                    try:
+                        frames = demod.read_available()
+                    except DeviceLostError as err:
+                        loop.safe_stop(f"demodulator: {err}")
+                        fds = [f for f in fds if f != demod_fd]
+                        demod_fd = None
                 if frames:
                     # The newest frame is the cycle; older ones that piled up while this
                     # process was late are stale measurements (counted; missed cycles at the
@@ -184,7 +190,8 @@ def run_insertion(
                     # out sooner.
                     lateness.late_frames += len(frames) - 1
                     loop.on_fbg(frames[-1])
-                loop.on_bus()
+                if bus_fd < 0 or bus_fd in ready:
+                    loop.on_bus()
                 if elapsed > loop.ticks:
                     loop.on_tick()
                 next_tick = t_run + (elapsed + 1) * period
@@ -205,10 +212,9 @@ def run_insertion(
                     poll()
             except Exception as err:
                 # What the loop's own guards do not cover (the caller's poll or stop, the
-                # demodulator's read): a safe stop; a second one after it ends the run.
-                failed = loop.state == LoopState.SAFE_STOP and loop.stop_reason.startswith(
-                    "internal error"
-                )
+                # demodulator's read, the wait): a safe stop; one more once stopped ends the
+                # run (it would only repeat).
+                failed = loop.state == LoopState.SAFE_STOP
                 loop.internal_error("real-time run (poll, demodulator read)", err)
                 if failed:
                     break
@@ -216,8 +222,6 @@ def run_insertion(
     except BaseException:  # KeyboardInterrupt, SystemExit: stop safely, then unwind
         loop.safe_stop("interrupted")
         raise
-    finally:
-        sel.close()
     out = run_figures(loop, time.monotonic() - t0)
     out.update(lateness.as_dict())
     return out
@@ -227,7 +231,7 @@ def _fresh_track(
     cfg: HilctlConfig,
     loop: ControlLoop,
     demod: Demodulator,
-    sel: selectors.BaseSelector,
+    fds: list[int],
     stop: Callable[[], str],
 ) -> str:
     """StageCommand Reset (every 100 ms until seen), then a StageStatus at depth 0; ""
@@ -243,7 +247,7 @@ def _fresh_track(
         why = stop()
         if why:
             return why
-        sel.select(0.01)
+        select.select(fds, [], [], 0.01)
         loop.on_bus()
         try:
             demod.read_available()  # frames before the run are not control input

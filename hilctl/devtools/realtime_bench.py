@@ -155,7 +155,8 @@ def null_controller(cfg: HilctlConfig, bus: Any, demod: Any, seconds: float) -> 
     """The floor: a fresh track, the drive enabled and the stage started (as a run does,
     outside the timing), then for ``seconds``
     answer each FBG frame (the newest, if several waited) with DriveCommand setpoint 0
-    through the codec, and drain the bus without decoding it; then disable and stop.
+    through the codec, and drain the bus without decoding it, each source read only when
+    select() says it is ready (as hilctl's loop); then disable and stop.
 
     Returns ``host_stall_ms_max``: the longest gap between two FBG frames arriving here,
     beyond one period: a pause of this process, of firmware_sim, or of the host between them.
@@ -177,8 +178,8 @@ def null_controller(cfg: HilctlConfig, bus: Any, demod: Any, seconds: float) -> 
     last_frame, gap = None, 0.0
     now = time.monotonic()
     while now < end:
-        select.select(fds, [], [], period)
-        frames = demod.read_available()
+        ready = select.select(fds, [], [], period)[0]
+        frames = demod.read_available() if demod.fileno() in ready else []
         now = time.monotonic()
         if frames:
             tick = (frames[-1].timestamp_ns // 1_000_000) & 0xFFFF
@@ -186,8 +187,9 @@ def null_controller(cfg: HilctlConfig, bus: Any, demod: Any, seconds: float) -> 
             if last_frame is not None:
                 gap = max(gap, now - last_frame)
             last_frame = now
-        while bus.recv(0.0) is not None:
-            pass
+        if bus.fileno() in ready:
+            while bus.recv(0.0) is not None:
+                pass
     send(link.stop(0.0))
     return {"host_stall_ms_max": max(0.0, gap - period) * 1e3}
 

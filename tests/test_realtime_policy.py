@@ -1,0 +1,95 @@
+"""The real-time loop's overrun policy (hilctl/control/realtime.py): lateness is counted and
+warned about at most once a second, the loop skips ahead, and only a silence longer than
+``[loop] overrun_budget_ms`` (or the end effector's own watchdog) stops it."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from typing import Any
+
+import pytest
+
+from hilctl.config import HilctlConfig
+from hilctl.control.realtime import Overruns
+
+
+def test_lateness_is_counted_and_warned_about_at_most_once_a_second() -> None:
+    late = Overruns()
+    late.woke(0, 0.0002)  # on time: nothing
+    assert late.warning(0.0) is None
+    late.woke(3, 0.0042)  # three periods skipped, 4.2 ms late
+    late.late_frames += 3
+    first = late.warning(10.0)
+    assert first == {
+        "overruns": 1, "late_frames": 3, "new_overruns": 1, "new_late_frames": 3,
+        "longest_ms": 4.2,
+    }  # fmt: skip
+    late.woke(1, 0.0015)
+    assert late.warning(10.5) is None  # news, but within the second
+    second = late.warning(11.0)
+    assert second is not None and second["new_overruns"] == 1 and second["overruns"] == 2
+    assert late.warning(13.0) is None  # no news: no warning
+    assert late.as_dict() == {
+        "overruns": 2, "late_ticks": 4, "late_frames": 3, "longest_overrun_ms": 4.2,
+    }  # fmt: skip
+
+
+def _run_with_pause(
+    short_cfg: HilctlConfig, pause_s: float
+) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any]]]]:
+    """A 3 s real-time insertion (6 mm) against firmware_sim in its own process; ~1 s in, both
+    processes pause for ``pause_s`` (firmware_sim by SIGSTOP: no frame, no status, no tick)."""
+    from hilctl.control.realtime import run_insertion
+    from hilctl.devtools.realtime_bench import _bench_config
+    from hilctl.experiments.fwsim_process import FirmwareSim
+    from hilctl.experiments.simulate import nominal_plan
+    from hilctl.io.bus import make_bus
+    from hilctl.io.demodulators import make_demodulator
+
+    cfg = _bench_config(short_cfg, 3.0)
+    events: list[tuple[str, dict[str, Any]]] = []
+    calls = {"n": 0}
+    with FirmwareSim(cfg, "realtime") as sim:
+
+        def poll() -> None:  # every 10 iterations of the loop
+            calls["n"] += 1
+            if calls["n"] == 150:
+                os.kill(sim.pid, signal.SIGSTOP)
+                time.sleep(pause_s)
+                os.kill(sim.pid, signal.SIGCONT)
+
+        bus, demod = make_bus(cfg.can), make_demodulator(cfg)
+        demod.open()
+        try:
+            out = run_insertion(
+                cfg, bus, demod, "rl-apid", nominal_plan(cfg), poll=poll,
+                on_event=lambda name, fields: events.append((name, fields)),
+            )  # fmt: skip
+        finally:
+            demod.close()
+            bus.shutdown()
+    assert calls["n"] > 150, "the pause did not happen"
+    return out, events
+
+
+@pytest.mark.slow
+def test_a_pause_within_the_budget_is_an_overrun_not_a_stop(short_cfg: HilctlConfig) -> None:
+    """12 ms without a frame: more than the 10 cycles that used to stop the run, less than the
+    20 ms budget and the drive's 20 ms watchdog. The run goes on to its end, the lapse
+    counted and warned about."""
+    out, events = _run_with_pause(short_cfg, 0.012)
+    assert out["state"] == "done", out["stop_reason"]
+    assert out["overruns"] >= 1 and out["late_ticks"] >= 10, out
+    warnings = [f for name, f in events if name == "overrun"]
+    assert any(w["overruns"] >= 1 and w["longest_ms"] >= 10.0 for w in warnings), warnings
+    assert all(b["new_overruns"] + b["new_late_frames"] > 0 for b in warnings)  # news only
+
+
+@pytest.mark.slow
+def test_a_silence_beyond_the_budget_stops_safely(short_cfg: HilctlConfig) -> None:
+    out, _ = _run_with_pause(short_cfg, 0.08)
+    assert out["state"] == "safe_stop"
+    reason = out["stop_reason"]
+    assert "no FBG frame" in reason or "no drive status" in reason or "COMM_TIMEOUT" in reason
