@@ -16,6 +16,7 @@ common mode per grating.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numba
@@ -52,6 +53,11 @@ class NeedleFbg:
     angles_deg: np.ndarray
     gain: np.ndarray
     fibre_temperature_k: np.ndarray
+
+    @functools.cached_property
+    def has_gradient(self) -> bool:
+        """Whether any fibre is off the mean temperature (asked every tick)."""
+        return bool(self.fibre_temperature_k.any())
 
     @classmethod
     def nominal(cls, layout: FbgLayout) -> NeedleFbg:
@@ -165,7 +171,7 @@ class FbgEmulator:
             if self._axial[0] != p.axial_strain:  # the params replaced (a test's fault)
                 self._axial = np.full(self._axial.size, p.axial_strain)
             axial_strain = self._axial
-        if self.needle.fibre_temperature_k.any():
+        if self.needle.has_gradient:
             ramp = self._ramp(t_s)
             np.multiply(
                 self.needle.fibre_temperature_k, self._nm_per_k * ramp, out=self._fibre_shift

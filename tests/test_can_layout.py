@@ -10,7 +10,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from hilctl.io.can_protocol import Codec, _shipped_database, pack, profile2_crc, unpack
+from hilctl.io.can_protocol import Codec, _shipped_database, profile2_crc
 
 DB = _shipped_database()
 MESSAGES = [m.name for m in DB.messages]
@@ -40,8 +40,8 @@ def _values(draw: st.DrawFn, name: str) -> dict[str, float]:
 def test_pack_is_cantools_encode(data: st.DataObject, name: str) -> None:
     msg = DB.get_message_by_name(name)
     values = _values(data.draw, name)
-    entry = CODEC._by_name[name]
-    assert bytes(pack(entry.layout, values, msg.length)) == msg.encode(values, strict=False)
+    word = CODEC._by_name[name].packer.pack(values)
+    assert word.to_bytes(msg.length, "little") == msg.encode(values, strict=False)
 
 
 @settings(max_examples=400, deadline=None)
@@ -50,7 +50,7 @@ def test_pack_is_cantools_encode(data: st.DataObject, name: str) -> None:
 @example(payload=b"\x00\x00\x00\x00\x00\x80\xff\xff", name="DriveStatus")
 def test_unpack_is_cantools_decode(payload: bytes, name: str) -> None:
     msg = DB.get_message_by_name(name)
-    ours = unpack(CODEC._by_name[name].layout, payload)
+    ours = CODEC._by_name[name].packer.unpack(int.from_bytes(payload, "little"))
     theirs = msg.decode(payload, decode_choices=False, scaling=True)
     assert ours == theirs
     assert [type(v) for v in ours.values()] == [type(theirs[k]) for k in ours]
@@ -77,11 +77,9 @@ def test_codec_frames_are_the_ones_cantools_makes(data: st.DataObject, name: str
 
 
 def test_a_value_its_field_cannot_hold_is_refused() -> None:
-    entry = CODEC._by_name["DriveCommand"]
+    pack = CODEC._by_name["DriveCommand"].packer.pack
     values = {"Crc": 0, "Counter": 0, "Enable": 1, "FaultReset": 0, "FrameTick": 0}
     with pytest.raises(cantools.database.EncodeError):
-        pack(
-            entry.layout, {**values, "SetpointMm": 90.0}, 8
-        )  # 24 signed bits (cantools: OverflowError)
+        pack({**values, "SetpointMm": 90.0})  # 24 signed bits (cantools: OverflowError)
     with pytest.raises(ValueError):
-        pack(entry.layout, {**values, "SetpointMm": math.nan}, 8)
+        pack({**values, "SetpointMm": math.nan})

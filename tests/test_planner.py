@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from hilctl.core.needle import ForceProfile, NeedleParams, RitzModel, insert
 from hilctl.core.planner import make_plan, shape_cost_mm3
@@ -55,3 +59,18 @@ def test_desired_offset_moves_the_plan() -> None:
     model = RitzModel(NeedleParams())
     plan = make_plan(model, 80.0, 1.0, desired_offset_mm=-0.5)
     assert plan.tip_deflection_mm[-1] < make_plan(model, 80.0, 1.0).tip_deflection_mm[-1]
+
+
+_PLAN = make_plan(RitzModel(NeedleParams()), 80.0, 0.5)
+
+
+@settings(max_examples=500, deadline=None)
+@given(depth=st.one_of(st.floats(-5.0, 90.0), st.sampled_from([0.0, 0.5, 80.0, 40.25])))
+@example(depth=math.nan)
+def test_tip_at_is_np_interp_on_the_planned_path(depth: float) -> None:
+    """The loop's per-cycle lookup against np.interp, float for float."""
+    d = np.concatenate([[0.0], _PLAN.depth_mm])
+    u = np.concatenate([[0.0], _PLAN.tip_deflection_mm])
+    expected = float(np.interp(depth, d, u))
+    got = _PLAN.tip_at(depth)
+    assert got == expected or (math.isnan(got) and math.isnan(expected))

@@ -13,6 +13,7 @@ started from the best points of a coarse lattice; scipy has none built in).
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,12 +45,23 @@ class Plan:
 
     def __post_init__(self) -> None:
         # The trajectory with its start at the tissue surface, once (tip_at runs at 1 kHz).
-        object.__setattr__(self, "_d", np.concatenate([[0.0], self.depth_mm]))
-        object.__setattr__(self, "_u", np.concatenate([[0.0], self.tip_deflection_mm]))
+        d = np.concatenate([[0.0], self.depth_mm])
+        u = np.concatenate([[0.0], self.tip_deflection_mm])
+        object.__setattr__(self, "_d", d.tolist())
+        object.__setattr__(self, "_u", u.tolist())
+        with np.errstate(divide="ignore", invalid="ignore"):  # a repeated depth: never used
+            object.__setattr__(self, "_slope", (np.diff(u) / np.diff(d)).tolist())
 
     def tip_at(self, depth_mm: float) -> float:
-        """The planned tip deflection at ``depth_mm`` (0 at the tissue surface)."""
-        return float(np.interp(depth_mm, self._d, self._u))  # type: ignore[attr-defined]
+        """The planned tip deflection at ``depth_mm`` (0 at the tissue surface): ``np.interp``
+        on the planned path, the same float for float (tested), without its per-call cost."""
+        d, u = self._d, self._u  # type: ignore[attr-defined]
+        if not depth_mm > d[0]:
+            return u[0] if depth_mm == depth_mm else math.nan
+        if depth_mm >= d[-1]:
+            return u[-1]
+        j = bisect.bisect_right(d, depth_mm) - 1
+        return self._slope[j] * (depth_mm - d[j]) + u[j]  # type: ignore[attr-defined]
 
 
 def shape_cost_mm3(model: RitzModel, insertion: Insertion, desired_offset_mm: float = 0.0) -> float:

@@ -30,7 +30,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 import cantools
@@ -171,7 +171,14 @@ class _Entry:
     optional: tuple[str, ...]  # of OPTIONAL_SIGNALS, those this message has
     #: (signal, the values its DBC value table lists): anything else is refused on receipt.
     choices: tuple[tuple[str, frozenset[int]], ...]
-    layout: tuple[_Field, ...]  # the precompiled bit layout (:func:`pack`, :func:`unpack`)
+    layout: tuple[_Field, ...]  # the bit layout, from the DBC
+    packer: Packer  # the layout compiled (:func:`compile_layout`)
+    #: Crc (0 while packing: the CRC is computed over the packed bytes), Counter (replaced)
+    #: and the optional signals' values, under what a caller gives.
+    defaults: dict[str, int]
+    all_names: frozenset[str]  # names, Crc and Counter
+    length: int
+    frame_id: int
 
 
 def _entry(msg: Message) -> _Entry:
@@ -195,7 +202,15 @@ def _entry(msg: Message) -> _Entry:
     choices = tuple(
         (sig.name, frozenset(int(v) for v in sig.choices)) for sig in msg.signals if sig.choices
     )
-    return _Entry(msg, DATA_IDS[msg.name], names, ranges, own, rx, optional, choices, _layout(msg))
+    layout = _layout(msg)
+    return _Entry(
+        msg, DATA_IDS[msg.name], names, ranges, own, rx, optional, choices, layout,
+        compile_layout(layout),
+        {"Crc": 0, "Counter": 0, **{n: OPTIONAL_SIGNALS[n] for n in optional}},
+        names | {"Crc", "Counter"},
+        msg.length,
+        msg.frame_id,
+    )  # fmt: skip
 
 
 def _field_span(sig: Any) -> tuple[float, float]:
@@ -206,68 +221,96 @@ def _field_span(sig: Any) -> tuple[float, float]:
     return lo * scale + offset, hi * scale + offset
 
 
-@dataclass(frozen=True)
-class _Field:
+#: How a field's physical value becomes its raw integer (cantools' own rules, inlined).
+_IDENTITY, _LINEAR, _CANTOOLS = 0, 1, 2
+
+
+class _Field(NamedTuple):
     """One signal's place in the 64-bit little-endian payload word, from the DBC."""
 
     name: str
     start: int
     mask: int  # (1 << length) - 1
     sign_bit: int  # 1 << (length - 1) if signed, else 0
+    raw_min: int  # what the field holds
+    raw_max: int
     scale: Any  # int or float, as cantools' conversion has it (its decode keeps the type)
     offset: Any
-    to_raw: Callable[[float], int | float]  # cantools' own rounding rule
+    rule: int  # _IDENTITY: round(v); _LINEAR: round((v − offset) / scale); else to_raw(v)
+    to_raw: Callable[[float], int | float]  # cantools' conversion
 
 
 def _layout(msg: Message) -> tuple[_Field, ...]:
     """The message's precompiled layout: struct offsets from the DBC, so that a frame is one
     integer of shifts and masks instead of cantools' per-call bit packing. Only
     little-endian integer signals (all of this DBC's); anything else is refused when the
-    codec is built. Tested equal to cantools' encode and decode (tests/test_can_layout.py)."""
+    codec is built. Tested equal to cantools' encode and decode (tests/test_can_layout.py).
+
+    The rounding is cantools': ``LinearConversion.numeric_scaled_to_raw`` is
+    ``round((v − offset) / scale)``, and ``LinearIntegerConversion``'s with scale 1 and
+    offset 0 is ``round(v)``; any other conversion calls cantools."""
     out = []
     for sig in msg.signals:
-        if sig.byte_order != "little_endian" or sig.conversion.is_float or sig.multiplexer_ids:
+        conv = sig.conversion
+        if sig.byte_order != "little_endian" or conv.is_float or sig.multiplexer_ids:
             raise ConfigError(f"{msg.name}.{sig.name}: only little-endian integer signals")
+        if type(conv).__name__ == "LinearIntegerConversion" and (conv.scale, conv.offset) == (1, 0):
+            rule = _IDENTITY
+        elif type(conv).__name__ == "LinearConversion":
+            rule = _LINEAR
+        else:
+            rule = _CANTOOLS
+        mask = (1 << sig.length) - 1
+        sign = 1 << (sig.length - 1) if sig.is_signed else 0
+        lo, hi = (-sign, sign - 1) if sign else (0, mask)
         out.append(
-            _Field(
-                sig.name,
-                sig.start,
-                (1 << sig.length) - 1,
-                1 << (sig.length - 1) if sig.is_signed else 0,
-                sig.conversion.scale,
-                sig.conversion.offset,
-                sig.conversion.numeric_scaled_to_raw,
-            )
-        )
+            _Field(sig.name, sig.start, mask, sign, lo, hi, conv.scale, conv.offset, rule,
+                   conv.numeric_scaled_to_raw)
+        )  # fmt: skip
     return tuple(out)
 
 
-def pack(layout: tuple[_Field, ...], values: dict[str, Any], length: int) -> bytearray:
-    """The payload of ``values`` (physical) by ``layout``: cantools' ``Message.encode`` with
-    ``strict=False``, for values whose raw field holds them (else EncodeError)."""
-    word = 0
-    for f in layout:
-        raw = int(f.to_raw(values[f.name]))
+class Packer(NamedTuple):
+    """A message's layout compiled to two functions: ``pack(values) → payload word`` and
+    ``unpack(word) → values``."""
+
+    pack: Callable[[dict[str, Any]], int]
+    unpack: Callable[[int], dict[str, Any]]
+
+
+def compile_layout(layout: tuple[_Field, ...]) -> Packer:
+    """The layout as straight-line code, one statement per signal and no loop, as
+    :mod:`dataclasses` writes its ``__init__``. ``pack`` is cantools' ``Message.encode``
+    with ``strict=False`` (a value whose raw field cannot hold it is an EncodeError);
+    ``unpack`` is ``Message.decode`` with ``decode_choices=False``, the same values of the same
+    types. The constants (scales, offsets, cantools' conversions) are bound as they are, never
+    printed, so that no float is rounded on the way."""
+    env: dict[str, Any] = {"EncodeError": cantools.database.EncodeError, "round": round}
+    pack = ["def pack(v):", "    w = 0"]
+    unpack = ["def unpack(w):"]
+    out = []
+    for k, f in enumerate(layout):
+        env[f"S{k}"], env[f"O{k}"], env[f"T{k}"] = f.scale, f.offset, f.to_raw
+        raw = {
+            _IDENTITY: "round(x)",
+            _LINEAR: f"round((x - O{k}) / S{k})",
+            _CANTOOLS: f"int(T{k}(x))",
+        }[f.rule]
+        pack += [
+            f"    x = v[{f.name!r}]",
+            f"    r = {raw}",
+            f"    if not {f.raw_min} <= r <= {f.raw_max}:",
+            f"        raise EncodeError(f'{f.name} = {{x}} does not fit its field')",
+            f"    w |= (r & {f.mask}) << {f.start}",
+        ]
+        unpack.append(f"    r{k} = (w >> {f.start}) & {f.mask}")
         if f.sign_bit:
-            if not -f.sign_bit <= raw < f.sign_bit:
-                raise cantools.database.EncodeError(f"{f.name} = {values[f.name]} does not fit")
-        elif not 0 <= raw <= f.mask:
-            raise cantools.database.EncodeError(f"{f.name} = {values[f.name]} does not fit")
-        word |= (raw & f.mask) << f.start
-    return bytearray(word.to_bytes(length, "little"))
-
-
-def unpack(layout: tuple[_Field, ...], data: bytes) -> dict[str, Any]:
-    """The physical signals of ``data`` by ``layout``: cantools' ``Message.decode`` with
-    ``decode_choices=False``."""
-    word = int.from_bytes(data, "little")
-    out = {}
-    for f in layout:
-        raw = (word >> f.start) & f.mask
-        if raw & f.sign_bit:
-            raw -= f.mask + 1
-        out[f.name] = raw * f.scale + f.offset
-    return out
+            unpack += [f"    if r{k} & {f.sign_bit}:", f"        r{k} -= {f.mask + 1}"]
+        out.append(f"{f.name!r}: r{k} * S{k} + O{k}")
+    pack.append("    return w")
+    unpack.append("    return {" + ", ".join(out) + "}")
+    exec("\n".join(pack) + "\n\n" + "\n".join(unpack), env)
+    return Packer(env["pack"], env["unpack"])
 
 
 @dataclass
@@ -333,21 +376,17 @@ class Codec:
         within the DBC's ranges, else ``cantools.database.EncodeError`` (a programming error:
         callers clip to the DBC's ranges). This is the check cantools' ``strict=True`` makes,
         with the ranges looked up once instead of per call (it was two thirds of an encode);
-        the bytes come from the message's precompiled layout (:func:`pack`, equal to
+        the bytes come from the message's precompiled layout (:func:`compile_layout`, equal to
         cantools' ``Message.encode``, which stays the reference in the tests).
         """
         entry = self._by_name[name]
-        values = dict(signals)
-        for opt in entry.optional:
-            values.setdefault(opt, OPTIONAL_SIGNALS[opt])
-        if self.strict and values.keys() != entry.names:
+        values = {**entry.defaults, **signals}  # the optional signals, unless given
+        if self.strict and values.keys() != entry.all_names:
             raise cantools.database.EncodeError(
                 f"{name}: signals {sorted(signals)}, expected {sorted(entry.names)}"
             )
         counter = (self._tx_counter.get(name, -1) + 1) & 0xF
-        self._tx_counter[name] = counter
-        values["Crc"] = 0
-        values["Counter"] = counter
+        self._tx_counter[name] = values["Counter"] = counter
         for sig, lo, hi, tol in entry.caller_ranges:
             v = values[sig]
             if lo - tol <= v <= hi + tol:
@@ -358,9 +397,9 @@ class Codec:
                     f"but got {v}."
                 )
             values[sig] = min(max(v, lo), hi)  # NaN fails the test above and stays NaN
-        data = pack(entry.layout, values, entry.message.length)
+        data = bytearray(entry.packer.pack(values).to_bytes(entry.length, "little"))
         data[0] = profile2_crc(data, entry.data_id)
-        return can.Message(arbitration_id=entry.message.frame_id, data=data, is_extended_id=False)
+        return can.Message(arbitration_id=entry.frame_id, data=data, is_extended_id=False)
 
     def receive(self, frame: can.Message) -> tuple[str, dict[str, Any]] | None:
         """(message name, signals) for a good frame; None (and counted) otherwise."""
@@ -384,7 +423,7 @@ class Codec:
             c.bad_crc += 1
             self._fault("bad_crc", f"{msg.name}: CRC mismatch")
             return None
-        signals = unpack(entry.layout, data[: msg.length])
+        signals = entry.packer.unpack(int.from_bytes(data[: msg.length], "little"))
         for sig, lo, hi, _ in entry.rx_ranges:
             v = signals[sig]
             if not lo <= v <= hi:
