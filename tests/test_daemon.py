@@ -43,7 +43,8 @@ def _write_config(
 ) -> Path:
     path = tmp / "daemon.toml"
     loop = (
-        "[loop]\nfbg_silence_cycles = 100\n[end_effector]\nwatchdog_ms = 200.0\n"
+        "[loop]\nfbg_silence_cycles = 100\noverrun_budget_ms = 100.0\n"
+        "[end_effector]\nwatchdog_ms = 200.0\n"
         if stall_tolerant
         else ""
     )

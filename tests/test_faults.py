@@ -34,8 +34,8 @@ EXPECTED = {
     "error_frame": r"bus error frame",
     "sigkill": r"no drive status|no FBG frame|demodulator: .*closed",  # whichever is first
 }
-#: The loop's silence timeouts are 20 ms (drive status) and 10 cycles (FBG); the rest is
-#: one cycle. The bound leaves room for this VM's stalls.
+#: The loop's silence timeouts are 20 ms (drive status) and, in real time, 20 ms (FBG:
+#: [loop] overrun_budget_ms); the rest is one cycle. The bound leaves room for this VM's stalls.
 BOUND_MS = {k: 80.0 for k in EXPECTED}
 
 

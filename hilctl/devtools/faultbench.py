@@ -50,7 +50,7 @@ def fault_config(
     if kind != "sigkill":
         data["faults"].update(kind=kind, at_depth_mm=AT_DEPTH_MM)
     if tolerant:
-        data["loop"].update(fbg_silence_cycles=100)
+        data["loop"].update(fbg_silence_cycles=100, overrun_budget_ms=100.0)
         data["end_effector"].update(watchdog_ms=200.0)
         data["can"].update(status_timeout_ms=200.0)
     return HilctlConfig.model_validate(data)
@@ -186,7 +186,7 @@ def run_controller_kill(work_dir: str | Path, observe_s: float = 1.5) -> dict[st
     base["plan"].update(force_stop_depth_mm=25.0)
     # hilctl's own supervisor tolerates this VM's stalls, so that the run is still going
     # when the kill comes; the end effector's timeouts, which are measured, are the defaults.
-    base["loop"].update(fbg_silence_cycles=100)
+    base["loop"].update(fbg_silence_cycles=100, overrun_budget_ms=100.0)
     base["can"].update(status_timeout_ms=200.0)
     sock = str(work / "hilctl.sock")
     base["daemon"].update(socket_path=sock, out_dir=str(work / "runs"))
