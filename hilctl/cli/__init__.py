@@ -67,9 +67,19 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--frames", type=int, default=20_000, help="frames decoded (default 20000)")
     q = bench("realtime", "1 kHz loop against firmware_sim: latency, misses")
     q.add_argument("--seconds", type=float, default=60.0, help="length of each run (default 60)")
+    q.add_argument(
+        "--recording",
+        action="store_true",
+        help="also hilctl's run recorded to run.mcap (a fourth run), and the difference",
+    )
     q = bench("lockstep", "wall time of whole lockstep insertions")
     q.add_argument("--runs", type=int, default=5, help="timed insertions (default 5)")
     q.add_argument("--controller", choices=CONTROLLER_NAMES, default="rl-apid")
+    q.add_argument(
+        "--recording",
+        action="store_true",
+        help="also each insertion recorded to run.mcap, alternating, and the cost",
+    )
     q = bench("controller", "per-cycle update cost of PID and RL-APID")
     q.add_argument("--cycles", type=int, default=100_000, help="timed cycles (default 100000)")
 

@@ -17,9 +17,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.bench_command == "fbg":
         out = bench.bench_fbg(cfg, frames=args.frames)
     elif args.bench_command == "realtime":
-        out = realtime_bench.bench_realtime(cfg, seconds=args.seconds)
+        out = realtime_bench.bench_realtime(cfg, seconds=args.seconds, recording=args.recording)
     elif args.bench_command == "lockstep":
-        out = bench.bench_lockstep(cfg, runs=args.runs, controller=args.controller)
+        out = bench.bench_lockstep(
+            cfg, runs=args.runs, controller=args.controller, recording=args.recording
+        )
     else:
         out = bench.bench_controller(cfg, cycles=args.cycles)
     if args.json:

@@ -27,15 +27,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
     )
     free = insert(model, cfg.insertion.depth_mm, cfg.model.step_mm, ForceProfile())
     out = {
-        "force_n": plan.force_n,
-        "start_depth_mm": plan.start_depth_mm,
-        "stop_depth_mm": plan.stop_depth_mm,
-        "cost_mm3": plan.cost_mm3,
-        "depth_mm": plan.depth_mm.tolist(),
-        "tip_deflection_mm": plan.tip_deflection_mm.tolist(),
+        **plan.as_dict(),
         "tip_deflection_final_mm": float(plan.tip_deflection_mm[-1]),
         "uncorrected_tip_deflection_final_mm": float(free.tip_deflection_mm[-1]),
-        "evaluations": plan.evaluations,
     }
     if args.json:
         print_json(out)

@@ -17,14 +17,17 @@ EventSink = Callable[[str, dict[str, object]], None]
 class Events:
     def __init__(self, sink: EventSink | None = None) -> None:
         self.sink = sink
+        #: A second sink that sees every event: the run's recording (hilctl.recording).
+        self.tap: EventSink | None = None
 
     def emit(self, name: str, fields: dict[str, object]) -> None:
-        if self.sink is None:
-            return
-        try:
-            self.sink(name, fields)
-        except Exception:
-            _log.exception("event sink failed on %s", name)
+        for sink in (self.sink, self.tap):
+            if sink is None:
+                continue
+            try:
+                sink(name, fields)
+            except Exception:
+                _log.exception("event sink failed on %s", name)
 
     def can_fault(self, kind: str, text: str) -> None:
         """The codec's report of a frame it refused (bad CRC, counter, range...)."""

@@ -89,6 +89,8 @@ class ControlLoop:
         self.truth = truth
         #: Called with every frame this loop sends or receives (a CAN trace), if set.
         self.trace: Callable[[can.Message], None] | None = None
+        #: Called with every FBG frame the loop is given (the run's recording), if set.
+        self.fbg_tap: Callable[[WavelengthFrame], None] | None = None
         self.state = LoopState.UNCONFIGURED
         self.stop_reason = ""
         self.faults: list[str] = []
@@ -209,6 +211,12 @@ class ControlLoop:
 
     def on_fbg(self, frame: WavelengthFrame) -> None:
         """One control cycle (never raises: a failure of any part is a safe stop)."""
+        if self.fbg_tap is not None:
+            try:
+                self.fbg_tap(frame)
+            except Exception as err:
+                self.fbg_tap = None  # the recording stops; the run goes on
+                self.events.internal_error("recording (FBG frame)", f"{err!r}", err)
         if self.state != LoopState.ACTIVE:
             return
         self._part = "frame check and estimator"
@@ -286,6 +294,7 @@ class ControlLoop:
             self._guard(f"bus error on send: {err}")
             return
         if self.trace is not None:
+            msg.is_rx = False  # sent by hilctl
             self.trace(msg)
 
     def _guard(self, reason: str) -> None:

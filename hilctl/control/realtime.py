@@ -131,6 +131,8 @@ def run_insertion(
     if keep is not None:
         keep["loop"] = loop
         keep["overruns"] = lateness
+        if "attach" in keep:  # the run's recording (hilctl.recording)
+            keep["attach"](loop)
     loop.configure()
     if loop.state == LoopState.SAFE_STOP:
         return run_figures(loop, 0.0)

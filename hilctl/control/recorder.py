@@ -4,6 +4,7 @@ column names (``cycles.csv`` is written from it)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -30,15 +31,35 @@ class Recorder:
     capacity: int
     data: np.ndarray = field(init=False)
     n: int = 0
+    #: The recording's shared rows (:mod:`hilctl.recording`), when the run is recorded: the
+    #: rows are written there and their count published, nothing more per cycle.
+    shared: Any = None
 
     def __post_init__(self) -> None:
         self.data = np.full((self.capacity, len(COLUMNS)), np.nan)
 
+    def share(self, rings: Any) -> None:
+        """Keep the rows in ``rings.cycles`` from now on (the rows so far copied there)."""
+        rows = rings.cycles
+        rows[: self.n] = self.data[: self.n]
+        self.data, self.shared = rows, rings
+        rings.publish_cycles(self.n)
+
+    def unshare(self) -> None:
+        """The rows back in this process's own memory (before the recording's map closes)."""
+        if self.shared is not None or not self.data.flags.owndata:
+            self.data = np.array(self.data)
+            self.shared = None
+
     def add(self, row: tuple[float, ...]) -> None:
         if self.n == self.data.shape[0]:
+            # Full: a private copy, twice the size; the recording keeps what it had.
             self.data = np.vstack([self.data, np.full_like(self.data, np.nan)])
+            self.shared = None
         self.data[self.n] = row
         self.n += 1
+        if self.shared is not None:
+            self.shared.publish_cycles(self.n)
 
     def column(self, name: str) -> np.ndarray:
         return self.data[: self.n, COLUMNS.index(name)]

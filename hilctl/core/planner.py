@@ -39,6 +39,18 @@ class Plan:
     tip_deflection_mm: FloatArray
     evaluations: int
 
+    def as_dict(self) -> dict[str, object]:
+        """The plan as ``hilctl plan --json`` gives it (spec §7's keys)."""
+        return {
+            "force_n": self.force_n,
+            "start_depth_mm": self.start_depth_mm,
+            "stop_depth_mm": self.stop_depth_mm,
+            "cost_mm3": self.cost_mm3,
+            "depth_mm": self.depth_mm.tolist(),
+            "tip_deflection_mm": self.tip_deflection_mm.tolist(),
+            "evaluations": self.evaluations,
+        }
+
     @property
     def profile(self) -> ForceProfile:
         return ForceProfile(self.force_n, self.start_depth_mm, self.stop_depth_mm)

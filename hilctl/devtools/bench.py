@@ -125,23 +125,41 @@ def bench_fbg(cfg: HilctlConfig, frames: int = 20_000) -> dict[str, Any]:
     }
 
 
-def bench_lockstep(cfg: HilctlConfig, runs: int = 5, controller: str = "rl-apid") -> dict[str, Any]:
+def bench_lockstep(
+    cfg: HilctlConfig, runs: int = 5, controller: str = "rl-apid", recording: bool = False
+) -> dict[str, Any]:
     """Wall time of whole lockstep insertions (``hilctl simulate``'s path: both nodes, every
-    frame through cantools, E2E and counters), after one warm-up run. The plan is made once,
-    outside the timing, as a session does."""
+    frame through the codec, E2E and counters), after one warm-up run. The plan is made once,
+    outside the timing, as a session does.
+
+    ``recording``: each seed also run recorded to a ``run.mcap`` (:mod:`hilctl.recording`:
+    the loop's rows, every CAN and FBG frame), the two alternating, so that both see the
+    same hour of this machine; ``recording_cost_pct`` is the difference of the medians."""
+    import tempfile
+    from pathlib import Path
+
     from hilctl.experiments.simulate import nominal_plan, simulate
 
     plan = nominal_plan(cfg)
     simulate(cfg, controller, seed=0, plan=plan)  # JIT caches, imports
-    walls, cpus, cycles = [], [], 0
-    for seed in range(runs):
-        c0 = time.process_time()
-        out = simulate(cfg, controller, seed=seed, plan=plan)
-        cpus.append(time.process_time() - c0)
-        walls.append(float(out["wall_s"]))
-        cycles = int(out["cycles"])
+    walls, cpus, recorded, cycles = [], [], [], 0
+    with tempfile.TemporaryDirectory() as tmp:
+        if recording:
+            _recorded_run(cfg, controller, 0, plan, Path(tmp) / "warm-up")
+        for seed in range(runs):
+            c0 = time.process_time()
+            out = simulate(cfg, controller, seed=seed, plan=plan)
+            cpus.append(time.process_time() - c0)
+            walls.append(float(out["wall_s"]))
+            cycles = int(out["cycles"])
+            if recording:
+                recorded.append(_recorded_run(cfg, controller, seed, plan, Path(tmp) / f"r{seed}"))
+        if recording:
+            from hilctl.recording import recorder
+
+            recorder().close()  # every file finished before the directory goes
     w = np.asarray(walls)
-    return {
+    out = {
         "controller": controller,
         "runs": runs,
         "depth_mm": cfg.insertion.depth_mm,
@@ -153,3 +171,23 @@ def bench_lockstep(cfg: HilctlConfig, runs: int = 5, controller: str = "rl-apid"
         "us_per_cycle_median": float(np.median(w)) / max(cycles, 1) * 1e6,
         "wall_s_runs": [round(x, 3) for x in walls],
     }
+    if recording:
+        r = float(np.median(recorded))
+        out["recorded_wall_s_median"] = r
+        out["recorded_wall_s_runs"] = [round(x, 3) for x in recorded]
+        out["recording_cost_pct"] = 100.0 * (r - out["wall_s_median"]) / out["wall_s_median"]
+    return out
+
+
+def _recorded_run(cfg: HilctlConfig, controller: str, seed: int, plan: Any, run_dir: Any) -> float:
+    """One insertion recorded as a session records it (its CAN trace to the recording only:
+    the ASC file is not what is measured); its wall time."""
+    from hilctl.experiments.simulate import simulate
+    from hilctl.recording import Recording, recorder
+
+    run_dir.mkdir(parents=True)
+    rec = Recording.start(recorder(), run_dir, cfg, plan, {"seed": str(seed)})
+    keep: dict[str, Any] = {"attach": rec.attach}
+    out = simulate(cfg, controller, seed=seed, plan=plan, can_trace=rec, keep=keep)
+    rec.close()
+    return float(out["wall_s"])

@@ -33,12 +33,18 @@ from hilctl.config import HilctlConfig
 _FIGURES = ("latency_us_p50", "latency_us_p99", "latency_us_max", "missed_cycles", "frames")
 
 
-def bench_realtime(cfg: HilctlConfig, seconds: float = 60.0) -> dict[str, Any]:
+def bench_realtime(
+    cfg: HilctlConfig, seconds: float = 60.0, recording: bool = False
+) -> dict[str, Any]:
     """Null, hilctl, null: the top level is hilctl's run (spec §7's keys), beside the null
     runs' mean (``null_*``), the difference (``overhead_us_*``) and the longest pause of the
     host that the null runs saw (``host_stall_ms_max``). SCHED_FIFO for both processes where
     the config asks for it (``[daemon] realtime_priority``, as the daemon) and it is
-    permitted."""
+    permitted.
+
+    ``recording``: a fourth run, hilctl's recorded to a ``run.mcap`` (:mod:`hilctl.recording`),
+    after the third; ``recording_*`` are its figures and their difference from the unrecorded
+    run's."""
     prio = cfg.daemon.realtime_priority
     fifo = prio > 0 and _fifo_permitted()
     runs = [
@@ -56,6 +62,14 @@ def bench_realtime(cfg: HilctlConfig, seconds: float = 60.0) -> dict[str, Any]:
     out["missed_over_null_pct"] = (
         100.0 * (out["missed_cycles"] - out["null_missed_cycles"]) / max(out["frames"], 1)
     )
+    if recording:
+        rec = _run(cfg, seconds, fifo, null=False, recording=True)
+        runs.append(rec)
+        for key in _FIGURES:
+            out[f"recording_{key}"] = rec[key]
+        for q in ("p50", "p99"):
+            out[f"recording_cost_us_{q}"] = rec[f"latency_us_{q}"] - out[f"latency_us_{q}"]
+        out["recording_run_state"] = rec["run_state"]
     out["runs"] = runs
     return out
 
@@ -90,7 +104,9 @@ def _bench_config(cfg: HilctlConfig, seconds: float) -> HilctlConfig:
     return cfg.model_copy(update={"can": can_cfg, "demodulator": demod, "insertion": insertion})
 
 
-def _run(cfg: HilctlConfig, seconds: float, fifo: bool, null: bool) -> dict[str, Any]:
+def _run(
+    cfg: HilctlConfig, seconds: float, fifo: bool, null: bool, recording: bool = False
+) -> dict[str, Any]:
     from hilctl.experiments.fwsim_process import FirmwareSim
     from hilctl.experiments.simulate import nominal_plan
     from hilctl.io.bus import make_bus
@@ -112,10 +128,12 @@ def _run(cfg: HilctlConfig, seconds: float, fifo: bool, null: bool) -> dict[str,
             r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
             if plan is None:
                 result = null_controller(cfg, bus, demod, seconds)
-            else:
+            elif not recording:
                 from hilctl.control.realtime import run_insertion
 
                 result = run_insertion(cfg, bus, demod, "rl-apid", plan, max_seconds=seconds + 15)
+            else:
+                result = _recorded(cfg, bus, demod, plan, seconds)
             r1, t1 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
             demod.close()
             bus.shutdown()
@@ -125,7 +143,7 @@ def _run(cfg: HilctlConfig, seconds: float, fifo: bool, null: bool) -> dict[str,
     lat = sim.report.get("latency", {})
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     out: dict[str, Any] = {
-        "controller": "null" if null else "hilctl",
+        "controller": "null" if null else "hilctl, recorded" if recording else "hilctl",
         "sched": "SCHED_FIFO" if fifo else "SCHED_OTHER",
         "seconds": round(t1 - t0, 2),
         "cycles": lat.get("answered", 0),
@@ -209,3 +227,24 @@ def _fresh_track(codec: Any, link: Any, bus: Any, demod: Any, send: Any) -> None
         decoded = codec.receive(frame) if frame is not None else None
         if decoded is not None and decoded[0] == "StageStatus" and decoded[1]["DepthMm"] <= 1e-6:
             seen += 1
+
+
+def _recorded(cfg: HilctlConfig, bus: Any, demod: Any, plan: Any, seconds: float) -> dict[str, Any]:
+    """hilctl's run with its recording, as the daemon records it."""
+    import tempfile
+    from pathlib import Path
+
+    from hilctl.control.realtime import run_insertion
+    from hilctl.recording import Recording, recorder
+
+    with tempfile.TemporaryDirectory() as tmp:
+        process = recorder()
+        rec = Recording.start(process, Path(tmp), cfg, plan, {"bench": "realtime"})
+        keep: dict[str, Any] = {"attach": rec.attach}
+        result = run_insertion(
+            cfg, bus, demod, "rl-apid", plan, max_seconds=seconds + 15, keep=keep,
+            trace=rec.can,
+        )  # fmt: skip
+        rec.close()
+        process.close()
+    return result

@@ -341,6 +341,9 @@ def run_prepared(
     if progress is not None:
         progress("report", done, total)
     from hilctl.experiments.report import write_report
+    from hilctl.recording import close_recorder
+
+    close_recorder()  # every run.mcap finished
 
     write_report(root)
     if interrupted:
@@ -363,10 +366,20 @@ def _one_run(
     (run_dir / "config.json").write_text(json.dumps(resolved_dump(cfg), indent=1), encoding="utf-8")
     keep: dict[str, Any] = {}
     writer = can.ASCWriter(str(run_dir / "can.asc"))
+    identity = {
+        "hilctl_version": __version__, "git_revision": revision, "seed": str(seed),
+        "session": run_dir.parent.name, "run": run_dir.name, "group": group.name,
+        "controller": group.controller,
+    }  # fmt: skip
+    recording, why_not = _start_recording(run_dir, cfg, plan, identity)
+    trace: Any = writer
+    if recording is not None:
+        keep["attach"] = recording.attach
+        trace = _Tee(writer, recording)
     result: dict[str, Any] = {}
     interrupted = False
     try:
-        result = runner(cfg, group.controller, seed, plan, writer, keep)
+        result = runner(cfg, group.controller, seed, plan, trace, keep)
     except SessionInterrupted:
         interrupted = True
     except HilctlError:
@@ -381,6 +394,10 @@ def _one_run(
         writer.stop()
         loop = keep.get("loop")
         rows = write_cycles(run_dir / "cycles.csv", loop) if loop is not None else 0
+        if recording is not None:
+            recorded = recording.close()
+        else:
+            recorded = {"file": None, "complete": False, "note": why_not}
     complete = bool(result) and result.get("state") == "done" and not interrupted
     meta = {
         "group": group.name,
@@ -393,6 +410,7 @@ def _one_run(
         "rows": rows,
         "complete": complete,
         "faults": result.get("faults", ["interrupted (SIGINT/SIGTERM)"] if interrupted else []),
+        "recording": recorded,
         "result": result,
     }
     (run_dir / "meta.json").write_text(
@@ -404,6 +422,29 @@ def _one_run(
         reason = "; ".join(meta["faults"]) or "did not finish"
         (run_dir / INCOMPLETE).write_text(reason + "\n", encoding="utf-8")
     return interrupted, complete
+
+
+class _Tee(can.Listener):
+    """The run's CAN trace to the ASC file and to the recording."""
+
+    def __init__(self, writer: can.Listener, recording: Any) -> None:
+        self.writer, self.recording = writer, recording
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.writer.on_message_received(msg)
+        self.recording.can(msg)
+
+
+def _start_recording(
+    run_dir: Path, cfg: HilctlConfig, plan: Any, identity: dict[str, str]
+) -> tuple[Any, str]:
+    """The run's ``run.mcap`` recording, or None and why not (the run goes on without it)."""
+    from hilctl import recording
+
+    try:
+        return recording.Recording.start(recording.recorder(), run_dir, cfg, plan, identity), ""
+    except (OSError, ValueError) as err:
+        return None, f"no recording: {err}"
 
 
 def _clean(v: Any) -> Any:

@@ -91,14 +91,22 @@ def simulate(
     loop = ControlLoop(cfg, ctl_bus, make_controller(cfg, name), plan, truth=plant.true_tip_mm)
     if keep is not None:
         keep["loop"] = loop
+        if "attach" in keep:  # the run's recording (hilctl.recording)
+            keep["attach"](loop)
     if can_trace is not None:
 
-        def trace(msg: Any) -> None:
-            msg.timestamp = loop.ticks / cfg.drive.tick_hz
-            can_trace.on_message_received(msg)
+        def traced(is_rx: bool) -> Callable[[Any], None]:
+            """hilctl's side of the bus: what it sends is Tx, what the simulator sends Rx."""
 
-        ctl_bus.trace = trace
-        sim_bus.trace = trace
+            def trace(msg: Any) -> None:
+                msg.timestamp = loop.ticks / cfg.drive.tick_hz
+                msg.is_rx = is_rx
+                can_trace.on_message_received(msg)
+
+            return trace
+
+        ctl_bus.trace = traced(False)
+        sim_bus.trace = traced(True)
     t0 = time.perf_counter()
     try:
         loop.configure()

@@ -1,0 +1,233 @@
+"""Each run recorded as one MCAP file, ``run.mcap``, and the daemon's live view.
+
+The run's process does as little as it can: the loop's rows, CAN frames and FBG frames go
+into shared columns (:mod:`.rings`: stores and a count, no serialisation), events into a
+pipe. A recorder process (:mod:`.writer`, one per owner: a session's worker, the daemon)
+reads them and writes the MCAP through foxglove-sdk, whose one ``log()`` path also feeds
+the Foxglove WebSocket server of ``[live]``.
+
+::
+
+    recording = Recording.start(recorder(), run_dir, cfg, plan, metadata)
+    recording.attach(loop)                # when the loop exists (keep["attach"])
+    ...                                   # the run; recording.can(msg) from the CAN trace
+    recording.close()                     # after cycles.csv is written
+
+A recording never stops a run: if the recorder process is gone, the run goes on and the
+recording says so in the run's meta.json (``recording`` key).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing.util
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from hilctl.recording.rings import Rings, Sizes
+from hilctl.recording.writer import RunStart
+
+#: How long the recorder may take to take a run (s; its first start imports foxglove).
+START_TIMEOUT_S = 30.0
+
+
+class RecorderProcess:
+    """The recorder process of one owner: ``python -m hilctl.recording.writer``, its orders
+    on a socket pair (a :class:`multiprocessing.connection.Connection` over it). A plain
+    child process: no multiprocessing start method, no helper processes, safe to start from
+    the daemon, which has threads. It ends on :meth:`close`, or by itself when its owner is
+    gone (the socket closes), after finishing every file it has open."""
+
+    def __init__(self, live: dict[str, Any] | None = None) -> None:
+        ours, theirs = socket.socketpair()
+        cmd = [sys.executable, "-m", "hilctl.recording.writer", str(theirs.fileno())]
+        if live:
+            cmd.append(json.dumps(live))
+        self.proc = subprocess.Popen(cmd, pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL)
+        theirs.close()
+        self.conn = Connection(ours.detach())
+        self.live_port: int | None = None
+        self.error = ""
+        if live:
+            reply = self._reply(START_TIMEOUT_S)
+            if reply is not None and reply[0] == "live":
+                self.live_port = int(reply[1])
+            elif reply is not None:
+                self.error = str(reply[1])
+
+    def _reply(self, timeout_s: float) -> tuple[Any, ...] | None:
+        try:
+            if self.conn.poll(timeout_s):
+                reply: tuple[Any, ...] = self.conn.recv()
+                return reply
+        except (EOFError, OSError):
+            pass
+        self.error = "the recorder process is gone"
+        return None
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def send(self, message: tuple[Any, ...]) -> bool:
+        """Hand a message over; False (and :attr:`error` set) if the process is gone."""
+        try:
+            self.conn.send(message)
+            return True
+        except (OSError, ValueError) as err:
+            self.error = f"the recorder process is gone ({err})"
+            return False
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Let it finish every open file, then end it. Idempotent."""
+        if not self.conn.closed:
+            self.send(("stop",))
+            self.conn.close()
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5.0)
+
+
+_PROCESS: RecorderProcess | None = None
+
+
+def recorder() -> RecorderProcess:
+    """This process's recorder (a session's worker records all its runs through one),
+    started on first use and again if it has died. It is closed when this process exits
+    (a multiprocessing finaliser: it runs in a pool's worker too, before the worker's
+    daemonic children are ended), so that every file it has open is finished."""
+    global _PROCESS
+    if _PROCESS is None or not _PROCESS.alive:
+        _PROCESS = RecorderProcess()
+        multiprocessing.util.Finalize(_PROCESS, _PROCESS.close, exitpriority=10)
+    return _PROCESS
+
+
+def close_recorder() -> None:
+    """End this process's recorder (its files finished), if it has one."""
+    global _PROCESS
+    if _PROCESS is not None:
+        _PROCESS.close()
+        _PROCESS = None
+
+
+def use(process: RecorderProcess) -> None:
+    """Record this process's runs through ``process`` (the daemon's, which serves the live
+    view)."""
+    global _PROCESS
+    _PROCESS = process
+
+
+class _NoLoop:
+    ticks = 0  # before the loop is attached: time 0
+
+
+class Recording:
+    """One run's recording: its shared columns and the taps the run calls."""
+
+    def __init__(self, process: RecorderProcess, rings: Rings, run: str, path: Path) -> None:
+        self.process, self.rings, self.run, self.path = process, rings, run, path
+        self.clock: Callable[[], float] = lambda: 0.0
+        self._loop: Any = _NoLoop()
+        self._period = 1.0
+        self._recorder: Any = None
+        self.note = ""  # why the recording is not whole ("" if it is)
+
+    @classmethod
+    def start(
+        cls,
+        process: RecorderProcess,
+        run_dir: Path,
+        cfg: Any,
+        plan: Any,
+        metadata: dict[str, str],
+    ) -> Recording:
+        """Columns for the run's worst case, and the recorder told of them."""
+        from hilctl.io.can_protocol import dbc_text
+
+        rate = cfg.drive.tick_hz
+        cycles = int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * rate * 1.5) + 1000
+        layout = cfg.fbg.layout()
+        fibres, gratings = layout.shape
+        sizes = Sizes(cycles, len(_columns()), cycles * 8, cycles * 2, fibres * gratings)
+        rings = Rings(sizes)
+        path = run_dir / "run.mcap"
+        from firmware_sim.config import resolved_dump
+
+        attachments = {
+            "hilctl.dbc": ("text/plain", dbc_text().encode()),
+            "config.json": ("application/json", json.dumps(resolved_dump(cfg)).encode()),
+            "plan.json": ("application/json", json.dumps(plan.as_dict()).encode()),
+            "fbg_calibration.json": (
+                "application/json",
+                json.dumps(
+                    {
+                        "center_wavelengths_nm": cfg.fbg.center_wavelengths_nm,
+                        "calibration_per_mm": cfg.fbg.calibration_per_mm,
+                        "band_nm": cfg.fbg.band_nm,
+                    }
+                ).encode(),
+            ),
+        }
+        start = RunStart(
+            run_dir.name, str(path), rings.path, sizes, (fibres, gratings),
+            cfg.geometry.guide_to_tissue_mm, time.time_ns(), attachments,
+            {"hilctl": metadata},
+        )  # fmt: skip
+        out = cls(process, rings, run_dir.name, path)
+        if not process.send(("start", start)):
+            out.note = process.error
+        return out
+
+    def attach(self, loop: Any) -> None:
+        """Record ``loop``: its rows, the FBG frames it is given, its events; times are the
+        loop's ticks (run time, in lockstep and in real time alike)."""
+        self._loop, self._period = loop, 1.0 / float(loop.cfg.drive.tick_hz)
+        self.clock = lambda: loop.ticks * self._period
+        self._recorder = loop.recorder
+        loop.recorder.share(self.rings)
+        loop.fbg_tap = self.fbg
+        loop.events.tap = self.event
+
+    # ------------------------------------------------------------------ taps (the run's path)
+    def can(self, msg: Any) -> None:
+        self.rings.add_can(self._loop.ticks * self._period, msg.arbitration_id, msg.data,
+                           not msg.is_rx)  # fmt: skip
+
+    on_message_received = can  # a python-can Listener's method: the recording as a CAN trace
+
+    def fbg(self, frame: Any) -> None:
+        self.rings.add_fbg(self.clock(), frame.sequence, frame.timestamp_ns, frame.wavelengths_nm)
+
+    def event(self, name: str, fields: dict[str, object]) -> None:
+        if name == "internal_error":
+            fields = {k: v for k, v in fields.items() if k != "traceback"}
+        self.process.send(("event", self.run, self.clock(), name, dict(fields)))
+
+    # ------------------------------------------------------------------ end
+    def close(self) -> dict[str, Any]:
+        """The run is over (its cycles.csv written): the rows back in the run's own memory,
+        the recorder told to finish the file. Returns what meta.json says of it."""
+        if self._recorder is not None:
+            self._recorder.unshare()
+        sent = self.process.send(("end", self.run))
+        if not sent and not self.note:
+            self.note = self.process.error
+        self.rings.close()
+        if not self.process.alive:
+            self.rings.unlink()  # else the recorder removes it once it has it mapped
+        return {"file": self.path.name, "complete": not self.note, "note": self.note}
+
+
+def _columns() -> tuple[str, ...]:
+    from hilctl.control.recorder import COLUMNS
+
+    return COLUMNS

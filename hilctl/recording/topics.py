@@ -1,0 +1,108 @@
+"""The recording's topics, the same in ``run.mcap`` and on the live view.
+
+======================  =============  ===================================================
+topic                   encoding       one message per
+======================  =============  ===================================================
+``/hilctl/cycle``       JSON           control cycle: the columns of ``cycles.csv``
+``/can/frames``         JSON           CAN frame on the bus: id, data, direction, the
+                                       message's name and its decoded signals
+``/fbg/frames``         JSON           FBG frame: sequence, stamp, wavelengths (nm)
+``/hilctl/events``      JSON           state change, fault, stop reason, overrun warning
+``/needle/shape``       protobuf       ~20 Hz: the estimated needle (foxglove.SceneUpdate,
+                                       a line strip in the frame ``needle``, mm)
+======================  =============  ===================================================
+
+Times: each message's log time is the run's start (wall clock) plus its run time, so that
+the five topics line up on one time axis.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from hilctl.control.recorder import COLUMNS
+
+CYCLE = "/hilctl/cycle"
+CAN_FRAMES = "/can/frames"
+FBG_FRAMES = "/fbg/frames"
+EVENTS = "/hilctl/events"
+SHAPE = "/needle/shape"
+#: MCAP chunk size: what a writer killed outright can lose at most (uncompressed bytes).
+CHUNK_BYTES = 256 * 1024
+SHAPE_PERIOD_S = 0.05  # 20 Hz
+SHAPE_FRAME = "needle"
+
+_NUMBER = {"type": ["number", "null"]}
+SCHEMAS: dict[str, dict[str, Any]] = {
+    CYCLE: {
+        "title": "hilctl.Cycle",
+        "type": "object",
+        "properties": {name: _NUMBER for name in COLUMNS},
+    },
+    CAN_FRAMES: {
+        "title": "hilctl.CanFrame",
+        "type": "object",
+        "properties": {
+            "t_s": {"type": "number"},
+            "id": {"type": "integer"},
+            "data": {"type": "array", "items": {"type": "integer"}},
+            "direction": {"type": "string", "enum": ["tx", "rx"]},
+            "name": {"type": "string"},
+            "signals": {"type": ["object", "null"], "additionalProperties": {"type": "number"}},
+        },
+    },
+    FBG_FRAMES: {
+        "title": "hilctl.FbgFrame",
+        "type": "object",
+        "properties": {
+            "t_s": {"type": "number"},
+            "sequence": {"type": "integer"},
+            "timestamp_ns": {"type": "integer"},
+            "wavelengths_nm": {
+                "type": "array",
+                "items": {"type": "array", "items": _NUMBER},
+            },
+        },
+    },
+    EVENTS: {
+        "title": "hilctl.Event",
+        "type": "object",
+        "properties": {"t_s": {"type": "number"}, "event": {"type": "string"}},
+    },
+}
+
+
+def channels(context: Any) -> dict[str, Any]:
+    """The five channels on a foxglove-sdk context."""
+    import foxglove
+    from foxglove.channels import SceneUpdateChannel
+
+    out: dict[str, Any] = {
+        topic: foxglove.Channel(topic, schema=schema, message_encoding="json", context=context)
+        for topic, schema in SCHEMAS.items()
+    }
+    out[SHAPE] = SceneUpdateChannel(SHAPE, context=context)
+    return out
+
+
+def scene_update(points: list[tuple[float, float]], log_time_ns: int) -> Any:
+    """The needle as a line strip through ``points`` (z along the insertion, u lateral)."""
+    from foxglove.messages import (
+        Color,
+        LinePrimitive,
+        LinePrimitiveLineType,
+        Point3,
+        SceneEntity,
+        SceneUpdate,
+        Timestamp,
+    )
+
+    line = LinePrimitive(
+        type=LinePrimitiveLineType.LineStrip,
+        thickness=1.27,  # the needle's outer diameter (mm), drawn in scene units
+        points=[Point3(x=z, y=u, z=0.0) for z, u in points],
+        color=Color(r=0.85, g=0.85, b=0.9, a=1.0),
+    )
+    stamp = Timestamp(log_time_ns // 1_000_000_000, log_time_ns % 1_000_000_000)
+    entity = SceneEntity(timestamp=stamp, frame_id=SHAPE_FRAME, id="needle", lines=[line])
+    return SceneUpdate(entities=[entity])

@@ -1,0 +1,323 @@
+"""The recorder process: it reads each recorded run's shared columns (:mod:`.rings`) and
+writes them into the run's ``run.mcap`` through foxglove-sdk, and, when the daemon has a
+``[live]`` section enabled, to the Foxglove WebSocket server it hosts, decimated.
+
+It runs apart from the control loop (its own process, so its JSON encoding never holds the
+loop's GIL) and takes its orders on a pipe: ``("start", RunStart)``, ``("event", run, t_s,
+name, fields)``, ``("end", run)``, ``("stop",)``. When the pipe closes (its owner is gone,
+even by SIGKILL) it writes what the columns still hold, closes every file and exits. MCAP
+chunks are flushed at least every :data:`FLUSH_S`, so that a recorder killed outright loses
+at most that last chunk and leaves a file that a streaming reader opens.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+
+from hilctl.recording import topics
+from hilctl.recording.rings import CAN, CYCLES, FBG, Rings, Sizes
+
+#: How often the columns are read (s).
+POLL_S = 0.02
+#: The longest a written message waits in the MCAP writer's open chunk (s).
+FLUSH_S = 0.5
+#: The live view's queue of messages per channel waiting for the server's thread.
+LIVE_QUEUE = 512
+
+
+@dataclass(frozen=True)
+class RunStart:
+    run: str  # the run's label (its directory's name)
+    path: str  # where run.mcap goes
+    rings_path: str
+    sizes: Sizes
+    fbg_shape: tuple[int, int]
+    guide_to_tissue_mm: float
+    t0_ns: int  # wall-clock time of the run's t = 0 (the messages' log times)
+    attachments: dict[str, tuple[str, bytes]]  # name → (media type, data)
+    metadata: dict[str, dict[str, str]]
+
+
+@dataclass
+class _Run:
+    start: RunStart
+    rings: Rings
+    writer: Any
+    channels: dict[str, Any]
+    codec: Any
+    context: Any  # the foxglove context: its channels close when it goes
+    done: dict[int, int] = field(default_factory=lambda: {CYCLES: 0, CAN: 0, FBG: 0})
+    shape_at_s: float = -math.inf
+    flushed_at: float = 0.0
+    path_z: list[float] = field(default_factory=list)
+    path_u: list[float] = field(default_factory=list)
+
+
+class Live:
+    """The WebSocket server's side: the same topics at ``rate_hz`` per topic, handed over
+    through a bounded queue that drops when full to the thread that logs them, so that a
+    slow or vanished viewer only ever costs this process a dropped message."""
+
+    def __init__(self, host: str, port: int, rate_hz: float) -> None:
+        import threading
+
+        import foxglove
+
+        self.context = foxglove.Context()
+        self.server = foxglove.start_server(
+            name="hilctl", host=host, port=port, context=self.context
+        )
+        self.port = self.server.port
+        self.period_s = 1.0 / rate_hz
+        self.channels = topics.channels(self.context)
+        self._last: dict[str, float] = {}
+        self.queue: deque[tuple[str, Any, int]] = deque()
+        self.dropped = 0
+        self._wake = threading.Event()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
+        self._thread.start()
+
+    def offer(self, topic: str, t_s: float, payload: Any, log_time: int) -> None:
+        """Pass a message on if ``topic`` has had none for a period of run time."""
+        if t_s - self._last.get(topic, -math.inf) < self.period_s and topic != topics.EVENTS:
+            return
+        self._last[topic] = t_s
+        if len(self.queue) >= LIVE_QUEUE:
+            self.dropped += 1
+            return
+        self.queue.append((topic, payload, log_time))
+        self._wake.set()
+
+    def new_run(self) -> None:
+        self._last.clear()
+
+    def _run(self) -> None:
+        while not self._stop:
+            self._wake.wait(0.1)
+            self._wake.clear()
+            while self.queue:
+                topic, payload, log_time = self.queue.popleft()
+                self.channels[topic].log(payload, log_time=log_time)
+
+    def close(self) -> None:
+        self._stop = True
+        self._wake.set()
+        self._thread.join(timeout=2.0)
+        self.server.stop()
+
+
+def serve(conn: Connection, live: dict[str, Any] | None) -> None:
+    """The process's main loop (see the module doc)."""
+    view = Live(**live) if live else None
+    if view is not None:
+        conn.send(("live", view.port))
+    runs: dict[str, _Run] = {}
+    try:
+        while True:
+            closed = False
+            try:
+                while conn.poll(POLL_S if not runs else 0):
+                    message = conn.recv()
+                    if message[0] == "stop":
+                        closed = True
+                        break
+                    _handle(message, runs, view)
+            except (EOFError, OSError):
+                closed = True  # the owner is gone: finish what there is
+            for name, run in list(runs.items()):
+                try:
+                    _drain(run, view)
+                except Exception as err:  # a bug here must not take the other runs along
+                    print(f"hilctl recorder: {run.start.path}: {err!r}", file=sys.stderr)
+                    _finish(runs.pop(name), view)
+            if closed:
+                break
+            if runs:
+                time.sleep(POLL_S)
+    finally:
+        for name in list(runs):
+            _finish(runs.pop(name), view)
+        if view is not None:
+            view.close()
+
+
+def _handle(message: tuple[Any, ...], runs: dict[str, _Run], view: Live | None) -> None:
+    kind = message[0]
+    if kind == "start":
+        start: RunStart = message[1]
+        runs[start.run] = _open(start)
+        if view is not None:
+            view.new_run()
+    elif kind == "event" and message[1] in runs:
+        _, name, t_s, event, fields = message
+        run = runs[name]
+        payload = orjson.dumps({"t_s": t_s, "event": event, **fields}, default=str)
+        _log(run, view, topics.EVENTS, t_s, payload)
+    elif kind == "end" and message[1] in runs:
+        run = runs.pop(message[1])
+        _drain(run, view)
+        _finish(run, view)
+
+
+def _open(start: RunStart) -> _Run:
+    import foxglove
+    from foxglove.mcap import MCAPWriteOptions
+
+    from hilctl.io.can_protocol import Codec
+
+    context = foxglove.Context()
+    writer = foxglove.open_mcap(
+        start.path,
+        allow_overwrite=True,
+        context=context,
+        writer_options=MCAPWriteOptions(chunk_size=topics.CHUNK_BYTES),
+    )
+    for name, (media, data) in start.attachments.items():
+        writer.attach(
+            log_time=start.t0_ns, create_time=start.t0_ns, name=name, media_type=media, data=data
+        )
+    for name, values in start.metadata.items():
+        writer.write_metadata(name, values)
+    rings = Rings(start.sizes, path=start.rings_path)
+    rings.unlink()  # mapped now: the file can go (the run has its own mapping)
+    run = _Run(start, rings, writer, topics.channels(context), Codec.load(strict=False), context)
+    run.flushed_at = time.monotonic()
+    return run
+
+
+def _log(run: _Run, view: Live | None, topic: str, t_s: float, payload: Any) -> None:
+    """One message (JSON bytes; a SceneUpdate on the shape's topic) to the file and the
+    live view."""
+    log_time = run.start.t0_ns + int(t_s * 1e9)
+    run.channels[topic].log(payload, log_time=log_time)
+    if view is not None:
+        view.offer(topic, t_s, payload, log_time)
+
+
+def _drain(run: _Run, view: Live | None) -> None:
+    """Everything published since the last call, each column in order."""
+    rings, done = run.rings, run.done
+    from hilctl.control.recorder import COLUMNS
+
+    n = rings.count(CYCLES)
+    rows = rings.cycles[done[CYCLES] : n].copy()
+    for row in rows:
+        values = dict(zip(COLUMNS, (None if v != v else float(v) for v in row), strict=True))
+        t_s = float(row[0])
+        _log(run, view, topics.CYCLE, t_s, orjson.dumps(values))
+        if row[2] == row[2]:  # a tip estimate (not NaN): the cut path grows, the shape is drawn
+            _grow_path(run, float(row[1]), float(row[2]))
+            if t_s - run.shape_at_s >= topics.SHAPE_PERIOD_S:
+                run.shape_at_s = t_s
+                _log(run, view, topics.SHAPE, t_s, _shape(run, t_s))  # every 50 ms: as is
+    done[CYCLES] = n
+
+    n = rings.count(CAN)
+    for rec in rings.can[done[CAN] : n].tolist():
+        t_s, frame_id, word, length, tx = rec
+        data = int(word).to_bytes(8, "little")[:length]
+        message = {
+            "t_s": t_s,
+            "id": frame_id,
+            "data": list(data),
+            "direction": "tx" if tx else "rx",
+            "name": run.codec.name_of(frame_id),
+            "signals": _signals(run.codec, frame_id, data),
+        }
+        _log(run, view, topics.CAN_FRAMES, t_s, orjson.dumps(message))
+    done[CAN] = n
+
+    n = rings.count(FBG)
+    fibres, gratings = run.start.fbg_shape
+    block = rings.fbg[done[FBG] : n]
+    for (t_s, seq, stamp), wl in zip(
+        block[["t", "seq", "stamp"]].tolist(), block["wl"].tolist(), strict=True
+    ):
+        message = {
+            "t_s": t_s,
+            "sequence": seq,
+            "timestamp_ns": stamp,
+            "wavelengths_nm": [
+                [None if v != v else v for v in wl[f * gratings : (f + 1) * gratings]]
+                for f in range(fibres)
+            ],
+        }
+        _log(run, view, topics.FBG_FRAMES, t_s, orjson.dumps(message))
+    done[FBG] = n
+    now = time.monotonic()
+    if now - run.flushed_at >= FLUSH_S:
+        run.writer.flush()
+        run.flushed_at = now
+
+
+def _signals(codec: Any, frame_id: int, data: bytes) -> dict[str, Any] | None:
+    """The frame's signals by the DBC (its layout, cantools' values), None if it has none."""
+    entry = codec._by_id.get(frame_id)
+    if entry is None or len(data) < entry.length:
+        return None
+    signals: dict[str, Any] = entry.packer.unpack(int.from_bytes(data[: entry.length], "little"))
+    return signals
+
+
+def _grow_path(run: _Run, depth_mm: float, tip_mm: float) -> None:
+    """The measured cut path (the tip where it passed each depth), every 0.25 mm."""
+    z = run.start.guide_to_tissue_mm + depth_mm
+    if not run.path_z or z >= run.path_z[-1] + 0.25:
+        run.path_z.append(z)
+        run.path_u.append(tip_mm)
+
+
+def _shape(run: _Run, t_s: float) -> Any:
+    """The estimated needle: from the guide (z = 0) straight to the tissue, then along the
+    measured cut path to the tip, as a SceneUpdate line strip (x: along the insertion, y:
+    the deflection, mm drawn as mm)."""
+    l0 = run.start.guide_to_tissue_mm
+    points = [(0.0, 0.0), (l0, 0.0), *zip(run.path_z, run.path_u, strict=True)]
+    return topics.scene_update(points, run.start.t0_ns + int(t_s * 1e9))
+
+
+def _finish(run: _Run, view: Live | None) -> None:
+    for column, name in ((CAN, "can"), (FBG, "fbg")):
+        refused = run.rings.refused(column)
+        if refused:
+            full = {"event": "recording_full", "column": name, "refused": refused}
+            _log(run, view, topics.EVENTS, 0.0, orjson.dumps(full))
+    run.writer.close()
+    run.rings.close()
+    Path(run.start.path).touch()  # its mtime: when it was complete
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hilctl.recording.writer FD [LIVE_JSON]``: serve the connection on FD."""
+    import json
+    import signal
+
+    args = sys.argv[1:] if argv is None else argv
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the owner stops it, through the pipe
+    np.seterr(all="ignore")
+    conn = Connection(int(args[0]))
+    live = json.loads(args[1]) if len(args) > 1 else None
+    try:
+        serve(conn, live)
+    except OSError as err:  # the live server's port taken, say: one line, the owner is told
+        print(f"hilctl recorder: {err}", file=sys.stderr)
+        with contextlib.suppress(OSError):
+            conn.send(("error", str(err)))
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

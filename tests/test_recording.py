@@ -1,0 +1,167 @@
+"""run.mcap, read back with the mcap package's reader (not the writer's library): the topics,
+a message per cycle, every CAN frame decodable by cantools from the DBC attached to the file,
+the attachments and the metadata; and what a SIGKILL leaves."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import cantools
+import numpy as np
+import pytest
+from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+
+from hilctl.cli import main
+from hilctl.recording import topics
+
+TOPICS = {topics.CYCLE, topics.CAN_FRAMES, topics.FBG_FRAMES, topics.EVENTS, topics.SHAPE}
+
+
+def _session(tmp_path: Path, depth_mm: float, speed_mm_s: float = 5.0) -> Path:
+    (tmp_path / "scenario.toml").write_text(
+        f"[insertion]\ndepth_mm = {depth_mm}\nspeed_mm_s = {speed_mm_s}\n"
+        f"[seeds]\ndepths_mm = [{depth_mm / 2}, {depth_mm}]\n"
+        f"[plan]\nforce_stop_depth_mm = {depth_mm - 2}\n",
+        encoding="utf-8",
+    )
+    path = tmp_path / "session.toml"
+    path.write_text(
+        '[session]\nname = "rec"\nconfig = "scenario.toml"\nrepetitions = 1\n'
+        '[[groups]]\nname = "RL-APID"\ncontroller = "rl-apid"\n',
+        encoding="utf-8",
+    )
+    return path
+
+
+def _messages(path: Path, topic: str) -> list[dict[str, Any]]:
+    with path.open("rb") as f:
+        return [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
+
+
+def test_a_session_run_is_recorded_in_one_mcap_file(tmp_path: Path) -> None:
+    assert main(["session", "run", str(_session(tmp_path, 8.0)), "--out", str(tmp_path)]) == 0
+    (run,) = tmp_path.glob("rec-*/rl-apid-01")
+    meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
+    assert meta["recording"] == {"file": "run.mcap", "complete": True, "note": ""}
+    mcap = run / "run.mcap"
+    with mcap.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        counts = {
+            summary.channels[i].topic: n
+            for i, n in summary.statistics.channel_message_counts.items()
+        }
+        attachments = {a.name: a.data for a in reader.iter_attachments()}
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert set(counts) == TOPICS
+    rows = np.genfromtxt(run / "cycles.csv", delimiter=",", names=True)
+    assert counts[topics.CYCLE] == rows.size == meta["rows"]
+    assert 10 <= counts[topics.SHAPE] <= 40  # 1.6 s of insertion at ~20 Hz
+    assert counts[topics.FBG_FRAMES] >= rows.size
+
+    # The cycles are cycles.csv's rows, column for column.
+    cycles = _messages(mcap, topics.CYCLE)
+    assert [c["depth_mm"] for c in cycles] == pytest.approx(rows["depth_mm"].tolist())
+    assert [c["tip_estimate_mm"] for c in cycles] == pytest.approx(rows["tip_estimate_mm"])
+
+    # Every CAN frame decodes, with cantools, from the DBC attached to the file.
+    db = cantools.database.load_string(attachments["hilctl.dbc"].decode(), database_format="dbc")
+    frames = _messages(mcap, topics.CAN_FRAMES)
+    assert len(frames) > 3 * rows.size
+    assert {f["direction"] for f in frames} == {"tx", "rx"}
+    for frame in frames:
+        decoded = db.decode_message(frame["id"], bytes(frame["data"]), decode_choices=False)
+        assert decoded == frame["signals"], frame
+        assert db.get_message_by_frame_id(frame["id"]).name == frame["name"]
+    names = {f["name"] for f in frames}
+    assert {"DriveCommand", "DriveStatus", "StageStatus", "Sync"} <= names
+
+    assert set(attachments) == {"hilctl.dbc", "config.json", "plan.json", "fbg_calibration.json"}
+    assert json.loads(attachments["config.json"]) == json.loads(
+        (run / "config.json").read_text(encoding="utf-8")
+    )
+    assert json.loads(attachments["plan.json"])["force_n"] < 0
+    hilctl = metadata["hilctl"]
+    assert hilctl["run"] == "rl-apid-01" and hilctl["seed"] == str(meta["seed"])
+    assert hilctl["session"] == run.parent.name and hilctl["git_revision"] == meta["git_revision"]
+    assert hilctl["hilctl_version"] == meta["hilctl_version"]
+    events = [e["event"] for e in _messages(mcap, topics.EVENTS)]
+    assert events[0] == "activated" and events[-1] == "done"
+
+
+def _stream(path: Path) -> tuple[dict[str, int], float]:
+    """Messages per topic in a file that may have no end (read as a stream, record by
+    record), and the last cycle's run time."""
+    counts: dict[str, int] = {}
+    channels: dict[int, str] = {}
+    last = -1.0
+    try:
+        for record in StreamReader(io.BytesIO(path.read_bytes())).records:
+            if isinstance(record, Channel):
+                channels[record.id] = record.topic
+            elif isinstance(record, Message):
+                topic = channels[record.channel_id]
+                counts[topic] = counts.get(topic, 0) + 1
+                if topic == topics.CYCLE:
+                    last = json.loads(record.data)["time_s"]
+    except (EndOfFile, RecordLengthLimitExceeded):
+        # Cut where the writer died: the end of the file, or the chunk it had open (its
+        # length is written when it closes, and is all ones until then).
+        pass
+    return counts, last
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kill", ["the run", "the run and the recorder"])
+def test_a_run_killed_mid_insertion_leaves_an_mcap_that_opens(tmp_path: Path, kill: str) -> None:
+    """SIGKILL mid-insertion. The run alone: its recorder, left behind, finishes the file
+    with everything the run had recorded. The run and its recorder at once: the file has
+    no end, a streaming reader opens it, and it runs up to the last chunk flushed."""
+    session = _session(tmp_path, 60.0, speed_mm_s=1.0)  # 60 000 cycles, ~10 s
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hilctl", "session", "run", str(session), "--out", str(out),
+         "--jobs", "1"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )  # fmt: skip
+    mcap = None
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        found = list(out.glob("rec-*/rl-apid-01/run.mcap"))
+        if found and found[0].stat().st_size > 3_000_000:  # chunks closed, the run going on
+            mcap = found[0]
+            break
+        time.sleep(0.05)
+    assert mcap is not None, "no run.mcap grew"
+    if kill == "the run":
+        proc.kill()
+    else:
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(30)
+    (run,) = out.glob("rec-*/rl-apid-01")
+    assert (run / "INCOMPLETE").exists()
+    time.sleep(3.0)  # an orphaned recorder finishes the file
+    counts, last_t = _stream(mcap)
+    assert counts.get(topics.CYCLE, 0) > 1000 and counts.get(topics.CAN_FRAMES, 0) > 3000
+    assert 1.0 < last_t < 60.0  # it stops mid-insertion, where the kill came
+    if kill == "the run":
+        with mcap.open("rb") as f:
+            summary = make_reader(f).get_summary()  # finished: it has its summary
+        assert summary is not None
+        n = {
+            summary.channels[i].topic: c
+            for i, c in summary.statistics.channel_message_counts.items()
+        }
+        assert n[topics.CYCLE] == counts[topics.CYCLE]
