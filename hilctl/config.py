@@ -272,6 +272,32 @@ class DaemonConfig(_Section):
     reset_timeout_ms: float = Field(3000.0, gt=0)  # fresh needle track before each run
 
 
+class LiveConfig(_Section):
+    """[live]: the daemon's live view, a Foxglove WebSocket server (hilctl/recording). It is
+    read-only (control stays on the UNIX socket) and binds a loopback address only."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: int = Field(8765, ge=0, le=65535)  # 0: any free port (the status says which)
+    rate_hz: float = Field(50.0, gt=0, le=1000)  # per topic, decimated
+
+    @field_validator("host")
+    @classmethod
+    def _loopback_only(cls, host: str) -> str:
+        import ipaddress
+
+        try:
+            loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+        except ValueError:
+            loopback = False
+        if not loopback:
+            raise ValueError(
+                f"{host!r} is not a loopback address: the live view binds 127.0.0.1 or ::1 "
+                "only (reach it from elsewhere through an SSH tunnel)"
+            )
+        return host
+
+
 #: The sections of a scenario file that belong to the end effector's simulator: the truth
 #: the controller does not know. hilctl carries them unread, to the simulator, which
 #: validates them (``firmware_sim/config.py``); any other section hilctl does not know is an
@@ -298,6 +324,7 @@ class HilctlConfig(_Section):
     can: CanConfig = CanConfig()
     loop: LoopConfig = LoopConfig()
     identify: IdentifyConfig = IdentifyConfig()
+    live: LiveConfig = LiveConfig()
     daemon: DaemonConfig = DaemonConfig()
     # The simulator's sections (SIMULATOR_SECTIONS), as written: firmware_sim validates them.
     plant: dict[str, Any] = Field(default_factory=dict)

@@ -125,6 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
         if action == "submit":
             q.add_argument("session", metavar="SESSION.toml")
             q.add_argument("--out", help="output directory (default: [daemon] out_dir)")
+        if action == "status":
+            q.add_argument(
+                "--follow", action="store_true", help="a live panel, 10 times a second (Ctrl-C)"
+            )
         q.add_argument("--socket", help="the daemon's socket (default: from --config)")
         q.add_argument("--config", metavar="CONFIG", help="the daemon's config file")
         q.add_argument("--json", action="store_true", help="print the daemon's JSON reply")

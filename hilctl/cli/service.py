@@ -5,8 +5,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
 from hilctl.cli.common import print_json, socket_path
+
+if TYPE_CHECKING:
+    from rich.panel import Panel
 
 
 def cmd_session_client(args: argparse.Namespace) -> int:
@@ -21,6 +25,8 @@ def cmd_session_client(args: argparse.Namespace) -> int:
             req["out"] = os.path.abspath(args.out)
     else:
         req = {"cmd": args.session_command}
+    if args.session_command == "status" and getattr(args, "follow", False):
+        return follow(socket_path(args))
     reply = request(socket_path(args), req)
     if args.json or args.session_command == "status":
         print_json(reply)
@@ -30,6 +36,74 @@ def cmd_session_client(args: argparse.Namespace) -> int:
         print(f"hilctl: error: {reply.get('error', 'refused')}", file=sys.stderr)
         return 1
     return 0
+
+
+#: The follow panel's refresh rate (Hz): one status request each time.
+FOLLOW_HZ = 10.0
+
+
+def follow(sock: str) -> int:
+    """``session status --follow``: the daemon's status as a live panel, refreshed at
+    :data:`FOLLOW_HZ` through the control socket (the daemon answers from its socket thread,
+    reading what the loop last recorded: the loop itself is asked nothing). Ctrl-C ends it
+    (status 0); a daemon that goes away ends it with one line (status 1)."""
+    import time
+
+    from rich.console import Console
+    from rich.live import Live
+
+    from hilctl.errors import HilctlError
+    from hilctl.service.control_socket import request
+
+    console = Console()
+    try:
+        with Live(console=console, refresh_per_second=FOLLOW_HZ, transient=False) as live:
+            while True:
+                try:
+                    status = request(sock, {"cmd": "status"}, timeout_s=2.0)
+                except (HilctlError, OSError) as err:
+                    live.stop()
+                    print(f"hilctl: error: {sock}: {err}", file=sys.stderr)
+                    return 1
+                live.update(status_panel(status))
+                time.sleep(1.0 / FOLLOW_HZ)
+    except KeyboardInterrupt:
+        return 0
+
+
+def status_panel(status: dict[str, object]) -> Panel:
+    """The panel of one status reply."""
+    from rich.table import Table
+
+    def num(v: object, fmt: str) -> str:
+        return format(v, fmt) if isinstance(v, int | float) else "–"
+
+    run = status.get("run_now") or {}
+    assert isinstance(run, dict)
+    live = status.get("live") or {}
+    assert isinstance(live, dict)
+    table = Table.grid(padding=(0, 2))
+    table.add_column(style="bold")
+    table.add_column()
+    rows = [
+        ("state", f"{status.get('state')} {status.get('detail') or ''}".strip()),
+        ("run", str(status.get("run") or "–")),
+        ("loop", str(run.get("state", "–"))),
+        ("depth", f"{num(run.get('depth_mm'), '.2f')} mm"),
+        ("tip estimate", f"{num(run.get('tip_estimate_mm'), '+.3f')} mm"),
+        ("F*", f"{num(run.get('force_reference_n'), '+.3f')} N"),
+        ("measured force", f"{num(run.get('force_measured_n'), '+.3f')} N"),
+        ("cycles", num(run.get("cycles"), "d")),
+        ("late frames", num(run.get("late_frames"), "d")),
+        ("overruns", num(run.get("overruns"), "d")),
+        ("last fault", str(run.get("last_fault") or "none")),
+        ("live view", str(live.get("url") or "off")),
+    ]
+    for k, v in rows:
+        table.add_row(k, v)
+    from rich.panel import Panel
+
+    return Panel(table, title="hilctl", subtitle="Ctrl-C to leave")
 
 
 def cmd_fault_reset(args: argparse.Namespace) -> int:

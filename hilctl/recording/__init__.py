@@ -97,6 +97,7 @@ class RecorderProcess:
 
 
 _PROCESS: RecorderProcess | None = None
+_GIVEN = False  # _PROCESS came from use(): its owner closes it
 
 
 def recorder() -> RecorderProcess:
@@ -104,26 +105,27 @@ def recorder() -> RecorderProcess:
     started on first use and again if it has died. It is closed when this process exits
     (a multiprocessing finaliser: it runs in a pool's worker too, before the worker's
     daemonic children are ended), so that every file it has open is finished."""
-    global _PROCESS
+    global _PROCESS, _GIVEN
     if _PROCESS is None or not _PROCESS.alive:
-        _PROCESS = RecorderProcess()
+        _PROCESS, _GIVEN = RecorderProcess(), False
         multiprocessing.util.Finalize(_PROCESS, _PROCESS.close, exitpriority=10)
     return _PROCESS
 
 
 def close_recorder() -> None:
-    """End this process's recorder (its files finished), if it has one."""
+    """End this process's recorder (its files finished), unless its owner gave it
+    (:func:`use`: the daemon's lives as long as the daemon)."""
     global _PROCESS
-    if _PROCESS is not None:
+    if _PROCESS is not None and not _GIVEN:
         _PROCESS.close()
         _PROCESS = None
 
 
-def use(process: RecorderProcess) -> None:
+def use(process: RecorderProcess | None) -> None:
     """Record this process's runs through ``process`` (the daemon's, which serves the live
-    view)."""
-    global _PROCESS
-    _PROCESS = process
+    view), until ``use(None)``."""
+    global _PROCESS, _GIVEN
+    _PROCESS, _GIVEN = process, process is not None
 
 
 class _NoLoop:

@@ -90,10 +90,12 @@ class Live:
         self._thread.start()
 
     def offer(self, topic: str, t_s: float, payload: Any, log_time: int) -> None:
-        """Pass a message on if ``topic`` has had none for a period of run time."""
-        if t_s - self._last.get(topic, -math.inf) < self.period_s and topic != topics.EVENTS:
+        """Pass a message on if ``topic`` has had none for a period (wall clock: a lockstep
+        run goes faster than real time, a viewer does not). Events always pass."""
+        now = time.monotonic()
+        if now - self._last.get(topic, -math.inf) < self.period_s and topic != topics.EVENTS:
             return
-        self._last[topic] = t_s
+        self._last[topic] = now
         if len(self.queue) >= LIVE_QUEUE:
             self.dropped += 1
             return

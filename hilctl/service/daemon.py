@@ -37,12 +37,14 @@ protocol), :mod:`~hilctl.service.runners` (one insertion by clock) and
 from __future__ import annotations
 
 import functools
+import math
 import os
 import signal
 import time
 from pathlib import Path
 from typing import Any
 
+from hilctl import recording
 from hilctl.config import HilctlConfig, load_config
 from hilctl.errors import ConfigError, SessionInterrupted
 from hilctl.io.can_protocol import Codec, HeartbeatState
@@ -72,9 +74,12 @@ class Daemon:
         self.devices = Devices(self.codec, self.log)
         self._terminate, self._abort = "", ""
         self._realtime_keep: dict[str, Any] = {}  # the running or last realtime run's parts
+        self._run_keep: dict[str, Any] = {}  # the running or last run's parts (any clock)
         self._reload = self._fault_reset = False
         self.sessions = SessionQueue(self.log, self.notifier)
         self.privileges: dict[str, str] = {}
+        #: The recorder process of every run, serving the live view when [live] asks.
+        self.recorder: recording.RecorderProcess | None = None
 
     @property
     def end_effector(self) -> EndEffectorView:
@@ -88,6 +93,7 @@ class Daemon:
             self.control = ControlServer(self.cfg.daemon.socket_path, self.handle_request, self.log)
             self.control.start()
             self.devices.open_bus(self.cfg, self._heartbeat_state)
+            self._start_live()
             self._set_state("waiting", "for the demodulator")
             self.privileges = privileges.acquire(self.cfg.daemon, self.log)
             while not self._terminate:
@@ -124,7 +130,27 @@ class Daemon:
             self.control.close()  # unlinks the socket it bound, whatever a reload changed
             self.control = None
         self.devices.close()
+        if self.recorder is not None:
+            recording.use(None)
+            self.recorder.close()  # the last run.mcap finished
         self.log.info("stopped", reason=self._terminate or "shutdown")
+
+    def _start_live(self) -> None:
+        """[live] enabled: the recorder process, serving the live view; a port it cannot
+        have is logged and the daemon goes on without it (runs are still recorded)."""
+        live = self.cfg.live
+        if not live.enabled:
+            return
+        self.recorder = recording.RecorderProcess(
+            {"host": live.host, "port": live.port, "rate_hz": live.rate_hz}
+        )
+        if self.recorder.live_port is None:
+            self.log.error("live view not started", error=self.recorder.error)
+            self.recorder.close()
+            self.recorder = None
+            return
+        recording.use(self.recorder)
+        self.log.info("live view", url=f"ws://{live.host}:{self.recorder.live_port}")
 
     def _on_signal(self, signum: int) -> None:
         if signum == signal.SIGHUP:
@@ -218,7 +244,46 @@ class Daemon:
             },
             "privileges": self.privileges,
             "realtime": self._realtime_counts(),
+            "run_now": self._run_now(),
+            "live": self._live_status(),
             "pid": os.getpid(),
+        }
+
+    def _live_status(self) -> dict[str, Any]:
+        live, rec = self.cfg.live, self.recorder
+        if not live.enabled:
+            return {"enabled": False}
+        port = rec.live_port if rec is not None and rec.alive else None
+        return {
+            "enabled": True,
+            "url": f"ws://{live.host}:{port}" if port is not None else None,
+            "rate_hz": live.rate_hz,
+        }
+
+    def _run_now(self) -> dict[str, Any] | None:
+        """The running (or last) run as its loop last recorded it: what ``session status
+        --follow`` shows. Read from the loop's own arrays; nothing is asked of the loop."""
+        loop = self._run_keep.get("loop")
+        if loop is None:
+            return None
+        from hilctl.control.recorder import COLUMNS
+
+        rec = loop.recorder
+        n = rec.n
+        row = rec.data[n - 1].tolist() if n else [math.nan] * len(COLUMNS)
+        values = dict(zip(COLUMNS, (v if math.isfinite(v) else None for v in row), strict=True))
+        overruns = self._run_keep.get("overruns")
+        return {
+            "state": str(loop.state),
+            "cycles": n,
+            "depth_mm": values["depth_mm"],
+            "tip_estimate_mm": values["tip_estimate_mm"],
+            "f_star_n": values["f_star_n"],
+            "force_reference_n": values["force_reference_n"],
+            "force_measured_n": values["force_measured_n"],
+            "late_frames": overruns.late_frames if overruns is not None else None,
+            "overruns": overruns.overruns if overruns is not None else None,
+            "last_fault": loop.faults[-1] if loop.faults else "",
         }
 
     def _realtime_counts(self) -> dict[str, Any] | None:
@@ -244,9 +309,16 @@ class Daemon:
             return self._realtime_runner
         # The poll, every 20 ticks: systemd's watchdog (the control socket and the
         # heartbeat have threads of their own).
-        return functools.partial(
+        run = functools.partial(
             runners.lockstep, poll=self.notifier.watchdog, stop=self._stop_reason
         )
+
+        def lockstep(cfg: HilctlConfig, controller: str, seed: int, plan: Any, trace: Any,
+                     keep: Any) -> dict[str, Any]:  # fmt: skip
+            self._run_keep = keep  # the status reads the run's loop from it
+            return run(cfg, controller, seed, plan, trace, keep)
+
+        return lockstep
 
     def _stop_reason(self) -> str:
         if self._terminate:
@@ -256,7 +328,7 @@ class Daemon:
     def _realtime_runner(
         self, cfg: HilctlConfig, controller: str, seed: int, plan: Any, trace: Any, keep: Any
     ) -> dict[str, Any]:
-        self._realtime_keep = keep  # the status reads the run's overrun counts from it
+        self._realtime_keep = self._run_keep = keep  # the status reads the run from it
         out = runners.realtime(
             cfg,
             controller,

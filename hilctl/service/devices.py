@@ -18,7 +18,7 @@ from typing import Any
 import can
 
 from hilctl.config import HilctlConfig
-from hilctl.errors import DeviceLostError
+from hilctl.errors import ConfigError, DeviceLostError
 from hilctl.io.bus import make_bus
 from hilctl.io.can_protocol import Codec, HeartbeatState
 from hilctl.io.demodulators import Demodulator, make_demodulator
@@ -57,6 +57,11 @@ class Devices:
 
     def open_bus(self, cfg: HilctlConfig, state: Callable[[], HeartbeatState]) -> None:
         """The bus, and the heartbeat on it (``state`` says what it reports)."""
+        if cfg.can.interface == "virtual":
+            raise ConfigError(
+                'can.interface: the daemon talks to another process: "socketcan" (the lab PC, '
+                'vcan) or "udp_multicast" (firmware_sim on this machine), not "virtual"'
+            )
         self.bus = make_bus(cfg.can)
         self.sel.register(self.bus.fileno(), selectors.EVENT_READ, "bus")
         self.log.info("bus up", interface=cfg.can.interface, channel=cfg.can.channel)

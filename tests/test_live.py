@@ -1,0 +1,228 @@
+"""The daemon's live view (a Foxglove WebSocket server, [live]) read by a real WebSocket
+client, the loopback-only rule, the shipped layout, and ``session status --follow`` in a pty."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import pty
+import random
+import select
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import websockets
+from mcap.reader import make_reader
+
+from hilctl.config import load_config
+from hilctl.errors import ConfigError
+from hilctl.recording import topics
+from hilctl.service.control_socket import request
+
+ROOT = Path(__file__).resolve().parent.parent
+RATE_HZ = 20.0
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "192.168.1.10", "example.org", "::"])
+def test_the_live_view_binds_loopback_only(tmp_path: Path, host: str) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(f'[live]\nenabled = true\nhost = "{host}"\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"live.host.*not a loopback address"):
+        load_config(path)
+    path.write_text('[live]\nenabled = true\nhost = "::1"\n', encoding="utf-8")
+    assert load_config(path).live.host == "::1"
+
+
+def test_the_shipped_layout_is_the_tools_output() -> None:
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "foxglove_layout.py"), "--check"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    layout = json.loads((ROOT / "config" / "foxglove" / "hilctl-layout.json").read_text())
+    values = json.dumps(layout["configById"])
+    for topic in (topics.CYCLE, topics.SHAPE, topics.EVENTS):
+        assert topic in values
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _daemon_config(tmp: Path) -> Path:
+    path = tmp / "daemon.toml"
+    path.write_text(
+        "[insertion]\ndepth_mm = 60.0\nspeed_mm_s = 1.0\n"  # 60 000 cycles: ~8 s of lockstep
+        "[seeds]\ndepths_mm = [30.0, 60.0]\n[plan]\nforce_stop_depth_mm = 50.0\n"
+        f"[live]\nenabled = true\nport = 0\nrate_hz = {RATE_HZ}\n"
+        f'[can]\ninterface = "udp_multicast"\nudp_port = {random.randint(40000, 60000)}\n'
+        f'[demodulator]\nkind = "hyperion"\ntcp_port = {_free_port()}\n'
+        f'[daemon]\nsocket_path = "{tmp / "d.sock"}"\nout_dir = "{tmp / "runs"}"\n'
+        "realtime_priority = 0\nlock_memory = false\n",
+        encoding="utf-8",
+    )
+    return path
+
+
+def _wait(sock: str, pred: Any, timeout_s: float) -> dict[str, Any]:
+    end, last = time.monotonic() + timeout_s, {}
+    while time.monotonic() < end:
+        try:
+            last = request(sock, {"cmd": "status"})
+            if pred(last):
+                return last
+        except Exception:
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"not reached; last status {last}")
+
+
+async def _subscribe(url: str) -> tuple[Any, dict[int, str]]:
+    ws = await websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None)
+    channels: dict[int, str] = {}
+    while set(channels.values()) != set(topics.SCHEMAS) | {topics.SHAPE}:
+        msg = json.loads(await asyncio.wait_for(ws.recv(), 20))
+        if msg["op"] == "advertise":
+            channels.update({c["id"]: c["topic"] for c in msg["channels"]})
+    subs = [{"id": cid, "channelId": cid} for cid in channels]
+    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+    return ws, channels
+
+
+async def _watch(url: str, seconds: float) -> dict[str, list[float]]:
+    """What a reading client receives: arrival times per topic, over ``seconds`` from the
+    first /hilctl/cycle message. Meanwhile a second client subscribes and never reads, and a
+    third subscribes and vanishes."""
+    ws, channels = await _subscribe(url)
+    stalled, _ = await _subscribe(url)  # never read again
+    gone, _ = await _subscribe(url)
+    gone.transport.abort()  # type: ignore[attr-defined]
+    seen: dict[str, list[float]] = {}
+    start = None
+    while start is None or time.monotonic() - start < seconds:
+        data = await asyncio.wait_for(ws.recv(), 20)
+        if isinstance(data, bytes) and data[0] == 1:
+            (sub,) = struct.unpack_from("<I", data, 1)
+            topic = channels[sub]
+            if topic == topics.CYCLE and start is None:
+                start = time.monotonic()
+            if start is not None:
+                seen.setdefault(topic, []).append(time.monotonic())
+                if topic == topics.CYCLE:
+                    json.loads(data[13:])  # a whole cycle message
+    await ws.close()
+    stalled.transport.abort()  # type: ignore[attr-defined]
+    return seen
+
+
+@pytest.mark.slow
+def test_the_live_view_serves_a_run_at_its_rate_and_a_stalled_viewer_changes_nothing(
+    tmp_path: Path,
+) -> None:
+    cfg = _daemon_config(tmp_path)
+    sock = str(tmp_path / "d.sock")
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "hilctl", "daemon", "--config", str(cfg)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        status = _wait(sock, lambda s: s.get("state") == "waiting", 60.0)
+        url = status["live"]["url"]
+        assert url.startswith("ws://127.0.0.1:") and status["live"]["rate_hz"] == RATE_HZ
+        session = tmp_path / "s.toml"
+        session.write_text(
+            f'[session]\nname = "live"\nconfig = "{cfg}"\nrepetitions = 1\nclock = "lockstep"\n'
+            '[[groups]]\nname = "RL-APID"\ncontroller = "rl-apid"\n',
+            encoding="utf-8",
+        )
+        reply = request(sock, {"cmd": "submit", "session": str(session)})
+        assert reply["ok"], reply
+        seen = asyncio.run(_watch(url, 3.0))
+        rate = len(seen[topics.CYCLE]) / 3.0
+        assert 0.5 * RATE_HZ <= rate <= 1.2 * RATE_HZ, rate
+        assert topics.SHAPE in seen and topics.CAN_FRAMES in seen and topics.FBG_FRAMES in seen
+        status = _wait(
+            sock, lambda s: (s.get("last_session") or {}).get("dir") == reply["dir"], 120.0
+        )
+        assert status["last_session"]["result"] == "complete", status
+        # The run and its file are whole, whatever the viewers did.
+        run = Path(reply["dir"]) / "rl-apid-01"
+        rows = np.genfromtxt(run / "cycles.csv", delimiter=",", names=True).size
+        end = time.monotonic() + 30
+        while time.monotonic() < end and not _finished(run / "run.mcap"):
+            time.sleep(0.2)
+        with (run / "run.mcap").open("rb") as f:
+            summary = make_reader(f).get_summary()
+        assert summary is not None
+        counts = {
+            summary.channels[i].topic: n
+            for i, n in summary.statistics.channel_message_counts.items()
+        }
+        assert counts[topics.CYCLE] == rows == 60_000
+    finally:
+        daemon.send_signal(signal.SIGTERM)
+        _, err = daemon.communicate(timeout=60)
+    assert daemon.returncode == 0, err
+
+
+def _finished(path: Path) -> bool:
+    try:
+        with path.open("rb") as f:
+            return make_reader(f).get_summary() is not None
+    except Exception:
+        return False
+
+
+@pytest.mark.slow
+def test_session_status_follow_is_a_live_panel_and_ctrl_c_ends_it(tmp_path: Path) -> None:
+    cfg = _daemon_config(tmp_path)
+    sock = str(tmp_path / "d.sock")
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "hilctl", "daemon", "--config", str(cfg)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        _wait(sock, lambda s: s.get("state") == "waiting", 60.0)
+        session = tmp_path / "s.toml"
+        session.write_text(
+            f'[session]\nname = "follow"\nconfig = "{cfg}"\nrepetitions = 1\n'
+            'clock = "lockstep"\n[[groups]]\nname = "RL-APID"\ncontroller = "rl-apid"\n',
+            encoding="utf-8",
+        )
+        assert request(sock, {"cmd": "submit", "session": str(session)})["ok"]
+        _wait(sock, lambda s: (s.get("run_now") or {}).get("cycles", 0) > 100, 60.0)
+        pid, fd = pty.fork()
+        if pid == 0:  # the child: the command, on the pty
+            os.execv(sys.executable, [sys.executable, "-m", "hilctl", "session", "status",
+                                      "--follow", "--socket", sock])  # fmt: skip
+        screen = b""
+        end = time.monotonic() + 30
+        while time.monotonic() < end and not (b"depth" in screen and b"mm" in screen
+                                              and screen.count(b"hilctl") >= 3):  # fmt: skip
+            if select.select([fd], [], [], 0.5)[0]:
+                try:
+                    screen += os.read(fd, 65536)
+                except OSError:
+                    break
+        text = screen.decode(errors="replace")
+        for label in ("state", "depth", "tip estimate", "F*", "measured force", "late frames",
+                      "last fault", "live view", "ws://127.0.0.1:"):  # fmt: skip
+            assert label in text, text[-2000:]
+        os.write(fd, b"\x03")  # Ctrl-C, through the terminal
+        _, status = os.waitpid(pid, 0)
+        assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, status
+        os.close(fd)
+    finally:
+        daemon.send_signal(signal.SIGTERM)
+        daemon.wait(60)

@@ -1,0 +1,142 @@
+"""Write config/foxglove/hilctl-layout.json, the Foxglove / Lichtblick layout of a hilctl run
+(live or from run.mcap). Each panel's settings come from foxglove-sdk's layout model (its
+key names are the apps'); the file is the layout format both apps import (Layouts → Import):
+``configById`` (panel id → settings) and ``layout`` (the split tree). Its panels:
+
+- the tip against depth, the plan dashed (the paper's Fig 14);
+- F* and the force reference against the load cell (Fig 15);
+- the needle's shape in 3D (/needle/shape, frame "needle");
+- the loop's state and fault events (/hilctl/events).
+
+    .venv/bin/python tools/foxglove_layout.py          # writes the file
+    .venv/bin/python tools/foxglove_layout.py --check  # exit 1 if the file is not this
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from foxglove import layouts as L  # noqa: N812 (the SDK's own examples' name)
+
+OUT = Path(__file__).resolve().parent.parent / "config" / "foxglove" / "hilctl-layout.json"
+CYCLE = "/hilctl/cycle"
+
+
+def _depth_series(field: str, label: str, color: str, style: str = "solid") -> L.PlotSeries:
+    return L.PlotSeries(
+        value=f"{CYCLE}.{field}", x_value_path=f"{CYCLE}.depth_mm", label=label, color=color,
+        line_style=style,  # type: ignore[arg-type]
+    )  # fmt: skip
+
+
+def panels() -> dict[str, tuple[Any, str]]:
+    """The five panels, by the id the layout gives them, with their titles."""
+    tip = L.PlotPanel(
+        title="Tip deflection against depth (Fig 14)",
+        config=L.PlotConfig(
+            paths=[
+                _depth_series("tip_estimate_mm", "tip, FBG estimate", "#1f77b4"),
+                _depth_series("tip_true_mm", "tip, simulator's truth", "#2ca02c"),
+                _depth_series("tip_planned_mm", "plan", "#7f7f7f", "dashed"),
+            ],
+            x_axis_val="custom",
+            x_axis_path=L.PlotXAxisPath(value=f"{CYCLE}.depth_mm"),
+            x_axis_label="depth (mm)",
+            y_axis_label="tip deflection (mm)",
+            show_legend=True,
+        ),
+    )
+    force = L.PlotPanel(
+        title="Corrective force (Fig 15)",
+        config=L.PlotConfig(
+            paths=[
+                L.PlotSeries(
+                    value=f"{CYCLE}.f_star_n", label="F* (reverse model)", color="#ff7f0e"
+                ),
+                L.PlotSeries(
+                    value=f"{CYCLE}.force_reference_n", label="reference", color="#d62728"
+                ),
+                L.PlotSeries(value=f"{CYCLE}.force_measured_n", label="load cell", color="#9467bd"),
+            ],
+            x_axis_val="timestamp",
+            y_axis_label="force (N)",
+            show_legend=True,
+        ),
+    )
+    shape = L.ThreeDeePanel(
+        title="Needle shape (mm)",
+        config=L.ThreeDeeConfig(
+            follow_tf="needle",
+            topics={"/needle/shape": L.BaseRendererSceneUpdateTopicSettings(visible=True)},
+        ),
+    )
+    events = L.StateTransitionsPanel(
+        title="Loop state and faults",
+        config=L.StateTransitionsConfig(
+            paths=[L.StateTransitionsSeries(value="/hilctl/events.event", label="event")],
+            show_points=True,
+        ),
+    )
+    reasons = L.RawMessagesPanel(
+        title="Last event (stop reason, fault)",
+        config=L.RawMessagesConfig(topic_path="/hilctl/events"),
+    )
+    return {
+        "Plot!tip": (tip, "Tip deflection against depth (Fig 14)"),
+        "Plot!force": (force, "Corrective force (Fig 15)"),
+        "3D!shape": (shape, "Needle shape (mm)"),
+        "StateTransitions!events": (events, "Loop state and faults"),
+        "RawMessages!last": (reasons, "Last event (stop reason, fault)"),
+    }
+
+
+def layout_json() -> dict[str, Any]:
+    """The importable layout: panel id → settings, and the split tree (tip and force on the
+    left; shape, states and the last event on the right)."""
+    config_by_id = {}
+    for panel_id, (panel, title) in panels().items():
+        settings = json.loads(panel.config.to_json())
+        settings["foxglovePanelTitle"] = title
+        config_by_id[panel_id] = settings
+    return {
+        "configById": config_by_id,
+        "globalVariables": {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1.0},
+        "layout": {
+            "direction": "row",
+            "splitPercentage": 60,
+            "first": {"direction": "column", "first": "Plot!tip", "second": "Plot!force"},
+            "second": {
+                "direction": "column",
+                "splitPercentage": 50,
+                "first": "3D!shape",
+                "second": {
+                    "direction": "column",
+                    "first": "StateTransitions!events",
+                    "second": "RawMessages!last",
+                },
+            },
+        },
+    }
+
+
+def text() -> str:
+    return json.dumps(layout_json(), indent=1, sort_keys=True) + "\n"
+
+
+def main() -> int:
+    if "--check" in sys.argv[1:]:
+        ok = OUT.exists() and OUT.read_text(encoding="utf-8") == text()
+        print(f"{OUT}: {'up to date' if ok else 'differs from tools/foxglove_layout.py'}")
+        return 0 if ok else 1
+    OUT.write_text(text(), encoding="utf-8")
+    print(f"wrote {OUT}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
