@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -17,7 +18,19 @@ EXIT_INTERRUPTED = 130  # SIGINT or SIGTERM: stopped safely, what was recorded i
 
 
 def print_json(obj: dict[str, Any]) -> None:
-    sys.stdout.write(json.dumps(obj, allow_nan=False) + "\n")
+    """One strict JSON object on stdout: a figure that is not a number (NaN: a run that
+    had no such figure) is null."""
+    sys.stdout.write(json.dumps(_finite(obj), allow_nan=False) + "\n")
+
+
+def _finite(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_finite(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
 
 
 def table(title: str, columns: Sequence[str], rows: Sequence[Sequence[object]]) -> None:

@@ -230,21 +230,64 @@ def _fresh_track(codec: Any, link: Any, bus: Any, demod: Any, send: Any) -> None
 
 
 def _recorded(cfg: HilctlConfig, bus: Any, demod: Any, plan: Any, seconds: float) -> dict[str, Any]:
-    """hilctl's run with its recording, as the daemon records it."""
+    """hilctl's run with its recording, as the daemon records it with ``[live]`` on, and a
+    viewer on the live view that subscribes to every topic and then never reads."""
     import tempfile
     from pathlib import Path
 
     from hilctl.control.realtime import run_insertion
-    from hilctl.recording import Recording, recorder
+    from hilctl.recording import RecorderProcess, Recording
 
     with tempfile.TemporaryDirectory() as tmp:
-        process = recorder()
-        rec = Recording.start(process, Path(tmp), cfg, plan, {"bench": "realtime"})
-        keep: dict[str, Any] = {"attach": rec.attach}
-        result = run_insertion(
-            cfg, bus, demod, "rl-apid", plan, max_seconds=seconds + 15, keep=keep,
-            trace=rec.can,
-        )  # fmt: skip
-        rec.close()
-        process.close()
+        process = RecorderProcess({"host": "127.0.0.1", "port": 0, "rate_hz": 50.0})
+        viewer = _stalled_viewer(process.live_port)
+        try:
+            rec = Recording.start(process, Path(tmp), cfg, plan, {"bench": "realtime"})
+            keep: dict[str, Any] = {"attach": rec.attach}
+            result = run_insertion(
+                cfg, bus, demod, "rl-apid", plan, max_seconds=seconds + 15, keep=keep,
+                trace=rec.can,
+            )  # fmt: skip
+            rec.close()
+        finally:
+            if viewer is not None:
+                viewer.kill()
+                viewer.wait()
+            process.close()
     return result
+
+
+#: The stalled viewer, in its own process (a client in this one would share the loop's
+#: GIL): it subscribes to every channel, then never reads; its library stops reading the
+#: socket once its queue is full, so the server meets a full TCP window.
+_VIEWER = """
+import asyncio, json, sys, websockets
+async def main(port):
+    ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
+                                  max_queue=4)
+    ids = set()
+    while len(ids) < 5:
+        msg = json.loads(await ws.recv())
+        if msg.get("op") == "advertise":
+            ids |= {c["id"] for c in msg["channels"]}
+    await ws.send(json.dumps({"op": "subscribe",
+                              "subscriptions": [{"id": i, "channelId": i} for i in ids]}))
+    print("subscribed", flush=True)
+    await asyncio.sleep(3600)
+asyncio.run(main(int(sys.argv[1])))
+"""
+
+
+def _stalled_viewer(port: int | None) -> Any:
+    """The stalled viewer's process, once it has subscribed (None without a live view)."""
+    import subprocess
+    import sys
+
+    if port is None:
+        return None
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _VIEWER, str(port)], stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout is not None
+    proc.stdout.readline()  # "subscribed" (or "" if it failed: the run goes on without it)
+    return proc

@@ -38,7 +38,7 @@ START_TIMEOUT_S = 30.0
 
 
 class RecorderProcess:
-    """The recorder process of one owner: ``python -m hilctl.recording.writer``, its orders
+    """The recorder process of one owner: ``python -m hilctl.recording``, its orders
     on a socket pair (a :class:`multiprocessing.connection.Connection` over it). A plain
     child process: no multiprocessing start method, no helper processes, safe to start from
     the daemon, which has threads. It ends on :meth:`close`, or by itself when its owner is
@@ -46,7 +46,7 @@ class RecorderProcess:
 
     def __init__(self, live: dict[str, Any] | None = None) -> None:
         ours, theirs = socket.socketpair()
-        cmd = [sys.executable, "-m", "hilctl.recording.writer", str(theirs.fileno())]
+        cmd = [sys.executable, "-m", "hilctl.recording", str(theirs.fileno())]
         if live:
             cmd.append(json.dumps(live))
         self.proc = subprocess.Popen(cmd, pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL)

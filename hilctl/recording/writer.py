@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import sys
 import time
 from collections import deque
@@ -302,12 +303,18 @@ def _finish(run: _Run, view: Live | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m hilctl.recording.writer FD [LIVE_JSON]``: serve the connection on FD."""
+    """``python -m hilctl.recording FD [LIVE_JSON]``: serve the connection on FD."""
     import json
     import signal
 
     args = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the owner stops it, through the pipe
+    # Never a real-time process, whatever its owner is (a SCHED_FIFO parent's child
+    # inherits it, and would starve the loop and the end effector while it encodes).
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError):
+        os.nice(10)
     np.seterr(all="ignore")
     conn = Connection(int(args[0]))
     live = json.loads(args[1]) if len(args) > 1 else None
@@ -319,7 +326,3 @@ def main(argv: list[str] | None = None) -> int:
             conn.send(("error", str(err)))
         return 1
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
