@@ -32,6 +32,7 @@ from hilctl.core.planner import Plan, make_plan
 from hilctl.errors import SessionInterrupted
 from hilctl.experiments.fwsim_process import TIMEOUT_SCALE, FirmwareSim
 from hilctl.io.lockstep_bus import lockstep_pair
+from hilctl.recording import Recording
 
 #: Ticks the simulation goes on after a stop, so that the drive's ramp to zero is seen.
 AFTER_STOP_TICKS = 200
@@ -93,7 +94,9 @@ def simulate(
         keep["loop"] = loop
         if "attach" in keep:  # the run's recording (hilctl.recording)
             keep["attach"](loop)
-    if can_trace is not None:
+    if isinstance(can_trace, Recording):  # the recording alone: its own taps, no listener
+        ctl_bus.trace, sim_bus.trace = can_trace.can_tx, can_trace.can_rx
+    elif can_trace is not None:
 
         def traced(is_rx: bool) -> Callable[[Any], None]:
             """hilctl's side of the bus: what it sends is Tx, what the simulator sends Rx."""

@@ -201,13 +201,23 @@ class Recording:
 
     # ------------------------------------------------------------------ taps (the run's path)
     def can(self, msg: Any) -> None:
+        """A frame of the run's CAN trace (``msg.is_rx`` says its direction)."""
         self.rings.add_can(self._loop.ticks * self._period, msg.arbitration_id, msg.data,
                            not msg.is_rx)  # fmt: skip
 
     on_message_received = can  # a python-can Listener's method: the recording as a CAN trace
 
+    def can_tx(self, msg: Any) -> None:
+        """A frame hilctl sent (the lockstep bus's trace, without the generic listener)."""
+        self.rings.add_can(self._loop.ticks * self._period, msg.arbitration_id, msg.data, True)
+
+    def can_rx(self, msg: Any) -> None:
+        """A frame the end effector sent."""
+        self.rings.add_can(self._loop.ticks * self._period, msg.arbitration_id, msg.data, False)
+
     def fbg(self, frame: Any) -> None:
-        self.rings.add_fbg(self.clock(), frame.sequence, frame.timestamp_ns, frame.wavelengths_nm)
+        t = self._loop.ticks * self._period
+        self.rings.add_fbg(t, frame.sequence, frame.timestamp_ns, frame.wavelengths_nm)
 
     def event(self, name: str, fields: dict[str, object]) -> None:
         if name == "internal_error":

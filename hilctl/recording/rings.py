@@ -32,9 +32,9 @@ CYCLES, CAN, FBG = 0, 1, 2
 _HEADER = 8
 
 
-#: One CAN record: run time (s), ID, payload as a little-endian integer, length, Tx (1) / Rx.
-CAN_RECORD = struct.Struct("<dqQqq")
-CAN_DTYPE = np.dtype([("t", "<f8"), ("id", "<i8"), ("data", "<u8"), ("len", "<i8"), ("tx", "<i8")])
+#: One CAN record: run time (s), ID, payload (8 bytes, zero-padded), length, Tx (1) / Rx.
+CAN_RECORD = struct.Struct("<dq8sqq")
+CAN_DTYPE = np.dtype([("t", "<f8"), ("id", "<i8"), ("data", "S8"), ("len", "<i8"), ("tx", "<i8")])
 #: One FBG record's head: run time (s), sequence, the frame's own stamp (ns); the
 #: wavelengths follow (fibres × gratings doubles).
 FBG_HEAD = struct.Struct("<dqq")
@@ -88,11 +88,6 @@ class Rings:
             [("t", "<f8"), ("seq", "<i8"), ("stamp", "<i8"), ("wl", "<f8", (s.fbg_values,))]
         )
         self.fbg = np.ndarray((s.fbg,), fbg_dtype, buffer=self._map, offset=at)
-        # The wavelengths alone, as plain rows (a store into a structured field is ~3× slower).
-        self._wl = np.ndarray(
-            (s.fbg, s.fbg_values), np.float64, buffer=self._map,
-            offset=at + FBG_HEAD.size, strides=(self._fbg_size, 8),
-        )  # fmt: skip
         if create:
             self.header[:] = 0
         self._n_can = self._n_fbg = 0
@@ -104,9 +99,8 @@ class Rings:
             self._hdr[_HEADER // 2 + CAN] += 1
             return
         CAN_RECORD.pack_into(
-            self._map, self._can_at + i * CAN_RECORD.size,
-            t_s, frame_id, int.from_bytes(data[:8], "little"), len(data), tx,
-        )  # fmt: skip
+            self._map, self._can_at + i * CAN_RECORD.size, t_s, frame_id, data, len(data), tx
+        )
         self._n_can = i + 1
         self._hdr[CAN] = i + 1
 
@@ -115,8 +109,9 @@ class Rings:
         if i >= self.sizes.fbg:
             self._hdr[_HEADER // 2 + FBG] += 1
             return
-        FBG_HEAD.pack_into(self._map, self._fbg_at + i * self._fbg_size, t_s, sequence, stamp_ns)
-        self._wl[i] = wavelengths.reshape(-1)
+        at = self._fbg_at + i * self._fbg_size
+        FBG_HEAD.pack_into(self._map, at, t_s, sequence, stamp_ns)
+        self._map[at + FBG_HEAD.size : at + self._fbg_size] = wavelengths.tobytes()
         self._n_fbg = i + 1
         self._hdr[FBG] = i + 1
 

@@ -176,7 +176,7 @@ def _handle(message: tuple[Any, ...], runs: dict[str, _Run], view: Live | None) 
 
 def _open(start: RunStart) -> _Run:
     import foxglove
-    from foxglove.mcap import MCAPWriteOptions
+    from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
     from hilctl.io.can_protocol import Codec
 
@@ -185,7 +185,10 @@ def _open(start: RunStart) -> _Run:
         start.path,
         allow_overwrite=True,
         context=context,
-        writer_options=MCAPWriteOptions(chunk_size=topics.CHUNK_BYTES),
+        # LZ4: 40 % less of this process's time than zstd, for files ~1.6× the size.
+        writer_options=MCAPWriteOptions(
+            chunk_size=topics.CHUNK_BYTES, compression=MCAPCompression.Lz4
+        ),
     )
     for name, (media, data) in start.attachments.items():
         writer.attach(
@@ -228,9 +231,8 @@ def _drain(run: _Run, view: Live | None) -> None:
     done[CYCLES] = n
 
     n = rings.count(CAN)
-    for rec in rings.can[done[CAN] : n].tolist():
-        t_s, frame_id, word, length, tx = rec
-        data = int(word).to_bytes(8, "little")[:length]
+    for t_s, frame_id, padded, length, tx in rings.can[done[CAN] : n].tolist():
+        data = padded.ljust(8, b"\0")[:length]  # numpy's S8 drops trailing zero bytes
         message = {
             "t_s": t_s,
             "id": frame_id,
