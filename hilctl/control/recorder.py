@@ -39,7 +39,8 @@ class Recorder:
         self.data = np.full((self.capacity, len(COLUMNS)), np.nan)
 
     def share(self, rings: Any) -> None:
-        """Keep the rows in ``rings.cycles`` from now on (the rows so far copied there)."""
+        """Keep the rows in ``rings.cycles`` from now on (the rows so far copied there), and
+        tell ``rings.publish_cycles`` of each new one."""
         rows = rings.cycles
         rows[: self.n] = self.data[: self.n]
         self.data, self.shared = rows, rings

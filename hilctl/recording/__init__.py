@@ -140,6 +140,13 @@ class Recording:
         self.clock: Callable[[], float] = lambda: 0.0
         self._loop: Any = _NoLoop()
         self._period = 1.0
+        # The frames since the last cycle, as python-can gave them; the lockstep buses append
+        # to these directly (a C call per frame), the rest through can().
+        self._sent: list[Any] = []
+        self._received: list[Any] = []
+        self.can_tx = self._sent.append
+        self.can_rx = self._received.append
+        self._frames: list[Any] = []  # the FBG frames since the last cycle, likewise
         self._recorder: Any = None
         self.note = ""  # why the recording is not whole ("" if it is)
 
@@ -195,29 +202,34 @@ class Recording:
         self._loop, self._period = loop, 1.0 / float(loop.cfg.drive.tick_hz)
         self.clock = lambda: loop.ticks * self._period
         self._recorder = loop.recorder
-        loop.recorder.share(self.rings)
-        loop.fbg_tap = self.fbg
+        loop.recorder.share(self)
+        loop.fbg_tap = self._frames.append
         loop.events.tap = self.event
 
     # ------------------------------------------------------------------ taps (the run's path)
     def can(self, msg: Any) -> None:
         """A frame of the run's CAN trace (``msg.is_rx`` says its direction)."""
-        self.rings.add_can(self._loop.ticks * self._period, msg.arbitration_id, msg.data,
-                           not msg.is_rx)  # fmt: skip
+        (self._received if msg.is_rx else self._sent).append(msg)
 
     on_message_received = can  # a python-can Listener's method: the recording as a CAN trace
 
-    def can_tx(self, msg: Any) -> None:
-        """A frame hilctl sent (the lockstep bus's trace, without the generic listener)."""
-        self.rings.add_can(self._loop.ticks * self._period, msg.arbitration_id, msg.data, True)
+    # ------------------------------------------------------------------ the Recorder's side
+    @property
+    def cycles(self) -> Any:
+        return self.rings.cycles
 
-    def can_rx(self, msg: Any) -> None:
-        """A frame the end effector sent."""
-        self.rings.add_can(self._loop.ticks * self._period, msg.arbitration_id, msg.data, False)
-
-    def fbg(self, frame: Any) -> None:
+    def publish_cycles(self, n: int) -> None:
+        """A cycle's row is written (Recorder.add): the frames since the last one go into the
+        shared file, at this tick, and the counts are published."""
         t = self._loop.ticks * self._period
-        self.rings.add_fbg(t, frame.sequence, frame.timestamp_ns, frame.wavelengths_nm)
+        if self._sent or self._received:
+            self.rings.add_can_batch(t, self._sent, self._received)
+            self._sent.clear()
+            self._received.clear()
+        for frame in self._frames:
+            self.rings.add_fbg(t, frame.sequence, frame.timestamp_ns, frame.wavelengths_nm)
+        self._frames.clear()
+        self.rings.publish_cycles(n)
 
     def event(self, name: str, fields: dict[str, object]) -> None:
         if name == "internal_error":
@@ -229,6 +241,7 @@ class Recording:
         """The run is over (its cycles.csv written): the rows back in the run's own memory,
         the recorder told to finish the file. Returns what meta.json says of it."""
         if self._recorder is not None:
+            self.publish_cycles(self._recorder.n)  # the frames after the last cycle
             self._recorder.unshare()
         sent = self.process.send(("end", self.run))
         if not sent and not self.note:

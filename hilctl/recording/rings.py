@@ -23,6 +23,7 @@ import struct
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -103,6 +104,22 @@ class Rings:
         )
         self._n_can = i + 1
         self._hdr[CAN] = i + 1
+
+    def add_can_batch(self, t_s: float, sent: list[Any], received: list[Any]) -> None:
+        """The python-can messages sent and received since the last batch, all at ``t_s``
+        (one tick: lockstep's frames of a tick share it), in that order; one count."""
+        pack, at, size = CAN_RECORD.pack_into, self._can_at, CAN_RECORD.size
+        i, room = self._n_can, self.sizes.can
+        for msgs, tx in ((sent, True), (received, False)):
+            for m in msgs:
+                if i >= room:
+                    self._hdr[_HEADER // 2 + CAN] += 1
+                    continue
+                data = m.data
+                pack(self._map, at + i * size, t_s, m.arbitration_id, data, len(data), tx)
+                i += 1
+        self._n_can = i
+        self._hdr[CAN] = i
 
     def add_fbg(self, t_s: float, sequence: int, stamp_ns: int, wavelengths: np.ndarray) -> None:
         i = self._n_fbg
