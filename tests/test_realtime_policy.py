@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 from typing import Any
 
@@ -37,10 +38,12 @@ def test_lateness_is_counted_and_warned_about_at_most_once_a_second() -> None:
 
 
 def _run_with_pause(
-    short_cfg: HilctlConfig, pause_s: float
+    short_cfg: HilctlConfig, pause_s: float, loop_too: bool
 ) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any]]]]:
-    """A 3 s real-time insertion (6 mm) against firmware_sim in its own process; ~1 s in, both
-    processes pause for ``pause_s`` (firmware_sim by SIGSTOP: no frame, no status, no tick)."""
+    """A 3 s real-time insertion (6 mm) against firmware_sim in its own process; ~1 s in,
+    firmware_sim pauses for ``pause_s`` (SIGSTOP: no frame, no status, no tick), and the
+    loop's process too if ``loop_too`` (a stall of the host: both late, an overrun) or else
+    the loop runs on through it (the end effector silent)."""
     from hilctl.control.realtime import run_insertion
     from hilctl.devtools.realtime_bench import _bench_config
     from hilctl.experiments.fwsim_process import FirmwareSim
@@ -57,8 +60,11 @@ def _run_with_pause(
             calls["n"] += 1
             if calls["n"] == 150:
                 os.kill(sim.pid, signal.SIGSTOP)
-                time.sleep(pause_s)
-                os.kill(sim.pid, signal.SIGCONT)
+                if loop_too:
+                    time.sleep(pause_s)
+                    os.kill(sim.pid, signal.SIGCONT)
+                else:
+                    threading.Timer(pause_s, os.kill, (sim.pid, signal.SIGCONT)).start()
 
         bus, demod = make_bus(cfg.can), make_demodulator(cfg)
         demod.open()
@@ -76,10 +82,10 @@ def _run_with_pause(
 
 @pytest.mark.slow
 def test_a_pause_within_the_budget_is_an_overrun_not_a_stop(short_cfg: HilctlConfig) -> None:
-    """12 ms without a frame: more than the 10 cycles that used to stop the run, less than the
-    20 ms budget and the drive's 20 ms watchdog. The run goes on to its end, the lapse
-    counted and warned about."""
-    out, events = _run_with_pause(short_cfg, 0.012)
+    """Both processes paused 12 ms (a stall of the host): more than the 10 cycles that used to
+    stop the run, less than the 20 ms budget and the drive's 20 ms watchdog. The run goes on
+    to its end, the lapse counted and warned about."""
+    out, events = _run_with_pause(short_cfg, 0.012, loop_too=True)
     assert out["state"] == "done", out["stop_reason"]
     assert out["overruns"] >= 1 and out["late_ticks"] >= 10, out
     warnings = [f for name, f in events if name == "overrun"]
@@ -89,7 +95,17 @@ def test_a_pause_within_the_budget_is_an_overrun_not_a_stop(short_cfg: HilctlCon
 
 @pytest.mark.slow
 def test_a_silence_beyond_the_budget_stops_safely(short_cfg: HilctlConfig) -> None:
-    out, _ = _run_with_pause(short_cfg, 0.08)
+    """The end effector silent for 80 ms while the loop runs: its budget (20 ms) stops it,
+    on the FBG frames or the drive status missing, whichever it notices first."""
+    out, _ = _run_with_pause(short_cfg, 0.08, loop_too=False)
     assert out["state"] == "safe_stop"
     reason = out["stop_reason"]
     assert "no FBG frame" in reason or "no drive status" in reason or "COMM_TIMEOUT" in reason
+
+
+@pytest.mark.slow
+def test_an_end_effector_silent_within_the_budget_is_no_stop(short_cfg: HilctlConfig) -> None:
+    """The end effector silent for 12 ms while the loop runs on time: more than the 10
+    cycles that used to stop the run, less than the 20 ms budget and the watchdogs."""
+    out, _ = _run_with_pause(short_cfg, 0.012, loop_too=False)
+    assert out["state"] == "done", out["stop_reason"]
