@@ -156,6 +156,9 @@ def run_insertion(
             else:
                 loop.activate()
                 demod.read_available()  # what came before the activation is no cycle
+        except DeviceLostError as err:
+            loop.safe_stop(f"demodulator: {err}")
+            fds, demod_fd = [f for f in fds if f != demod_fd], None
         except Exception as err:
             loop.internal_error("fresh track", err)
         t_run = time.monotonic()
