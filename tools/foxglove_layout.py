@@ -32,8 +32,8 @@ def _depth_series(field: str, label: str, color: str, style: str = "solid") -> L
     )  # fmt: skip
 
 
-def panels() -> dict[str, tuple[Any, str]]:
-    """The five panels, by the id the layout gives them, with their titles."""
+def panels() -> dict[str, Any]:
+    """The five panels, by the id the layout gives them."""
     tip = L.PlotPanel(
         title="Tip deflection against depth (Fig 14)",
         config=L.PlotConfig(
@@ -85,11 +85,11 @@ def panels() -> dict[str, tuple[Any, str]]:
         config=L.RawMessagesConfig(topic_path="/hilctl/events"),
     )
     return {
-        "Plot!tip": (tip, "Tip deflection against depth (Fig 14)"),
-        "Plot!force": (force, "Corrective force (Fig 15)"),
-        "3D!shape": (shape, "Needle shape (mm)"),
-        "StateTransitions!events": (events, "Loop state and faults"),
-        "RawMessages!last": (reasons, "Last event (stop reason, fault)"),
+        "Plot!tip": tip,
+        "Plot!force": force,
+        "3D!shape": shape,
+        "StateTransitions!events": events,
+        "RawMessages!last": reasons,
     }
 
 
@@ -97,9 +97,9 @@ def layout_json() -> dict[str, Any]:
     """The importable layout: panel id → settings, and the split tree (tip and force on the
     left; shape, states and the last event on the right)."""
     config_by_id = {}
-    for panel_id, (panel, title) in panels().items():
+    for panel_id, panel in panels().items():
         settings = json.loads(panel.config.to_json())
-        settings["foxglovePanelTitle"] = title
+        settings["foxglovePanelTitle"] = panel.title
         config_by_id[panel_id] = settings
     return {
         "configById": config_by_id,

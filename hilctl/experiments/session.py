@@ -47,6 +47,7 @@ from hilctl.control.loop import ControlLoop
 from hilctl.control.recorder import COLUMNS
 from hilctl.errors import ConfigError, HilctlError, SessionInterrupted
 from hilctl.experiments.simulate import nominal_plan, simulate
+from hilctl.experiments.stopping import on_stop_signals
 
 INCOMPLETE = "INCOMPLETE"
 
@@ -116,7 +117,7 @@ def _slug(text: str) -> str:
 _stop_requested = False
 
 
-def _request_stop(signum: int, frame: object) -> None:
+def _request_stop(signum: int) -> None:
     global _stop_requested
     _stop_requested = True
 
@@ -131,12 +132,8 @@ def _raise_if_stop_requested() -> None:
 def _stop_on_signals() -> Iterator[None]:
     global _stop_requested
     _stop_requested = False
-    old = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
+    with on_stop_signals(_request_stop):
         yield
-    finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
 
 
 def write_cycles(path: Path, loop: ControlLoop) -> int:
@@ -222,8 +219,8 @@ def _worker_init() -> None:
     # A worker stops its run safely on SIGTERM (sent by the parent) or SIGINT (Ctrl-C
     # reaches the whole process group) and records it as interrupted; the pool's shutdown
     # then ends the worker.
-    signal.signal(signal.SIGTERM, _request_stop)
-    signal.signal(signal.SIGINT, _request_stop)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda signum, frame: _request_stop(signum))
 
 
 def _worker_run(job: tuple[Any, ...]) -> tuple[bool, bool]:

@@ -452,21 +452,12 @@ class _StopFlag:
     reason = ""
 
     def installed(self) -> Any:
-        import contextlib
+        from hilctl.experiments.stopping import on_stop_signals
 
-        @contextlib.contextmanager
-        def handlers() -> Any:
-            def on_signal(signum: int, frame: object) -> None:
-                self.reason = signal.Signals(signum).name
+        def stop(signum: int) -> None:
+            self.reason = signal.Signals(signum).name
 
-            old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-            try:
-                yield
-            finally:
-                for s, h in old.items():
-                    signal.signal(s, h)
-
-        return handlers()
+        return on_stop_signals(stop)
 
 
 def _read_runs(path: Path) -> dict[tuple[int, str], dict[str, Any]]:
