@@ -554,3 +554,21 @@ def test_sighup_with_a_new_socket_path_keeps_the_old_one_until_exit(lab: dict) -
     assert not moved.exists()
     assert _stop(daemon)[0] == 0
     assert not os.path.exists(lab["sock"]) and not moved.exists()  # nothing left behind
+
+
+def test_a_daemon_on_a_virtual_bus_is_refused_in_one_line(tmp_path: Path) -> None:
+    cfg = tmp_path / "virtual.toml"
+    cfg.write_text(
+        f'[can]\ninterface = "virtual"\n[daemon]\nsocket_path = "{tmp_path / "d.sock"}"\n'
+        "realtime_priority = 0\nlock_memory = false\n",
+        encoding="utf-8",
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "hilctl.cli", "daemon", "--config", str(cfg)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2, out.stderr
+    assert "Traceback" not in out.stderr
+    errors = [ln for ln in out.stderr.splitlines() if ln.startswith("hilctl: error:")]
+    assert len(errors) == 1 and "can.interface" in errors[0] and "virtual" in errors[0]
+    assert not (tmp_path / "d.sock").exists()  # the socket it had bound is gone

@@ -226,3 +226,21 @@ def test_session_status_follow_is_a_live_panel_and_ctrl_c_ends_it(tmp_path: Path
     finally:
         daemon.send_signal(signal.SIGTERM)
         daemon.wait(60)
+
+
+def test_a_live_port_taken_is_one_line_and_no_live_view(capfd: pytest.CaptureFixture[str]) -> None:
+    from hilctl.recording import RecorderProcess
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        process = RecorderProcess({"host": "127.0.0.1", "port": taken.getsockname()[1],
+                                   "rate_hz": 50.0})  # fmt: skip
+        try:
+            assert process.live_port is None
+            assert "Address already in use" in process.error, process.error
+        finally:
+            process.close()
+    err = capfd.readouterr().err
+    assert "Traceback" not in err
+    assert len([ln for ln in err.splitlines() if "hilctl recorder" in ln]) == 1

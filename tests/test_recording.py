@@ -165,3 +165,24 @@ def test_a_run_killed_mid_insertion_leaves_an_mcap_that_opens(tmp_path: Path, ki
             for i, c in summary.statistics.channel_message_counts.items()
         }
         assert n[topics.CYCLE] == counts[topics.CYCLE]
+
+
+def test_a_recorder_that_dies_mid_run_costs_the_file_not_the_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from hilctl import recording
+
+    attach = recording.Recording.attach
+
+    def attach_then_kill(self: Any, loop: Any) -> None:
+        attach(self, loop)
+        self.process.proc.kill()
+        self.process.proc.wait()
+
+    monkeypatch.setattr(recording.Recording, "attach", attach_then_kill)
+    assert main(["session", "run", str(_session(tmp_path, 4.0)), "--out", str(tmp_path)]) == 0
+    (run,) = tmp_path.glob("rec-*/rl-apid-01")
+    meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
+    assert meta["complete"] and meta["rows"] > 0  # the run itself is whole
+    assert meta["recording"]["complete"] is False
+    assert "recorder process" in meta["recording"]["note"]

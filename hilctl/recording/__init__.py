@@ -246,6 +246,8 @@ class Recording:
         sent = self.process.send(("end", self.run))
         if not sent and not self.note:
             self.note = self.process.error
+        if not self.process.alive and not self.note:
+            self.note = "the recorder process ended before it had finished this run's file"
         self.rings.close()
         if not self.process.alive:
             self.rings.unlink()  # else the recorder removes it once it has it mapped

@@ -322,7 +322,8 @@ def main(argv: list[str] | None = None) -> int:
     live = json.loads(args[1]) if len(args) > 1 else None
     try:
         serve(conn, live)
-    except OSError as err:  # the live server's port taken, say: one line, the owner is told
+    except (OSError, RuntimeError) as err:  # the live view's port taken (foxglove raises
+        # RuntimeError for that), say: one line, and the owner is told
         print(f"hilctl recorder: {err}", file=sys.stderr)
         with contextlib.suppress(OSError):
             conn.send(("error", str(err)))
