@@ -123,7 +123,9 @@ class Rings:
 
     def add_fbg(self, t_s: float, sequence: int, stamp_ns: int, wavelengths: np.ndarray) -> None:
         i = self._n_fbg
-        if i >= self.sizes.fbg:
+        if i >= self.sizes.fbg or wavelengths.nbytes != self._fbg_size - FBG_HEAD.size:
+            # Full, or a frame that is not the layout's (a bad frame: the loop counts it as
+            # such): refused and counted, never an exception in the loop's cycle.
             self._hdr[_HEADER // 2 + FBG] += 1
             return
         at = self._fbg_at + i * self._fbg_size
