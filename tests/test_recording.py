@@ -206,3 +206,23 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted() -> None:
     finally:
         rings.close()
         rings.unlink()
+
+
+def test_a_recorder_that_stops_reading_never_blocks_its_sender() -> None:
+    """A stalled recorder (SIGSTOP) makes sends fail at once: the loop that sends an event
+    is never held up."""
+    from hilctl.recording import RecorderProcess
+
+    process = RecorderProcess()
+    os.kill(process.proc.pid, signal.SIGSTOP)
+    try:
+        t0 = time.monotonic()
+        sent = 0
+        while process.send(("event", "r", 0.0, "e", {"pad": "x" * 1000})) and sent < 100_000:
+            sent += 1
+        assert sent < 100_000 and "takes no more messages" in process.error
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        os.kill(process.proc.pid, signal.SIGKILL)
+        process.proc.wait()
+        process.conn.close()

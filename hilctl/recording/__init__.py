@@ -51,6 +51,9 @@ class RecorderProcess:
             cmd.append(json.dumps(live))
         self.proc = subprocess.Popen(cmd, pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL)
         theirs.close()
+        # Our end never blocks: a recorder that stops reading makes a send fail (the run is
+        # told, and goes on), it cannot hold up the loop that sends an event.
+        ours.setblocking(False)
         self.conn = Connection(ours.detach())
         self.live_port: int | None = None
         self.error = ""
@@ -81,7 +84,7 @@ class RecorderProcess:
             self.conn.send(message)
             return True
         except (OSError, ValueError) as err:
-            self.error = f"the recorder process is gone ({err})"
+            self.error = f"the recorder process takes no more messages ({err})"
             return False
 
     def close(self, timeout_s: float = 30.0) -> None:
