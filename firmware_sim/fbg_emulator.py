@@ -138,10 +138,11 @@ class FbgEmulator:
         self._uniform = Draws(self.rng, "uniform")
         self._axial = np.full(self._lam0.shape[1], params.axial_strain)
         self._fibre_shift = np.zeros(self._lam0.shape[0])
+        self._no_noise = np.zeros(self._lam0.shape)
         zero = np.zeros(self._lam0.shape[1])  # load the kernel now, not on the first tick
         _wavelengths(
             self._cx, self._cy, self._lam0, self._gain, zero, zero, zero, 0.0,
-            self._fibre_shift, np.empty(self._lam0.shape),
+            self._fibre_shift, self._no_noise, 0.0, np.empty(self._lam0.shape),
         )  # fmt: skip
 
     def _ramp(self, t_s: float) -> float:
@@ -180,10 +181,9 @@ class FbgEmulator:
             self._cx, self._cy, self._lam0, self._gain, kappa_x, kappa_y,
             axial_strain,
             self._nm_per_k * (self.temperature_k(t_s) + self.temperature_offset_k),
-            self._fibre_shift, wl,
+            self._fibre_shift, self._noise.array() if p.noise_pm else self._no_noise,
+            p.noise_pm * 1e-3, wl,
         )  # fmt: skip
-        if p.noise_pm:
-            wl += (p.noise_pm * 1e-3) * self._noise.array()
         if p.nan_rate and self.rng.random() < p.nan_rate:
             fibres, gratings = self._lam0.shape
             wl[self.rng.integers(fibres), self.rng.integers(gratings)] = np.nan
@@ -215,11 +215,14 @@ class FbgEmulator:
 def _wavelengths(
     cx: np.ndarray, cy: np.ndarray, lam0: np.ndarray, gain: np.ndarray, kappa_x: np.ndarray,
     kappa_y: np.ndarray, axial: np.ndarray, shift_nm: float, fibre_shift_nm: np.ndarray,
-    out: np.ndarray,
+    noise: np.ndarray, noise_nm: float, out: np.ndarray,
 ) -> None:  # fmt: skip
-    """λ = λ₀ + λ₀(1 − p_e)·γ·(−r(cos θ κₓ + sin θ κ_y) + ε_axial) + S_T (ΔT + ΔT_fibre),
-    fibres × gratings (γ: the grating's strain gain, 1 nominal)."""
+    """λ = λ₀ + λ₀(1 − p_e)·γ·(−r(cos θ κₓ + sin θ κ_y) + ε_axial) + S_T (ΔT + ΔT_fibre)
+    + σ·n, fibres × gratings (γ: the grating's strain gain, 1 nominal; n: standard normal
+    draws, σ the noise in nm)."""
     for f in range(lam0.shape[0]):
         for g in range(lam0.shape[1]):
             eps = cx[f] * kappa_x[g] + cy[f] * kappa_y[g] + axial[g]
             out[f, g] = lam0[f, g] + gain[f, g] * eps + shift_nm + fibre_shift_nm[f]
+            if noise_nm:
+                out[f, g] += noise_nm * noise[f, g]

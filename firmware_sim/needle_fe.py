@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import solve_banded
+from scipy.linalg.lapack import dgbsv
 
 FloatArray = NDArray[np.float64]
 StiffnessField = Callable[[FloatArray], FloatArray]
@@ -288,7 +288,9 @@ class FENeedle:
         tip_dof = ndof - 2
         upper = max(3, tip_dof - 2 * first_new)
         lower = 3
-        ab = np.zeros((lower + upper + 1, ndof))
+        # LAPACK's gbsv layout: ``lower`` rows of room for the factorisation over the band.
+        work = np.zeros((2 * lower + upper + 1, ndof))
+        ab = work[lower:]
         rhs = np.zeros(ndof)
         _assemble_banded(z, kg, self.EI, z_prev, u_prev, l, cz, cu, upper, ab, rhs)
 
@@ -297,7 +299,11 @@ class FENeedle:
         for k, (force, cutting) in enumerate(loads):
             rhs_all[2 * i_c2, k] += force
             rhs_all[tip_dof, k] += cutting
-        x = solve_banded((lower, upper), ab[:, 2:], rhs_all[2:])
+        # scipy.linalg.solve_banded's own gbsv call, without its checks and copies (~0.1 ms
+        # of every solve): the same LAPACK routine on the same numbers.
+        _, _, x, info = dgbsv(lower, upper, work[:, 2:], rhs_all[2:], overwrite_ab=True)
+        if info > 0:
+            raise np.linalg.LinAlgError("singular matrix")
         out = []
         for k in range(len(loads)):
             sol = np.concatenate([[0.0, 0.0], x[:, k]])

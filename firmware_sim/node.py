@@ -264,10 +264,14 @@ class SimNode:
     def _send(self, name: str, signals: dict[str, float]) -> None:
         # A failed send is not retried: the controller's status watchdog sees the silence.
         msg = self.codec.encode(name, signals)
-        out = [msg] if self.injector is None else self.injector.outgoing(name, msg)
-        with contextlib.suppress(can.CanError):
-            for m in out:
-                self.bus.send(m)
+        try:
+            if self.injector is None:
+                self.bus.send(msg)
+            else:
+                for m in self.injector.outgoing(name, msg):
+                    self.bus.send(m)
+        except can.CanError:
+            pass
 
     def run_realtime(self, stop: Callable[[], bool], tick_hz: float = 1000.0) -> None:
         """Tick at ``tick_hz`` on the monotonic clock, handling frames in between."""

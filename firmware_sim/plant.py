@@ -100,8 +100,12 @@ class EndEffectorPlant:
         self._k_base: np.ndarray
         self._k_unit: np.ndarray
         self._solve_pair()
-        # Load the per-tick kernel now, not on the first real-time tick.
+        # Load the per-tick kernels now, not on the first real-time tick.
         _curvature_at(self._z, self._kz, self._k_base, self._k_unit, 0.0, self._kx)
+        _grating_curvature(
+            self.free_length_mm, self._positions, self._kz, self._k_base, self._k_unit, 0.0,
+            self._z, self._kx,
+        )  # fmt: skip
 
     # ------------------------------------------------------------------ needle
     def cutting_force_n(self, depth_mm: float) -> float:
@@ -203,8 +207,10 @@ class EndEffectorPlant:
         self._force_ticks += 1
         self._advance_needle()
         self.time_s += p.tick_s
-        np.subtract(self.free_length_mm, self._positions, out=self._z)
-        _curvature_at(self._z, self._kz, self._k_base, self._k_unit, self.force_n, self._kx)
+        _grating_curvature(
+            self.free_length_mm, self._positions, self._kz, self._k_base, self._k_unit,
+            self.force_n, self._z, self._kx,
+        )  # fmt: skip
         return self.fbg.frames(self.time_s, self._kx, self._ky, self.axial_strain())
 
 
@@ -227,3 +233,15 @@ def _curvature_at(
             out[i] = np.interp(z[i], kz, k_base) + force * np.interp(z[i], kz, k_unit)
         else:
             out[i] = 0.0
+
+
+@numba.njit(cache=True)
+def _grating_curvature(
+    free_length: float, positions: np.ndarray, kz: np.ndarray, k_base: np.ndarray,
+    k_unit: np.ndarray, force: float, z: np.ndarray, out: np.ndarray,
+) -> None:  # fmt: skip
+    """The gratings' z (the free length less their distance from the tip) and κ there (as
+    :func:`_curvature_at`): one call per tick."""
+    for i in range(positions.size):
+        z[i] = free_length - positions[i]
+    _curvature_at(z, kz, k_base, k_unit, force, out)

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from hilctl.io.can_protocol import DATA_IDS as DATA_IDS_OF
 from hilctl.io.can_protocol import Codec, _shipped_database, profile2_crc
 
 DB = _shipped_database()
@@ -83,3 +84,31 @@ def test_a_value_its_field_cannot_hold_is_refused() -> None:
         pack({**values, "SetpointMm": 90.0})  # 24 signed bits (cantools: OverflowError)
     with pytest.raises(ValueError):
         pack({**values, "SetpointMm": math.nan})
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data(), name=st.sampled_from(MESSAGES))
+def test_a_clipping_codec_sends_what_cantools_makes_of_the_clipped_values(
+    data: st.DataObject, name: str
+) -> None:
+    """firmware_sim's codec (``strict=False``) clips a value beyond the DBC's range to it,
+    then encodes as cantools does."""
+    msg = DB.get_message_by_name(name)
+    values: dict[str, float] = {}
+    for sig in msg.signals:
+        if sig.name in ("Crc", "Counter"):
+            continue
+        lo, hi = float(sig.minimum), float(sig.maximum)
+        width = hi - lo
+        values[sig.name] = data.draw(
+            st.floats(lo - 3 * width, hi + 3 * width, allow_nan=False), label=sig.name
+        )
+    frame = Codec.load(strict=False).encode(name, values)
+    clipped = {
+        k: min(max(v, float(msg.get_signal_by_name(k).minimum)),
+               float(msg.get_signal_by_name(k).maximum))
+        for k, v in values.items()
+    }  # fmt: skip
+    expected = bytearray(msg.encode({**clipped, "Crc": 0, "Counter": 0}, strict=False))
+    expected[0] = profile2_crc(expected, DATA_IDS_OF[name])
+    assert bytes(frame.data) == bytes(expected)

@@ -250,11 +250,12 @@ class ControlLoop:
         if self.state != LoopState.ACTIVE:
             return  # the command could not be sent: stopped
         self._part = "recorder"
-        gains = self.controller.gains if isinstance(self.controller, RlApid) else _NO_GAINS
+        c = self.controller
+        gains = c.gains.tolist() if isinstance(c, RlApid) else _NO_GAINS  # 3 floats
         true_tip = self.truth() if self.truth is not None else math.nan
         t = self.ticks / cfg.drive.tick_hz
         row = (t, d, tip, true_tip, self.plan.tip_at(d), ref.raw_force_n, ref.force_n)
-        self.recorder.add((*row, st.force_n, u, *(float(g) for g in gains)))
+        self.recorder.add((*row, st.force_n, u, *gains))
         self._part = "replan"
         pipe.step_replan()  # after the command: one model run of a running replan
         self._part = "seeds"

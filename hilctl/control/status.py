@@ -22,6 +22,10 @@ from hilctl.io.drive_link import SOURCE_HILCTL
 CONSUMED = frozenset({"DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop"})
 
 
+#: DriveStatus.State's values (the codec refuses one its DBC value table does not list).
+_DRIVE_STATES = {int(s): s for s in DriveState}
+
+
 @dataclass
 class EndEffectorStatus:
     depth_mm: float = 0.0
@@ -60,7 +64,7 @@ class EndEffectorStatus:
             self.drive_seen_tick = tick
             self.drive_count += 1
             self.force_n = float(signals["ForceN"])
-            self.drive_state = DriveState(int(signals["State"]))
+            self.drive_state = _DRIVE_STATES[signals["State"]]  # the DBC lists it: checked
             self.drive_faults = int(signals["Faults"])
         elif name == "StageStatus":
             self.stage_count += 1

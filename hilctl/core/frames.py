@@ -17,7 +17,8 @@ from __future__ import annotations
 import binascii
 import itertools
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -38,13 +39,13 @@ def crc16_ccitt_false(data: bytes | bytearray | memoryview) -> int:
     return binascii.crc_hqx(data, 0xFFFF)
 
 
-@dataclass(frozen=True)
-class WavelengthFrame:
-    """One demodulator frame: wavelengths in nm, shape (channels, gratings)."""
+class WavelengthFrame(NamedTuple):
+    """One demodulator frame: wavelengths in nm, shape (channels, gratings). A NamedTuple:
+    one is made every 1 ms cycle, at a quarter of a frozen dataclass's cost."""
 
     sequence: int
     timestamp_ns: int
-    wavelengths_nm: NDArray[np.float64] = field(repr=False)
+    wavelengths_nm: NDArray[np.float64]
 
     @property
     def channels(self) -> int:

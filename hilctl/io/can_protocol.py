@@ -247,14 +247,18 @@ def _layout(msg: Message) -> tuple[_Field, ...]:
     codec is built. Tested equal to cantools' encode and decode (tests/test_can_layout.py).
 
     The rounding is cantools': ``LinearConversion.numeric_scaled_to_raw`` is
-    ``round((v − offset) / scale)``, and ``LinearIntegerConversion``'s with scale 1 and
-    offset 0 is ``round(v)``; any other conversion calls cantools."""
+    ``round((v − offset) / scale)``, and ``IdentityConversion``'s (an integer signal) and
+    ``LinearIntegerConversion``'s with scale 1 and offset 0 are ``round(v)``; any other
+    conversion calls cantools."""
     out = []
     for sig in msg.signals:
         conv = sig.conversion
         if sig.byte_order != "little_endian" or conv.is_float or sig.multiplexer_ids:
             raise ConfigError(f"{msg.name}.{sig.name}: only little-endian integer signals")
-        if type(conv).__name__ == "LinearIntegerConversion" and (conv.scale, conv.offset) == (1, 0):
+        kind = type(conv).__name__
+        if kind == "IdentityConversion" or (
+            kind == "LinearIntegerConversion" and (conv.scale, conv.offset) == (1, 0)
+        ):
             rule = _IDENTITY
         elif type(conv).__name__ == "LinearConversion":
             rule = _LINEAR
@@ -313,6 +317,132 @@ def compile_layout(layout: tuple[_Field, ...]) -> Packer:
     return Packer(env["pack"], env["unpack"])
 
 
+def _crc_lines(length: int, data_id: int) -> list[str]:
+    """Statements that leave in ``c`` the E2E Profile 2 CRC of the payload word ``w``
+    (:func:`profile2_crc`, unrolled: bytes 1..7 of the word, then the data ID)."""
+    lines = ["    c = 0xFF"]
+    lines += [f"    c = CRC[c ^ ((w >> {8 * i}) & 0xFF)]" for i in range(1, min(length, 8))]
+    return [*lines, f"    c = CRC[c ^ {data_id}] ^ 0xFF"]
+
+
+def _range_fits_field(f: _Field, lo: float, hi: float, tol: float) -> bool:
+    """Whether every value that passes the range rule (within ``tol`` of [lo, hi], or
+    clipped to it) becomes a raw integer its field holds, so that encode need not check it:
+    rounding and correctly rounded arithmetic are monotonic, so the two ends decide."""
+    if f.rule == _CANTOOLS or not (math.isfinite(lo) and math.isfinite(hi)):
+        return False
+    if f.rule == _IDENTITY:
+        ends = [round(lo - tol), round(hi + tol)]
+    else:
+        ends = [round((lo - tol - f.offset) / f.scale), round((hi + tol - f.offset) / f.scale)]
+    return f.raw_min <= min(ends) and max(ends) <= f.raw_max
+
+
+class FrameCodec(NamedTuple):
+    """One message's whole frame path compiled (:func:`compile_frame`)."""
+
+    #: signals → can.Message (counter advanced, CRC in byte 0), or EncodeError/ValueError.
+    encode: Callable[[dict[str, Any]], can.Message]
+    #: payload word → the signals (a dict), or (kind, text) for a frame to refuse.
+    decode: Callable[[int], dict[str, Any] | tuple[str, str]]
+
+
+def compile_frame(entry: _Entry, strict: bool) -> FrameCodec:
+    """:meth:`Codec.encode` and the per-message part of :meth:`Codec.receive` for one
+    message as straight-line code: the defaults, the range rule, the layout, the alive
+    counter and the CRC of one frame in one function, with the constants bound once. The
+    same bytes and values as the general path (:meth:`Packer.pack`, :func:`profile2_crc`),
+    which the tests hold equal to cantools."""
+    env: dict[str, Any] = {
+        "EncodeError": cantools.database.EncodeError, "round": round, "min": min, "max": max,
+        "Message": can.Message, "bytearray": bytearray, "CRC": _TABLE, "COUNTER": [-1],
+        "REQUIRED": entry.names - set(entry.optional), "ALL": entry.all_names,
+        "EXPECTED": sorted(entry.names), "sorted": sorted,
+    }  # fmt: skip
+    ranges = {sig: (lo, hi, tol) for sig, lo, hi, tol in entry.caller_ranges}
+    enc = ["def encode(s):"]
+    if strict:
+        enc += [
+            "    k = s.keys()",
+            "    if not (REQUIRED <= k and k <= ALL):",
+            f"        raise EncodeError(f'{entry.message.name}: signals {{sorted(s)}}, "
+            "expected {EXPECTED}')",
+        ]
+    enc += ["    n = (COUNTER[0] + 1) & 0xF", "    COUNTER[0] = n", "    w = 0"]
+    dec = ["def decode(w):"]
+    dec += _crc_lines(entry.length, entry.data_id)
+    dec += ["    if c != w & 0xFF:", "        return BAD_CRC"]
+    env["BAD_CRC"] = ("bad_crc", f"{entry.message.name}: CRC mismatch")
+    rx = {sig: (lo, hi) for sig, lo, hi, _ in entry.rx_ranges}
+    out = []
+    for k, f in enumerate(entry.layout):
+        env[f"S{k}"], env[f"O{k}"], env[f"T{k}"] = f.scale, f.offset, f.to_raw
+        # ---- encode
+        if f.name == "Counter":
+            enc.append(f"    w |= (n & {f.mask}) << {f.start}")
+        elif f.name != "Crc":  # the Crc field is 0 while packing: byte 0 gets the CRC
+            if f.name in OPTIONAL_SIGNALS:
+                env[f"D{k}"] = OPTIONAL_SIGNALS[f.name]
+                enc.append(f"    x = s.get({f.name!r}, D{k})")
+            else:
+                enc.append(f"    x = s[{f.name!r}]")
+            if f.name in ranges:
+                env[f"L{k}"], env[f"H{k}"] = ranges[f.name][0], ranges[f.name][1]
+                env[f"LT{k}"] = ranges[f.name][0] - ranges[f.name][2]
+                env[f"HT{k}"] = ranges[f.name][1] + ranges[f.name][2]
+                enc.append(f"    if not LT{k} <= x <= HT{k}:")
+                if strict:
+                    enc.append(
+                        f'        raise EncodeError(f\'Expected signal "{f.name}" value in '
+                        f'[{{L{k}}}, {{H{k}}}] in message "{entry.message.name}", '
+                        "but got {x}.')"
+                    )
+                else:  # NaN fails the test above and stays NaN (round() then refuses it)
+                    enc.append(f"        x = min(max(x, L{k}), H{k})")
+            raw = {
+                _IDENTITY: "round(x)",
+                _LINEAR: f"round((x - O{k}) / S{k})",
+                _CANTOOLS: f"int(T{k}(x))",
+            }[f.rule]
+            enc.append(f"    r = {raw}")
+            if not (f.name in ranges and _range_fits_field(f, *ranges[f.name])):
+                enc += [
+                    f"    if not {f.raw_min} <= r <= {f.raw_max}:",
+                    f"        raise EncodeError(f'{f.name} = {{x}} does not fit its field')",
+                ]
+            enc.append(f"    w |= (r & {f.mask}) << {f.start}")
+        # ---- decode
+        dec.append(f"    r{k} = (w >> {f.start}) & {f.mask}")
+        if f.sign_bit:
+            dec += [f"    if r{k} & {f.sign_bit}:", f"        r{k} -= {f.mask + 1}"]
+        # An identity field's value is its raw integer (cantools' raw_to_scaled returns it).
+        dec.append(f"    v{k} = r{k}" if f.rule == _IDENTITY else f"    v{k} = r{k} * S{k} + O{k}")
+        if f.name in rx:
+            env[f"RL{k}"], env[f"RH{k}"] = rx[f.name]
+            dec += [
+                f"    if not RL{k} <= v{k} <= RH{k}:",
+                f"        return ('out_of_range', f'{entry.message.name}.{f.name} = "
+                f"{{v{k}}} out of range')",
+            ]
+        out.append(f"{f.name!r}: v{k}")
+    for sig, known in entry.choices:
+        k = next(i for i, f in enumerate(entry.layout) if f.name == sig)
+        env[f"C{k}"] = known
+        dec += [
+            f"    if v{k} not in C{k}:",
+            f"        return ('unknown_value', f'{entry.message.name}.{sig} = {{v{k}}} is "
+            "not in the DBC')",
+        ]
+    enc += _crc_lines(entry.length, entry.data_id)
+    enc.append(
+        f"    return Message(arbitration_id={entry.frame_id}, is_extended_id=False, "
+        f"data=bytearray(((w & ~0xFF) | c).to_bytes({entry.length}, 'little')))"
+    )
+    dec.append("    return {" + ", ".join(out) + "}")
+    exec("\n".join(enc) + "\n\n" + "\n".join(dec), env)
+    return FrameCodec(env["encode"], env["decode"])
+
+
 @dataclass
 class Codec:
     """Encode/decode the DBC's messages with E2E protection and counter supervision."""
@@ -323,11 +453,15 @@ class Codec:
     #: DBC's range first (firmware_sim's status frames, which report physics).
     strict: bool = True
     counters: RxCounters = field(default_factory=RxCounters)
-    _tx_counter: dict[str, int] = field(default_factory=dict)
     _rx_counter: dict[str, int] = field(default_factory=dict)
     _in_burst: bool = False
     _by_name: dict[str, _Entry] = field(default_factory=dict)
     _by_id: dict[int, _Entry] = field(default_factory=dict)
+    #: Per message, its compiled frame (:func:`compile_frame`): the encoder by name, and
+    #: (name, length, decoder) by ID.
+    _encoders: dict[str, Callable[[dict[str, Any]], can.Message]] = field(default_factory=dict)
+    _rx_by_id: dict[int, tuple[str, int, Any]] = field(default_factory=dict)
+    _names: dict[int, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for msg in self.db.messages:
@@ -336,6 +470,10 @@ class Codec:
             entry = _entry(msg)
             self._by_name[msg.name] = entry
             self._by_id[msg.frame_id] = entry
+            frame = compile_frame(entry, self.strict)
+            self._encoders[msg.name] = frame.encode
+            self._rx_by_id[msg.frame_id] = (msg.name, msg.length, frame.decode)
+            self._names[msg.frame_id] = msg.name
 
     @classmethod
     def load(
@@ -366,92 +504,65 @@ class Codec:
 
     def name_of(self, frame_id: int) -> str:
         """The DBC name of a frame ID; "" when the DBC has none."""
-        entry = self._by_id.get(frame_id)
-        return "" if entry is None else entry.message.name
+        return self._names.get(frame_id, "")
 
     def encode(self, name: str, signals: dict[str, Any]) -> can.Message:
         """A protected frame; the counter advances per message.
 
-        ``strict``: the signals must be exactly the message's (Crc and Counter aside) and
-        within the DBC's ranges, else ``cantools.database.EncodeError`` (a programming error:
-        callers clip to the DBC's ranges). This is the check cantools' ``strict=True`` makes,
-        with the ranges looked up once instead of per call (it was two thirds of an encode);
-        the bytes come from the message's precompiled layout (:func:`compile_layout`, equal to
-        cantools' ``Message.encode``, which stays the reference in the tests).
+        ``strict``: the signals must be exactly the message's (Crc and Counter aside, the
+        optional ones may be left out) and within the DBC's ranges, else
+        ``cantools.database.EncodeError`` (a programming error: callers clip to the DBC's
+        ranges); not ``strict``: values are clipped to the ranges. This is the check
+        cantools' ``strict=True`` makes, with the ranges bound once; the bytes come from the
+        message's compiled frame (:func:`compile_frame`, equal to cantools'
+        ``Message.encode``, which stays the reference in the tests).
         """
-        entry = self._by_name[name]
-        values = {**entry.defaults, **signals}  # the optional signals, unless given
-        if self.strict and values.keys() != entry.all_names:
-            raise cantools.database.EncodeError(
-                f"{name}: signals {sorted(signals)}, expected {sorted(entry.names)}"
-            )
-        counter = (self._tx_counter.get(name, -1) + 1) & 0xF
-        self._tx_counter[name] = values["Counter"] = counter
-        for sig, lo, hi, tol in entry.caller_ranges:
-            v = values[sig]
-            if lo - tol <= v <= hi + tol:
-                continue
-            if self.strict:
-                raise cantools.database.EncodeError(
-                    f'Expected signal "{sig}" value in [{lo}, {hi}] in message "{name}", '
-                    f"but got {v}."
-                )
-            values[sig] = min(max(v, lo), hi)  # NaN fails the test above and stays NaN
-        data = bytearray(entry.packer.pack(values).to_bytes(entry.length, "little"))
-        data[0] = profile2_crc(data, entry.data_id)
-        return can.Message(arbitration_id=entry.frame_id, data=data, is_extended_id=False)
+        return self._encoders[name](signals)
 
     def receive(self, frame: can.Message) -> tuple[str, dict[str, Any]] | None:
         """(message name, signals) for a good frame; None (and counted) otherwise."""
-        c = self.counters
         if frame.is_error_frame:
-            c.error_frames += 1
+            self.counters.error_frames += 1
             self._fault("error_frame", f"CAN error frame 0x{frame.arbitration_id:x}")
             return None
-        entry = self._by_id.get(frame.arbitration_id)
-        if entry is None:
-            c.unknown_id += 1
+        rx = self._rx_by_id.get(frame.arbitration_id)
+        if rx is None:
+            self.counters.unknown_id += 1
             self._fault("unknown_id", f"unknown CAN ID 0x{frame.arbitration_id:x}")
             return None
-        msg = entry.message
-        data = bytes(frame.data)
-        if len(data) < msg.length:
-            c.short += 1
-            self._fault("short", f"{msg.name}: {len(data)} bytes, {msg.length} expected")
-            return None
-        if profile2_crc(data, entry.data_id) != data[0]:
-            c.bad_crc += 1
-            self._fault("bad_crc", f"{msg.name}: CRC mismatch")
-            return None
-        signals = entry.packer.unpack(int.from_bytes(data[: msg.length], "little"))
-        for sig, lo, hi, _ in entry.rx_ranges:
-            v = signals[sig]
-            if not lo <= v <= hi:
-                c.out_of_range += 1
-                self._fault("out_of_range", f"{msg.name}.{sig} = {v} out of range")
+        name, length, decode = rx
+        data = frame.data
+        if len(data) != length:
+            if len(data) < length:
+                self.counters.short += 1
+                self._fault("short", f"{name}: {len(data)} bytes, {length} expected")
                 return None
-        for sig, known in entry.choices:
-            if signals[sig] not in known:
-                c.unknown_value += 1
-                self._fault("unknown_value", f"{msg.name}.{sig} = {signals[sig]} is not in the DBC")
-                return None
-        counter = int(signals["Counter"])
-        last = self._rx_counter.get(msg.name)
-        self._rx_counter[msg.name] = counter
+            data = data[:length]
+        signals = decode(int.from_bytes(data, "little"))
+        if type(signals) is tuple:  # refused: (kind, what)
+            kind, text = signals
+            setattr(self.counters, kind, getattr(self.counters, kind) + 1)
+            self._fault(kind, text)
+            return None
+        counter = signals["Counter"]
+        last = self._rx_counter.get(name)
+        self._rx_counter[name] = counter
         if last is not None:
             delta = (counter - last) & 0xF
-            if delta == 0:
-                c.repeated += 1
-                self._fault("repeated", f"{msg.name}: counter {counter} repeated")
+            if delta == 0 or delta > MAX_COUNTER_DELTA:
+                kind = "repeated" if delta == 0 else "stale"
+                setattr(self.counters, kind, getattr(self.counters, kind) + 1)
+                self._fault(
+                    kind,
+                    f"{name}: counter {counter} repeated"
+                    if delta == 0
+                    else f"{name}: counter jumped {last} → {counter}",
+                )
                 return None
-            if delta > MAX_COUNTER_DELTA:
-                c.stale += 1
-                self._fault("stale", f"{msg.name}: counter jumped {last} → {counter}")
-                return None
-            c.lost += delta - 1
-        c.good += 1
+            self.counters.lost += delta - 1
+        self.counters.good += 1
         self._in_burst = False
-        return msg.name, signals
+        return name, signals
 
     def _fault(self, kind: str, text: str) -> None:
         if not self._in_burst and self.on_fault is not None:
