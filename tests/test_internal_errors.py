@@ -19,7 +19,7 @@ from hilctl.control.loop import ControlLoop
 from hilctl.control.recorder import Recorder
 from hilctl.core.fbg import TipEstimator
 from hilctl.core.identify import TissueIdentifier
-from hilctl.core.needle import RitzModel
+from hilctl.core.reverse import RemovalRules
 from hilctl.core.rl_apid import RlApid
 from hilctl.experiments.simulate import simulate
 from hilctl.io.can_protocol import Codec
@@ -83,7 +83,8 @@ def _enabled_drive_command(codec: Codec, name: str, signals: dict[str, Any]) -> 
 PARTS: dict[str, tuple[Any, str, int, Callable[..., bool]]] = {
     "status decode": (Codec, "receive", AFTER_CALLS, _strict),
     "estimator": (TipEstimator, "tip_weights", AFTER_CALLS, lambda *a, **k: True),
-    "reverse model": (RitzModel, "predict_and_reverse", AFTER_CALLS, lambda *a, **k: True),
+    # F* and its removal rules (the replan strategy takes the replan's force as F*).
+    "reverse model": (RemovalRules, "apply", AFTER_CALLS, lambda *a, **k: True),
     # The replan's model runs: the replanner module's insert_from (the first replan after the
     # activation, at 2 mm).
     "replan": (replanner_module, "insert_from", 1, lambda *a, **k: True),

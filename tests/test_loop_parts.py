@@ -126,7 +126,8 @@ def pipe(short_cfg: HilctlConfig) -> Iterator[Pipeline]:
 
 
 def _fixed_force(pipe: Pipeline, raw: float, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(pipe.model, "predict_and_reverse", lambda *a, **k: (0.0, raw))
+    """The replan's force: F* of the reverse solve toward the model's own δ_e."""
+    monkeypatch.setattr(pipe.replanner, "force_n", raw)
 
 
 def test_the_reference_slews_toward_f_star_and_a_removal_acts_at_once(
@@ -145,19 +146,37 @@ def test_the_reference_slews_toward_f_star_and_a_removal_acts_at_once(
     stop = short_cfg.plan.force_stop_depth_mm
     _fixed_force(pipe, 0.5, monkeypatch)
     past = pipe.reference(stop, elapsed_s=1e-3)  # the look-ahead is past d_l2
-    assert (past.force_n, past.removal, past.raw_force_n) == (0.0, "past_stop_depth", 0.5)
+    assert (past.force_n, past.removal, past.raw_force_n) == (0.0, "past_stop_depth", 0.0)
 
 
-def test_a_singular_reverse_solve_is_no_force(
+def test_a_force_that_is_not_a_number_is_no_force(
     pipe: Pipeline, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    def singular(*args: object, **kwargs: object) -> tuple[float, float]:
-        raise np.linalg.LinAlgError("singular matrix")
-
-    monkeypatch.setattr(pipe.model, "predict_and_reverse", singular)
+    _fixed_force(pipe, math.nan, monkeypatch)
     pipe._force_ref = 0.8
     ref = pipe.reference(1.0, elapsed_s=1e-3)
     assert math.isnan(ref.raw_force_n) and ref.force_n == 0.0 and ref.removal == "not_finite"
+
+
+def test_the_per_cycle_reverse_solve_toward_the_models_own_tip_is_the_replanned_force(
+    short_cfg: HilctlConfig,
+) -> None:
+    """Why the cycle takes the replan's force as F*: on the path the loop measures, the
+    reverse solve toward the forward model's tip under a force gives that force back."""
+    from hilctl.core.needle import CutPath, RitzModel
+
+    model = RitzModel(short_cfg.needle_params())
+    l0 = short_cfg.geometry.guide_to_tissue_mm
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        cut = CutPath(l0)
+        for k in range(int(rng.integers(1, 300))):
+            cut.append(l0 + 0.25 * (k + 1), float(rng.normal(0.0, 0.5)))
+        l = cut.last[0] + float(rng.uniform(0.01, 1.5))
+        force = float(rng.uniform(-3.8, 3.8))
+        system = model.system(l, cut)
+        tip = float(model.solve_forward(system, force).sum())
+        assert model.reverse_to(l, cut, tip) == pytest.approx(force, abs=1e-9)
 
 
 def test_replans_are_due_every_replan_mm_and_never_two_at_once(short_cfg: HilctlConfig) -> None:

@@ -137,16 +137,16 @@ class Pipeline:
             force, removal = self.reverse.rules.apply(raw, ahead)
             self._force_ref = force
             return Reference(raw, force, removal)
-        # δ_e: what the model predicts, from the measured state now, for the tip one
-        # look-ahead on under the replanned force. Late in the insertion the tissue holds
+        # δ_e is what the model predicts, from the measured state now, for the tip one
+        # look-ahead on under the replanned force (late in the insertion the tissue holds
         # the needle and the tip hardly answers a force at c2; a δ_e taken from a path
-        # planned a millimetre ago then asks the reverse model for tens of newtons.
-        replanned = self.replanner.force_n
-        force_ahead = replanned if ahead <= self.cfg.plan.force_stop_depth_mm else 0.0
-        try:
-            _, raw = self.model.predict_and_reverse(self.l0 + ahead, self.cut, force_ahead)
-        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
-            raw = math.nan  # a singular system: F* is removed (not_finite)
+        # planned a millimetre ago asked the reverse model for tens of newtons). The reverse
+        # solve toward that δ_e, on the same system, is then the replanned force itself: the
+        # forward solution (g, F) satisfies both rows of the reverse system (Φg = F_c + Ω +
+        # F·q with 1ᵀg = δ_e), which has one solution (test_reverse_model_round_trip holds
+        # the two models inverse to each other). So the cycle takes the replanned force as F*: the
+        # replan made it, with the model, from the measured state.
+        raw = self.replanner.force_n if ahead <= self.cfg.plan.force_stop_depth_mm else 0.0
         force, removal = self.reverse.rules.apply(raw, ahead)
         # The reference moves at most force_reference_slew_n_per_s (a step from −F to +F at
         # a segment of the replan made the force loop overshoot by ~20 %); a removal rule
@@ -181,7 +181,6 @@ class Pipeline:
         depth = cfg.insertion.depth_mm + cfg.loop.depth_margin_mm
         for d in np.arange(0.0, depth + 0.2, 0.2):
             self.estimator.tip_x(self.l0 + d, kx, 0.0)
-        self.model.predict_and_reverse(self.l0 + 1.0, self.cut, 0.0)
         self.model.reverse_to(self.l0 + 1.0, self.cut, 0.0)
         stop = cfg.plan.force_stop_depth_mm
         insert_from(self.model, self.cut, 0.0, 1.0, 0.5, ForceProfile(0.0, 0.0, stop), lam0[0])

@@ -362,28 +362,6 @@ class RitzModel:
         )
         return tips, g
 
-    def predict_and_reverse(
-        self, free_length_mm: float, cut_path: CutPath, force_n: float
-    ) -> tuple[float, float]:
-        """The control cycle's model work in one compiled call, on one assembled system:
-        the tip the model predicts at ``free_length_mm`` under ``force_n`` (δ_e), and the
-        raw F* of the reverse model for that target (Eq 18–19). Same results as
-        :meth:`system`, :meth:`solve_forward` and :meth:`solve_reverse` in turn; NaN F* for a
-        singular system."""
-        p = self.params
-        target, force = _predict_reverse(
-            free_length_mm,
-            p.guide_to_tissue_mm,
-            p.guide_to_force_mm,
-            self.stiffness_n_per_mm2,
-            self.cutting_force_n,
-            self._kernel_tables,
-            cut_path.z_mm,
-            cut_path.u_mm,
-            force_n,
-        )
-        return float(target), float(force)
-
     def reverse_to(self, free_length_mm: float, cut_path: CutPath, tip_target_mm: float) -> float:
         """The raw F* that puts the tip at ``tip_target_mm`` at ``free_length_mm`` from the
         measured cut path (Eq 18–19): the paper's per-cycle reverse solve, in one compiled
@@ -714,33 +692,6 @@ def _run_steps(
             cut_u[n_cut] = tip
             n_cut += 1
     return n_cut
-
-
-@njit(cache=True)
-def _predict_reverse(
-    l: float,
-    l0: float,
-    c2: float,
-    stiffness: float,
-    fc: float,
-    tables: KernelTables,
-    cut_z: FloatArray,
-    cut_u: FloatArray,
-    force: float,
-) -> tuple[float, float]:
-    """(forward tip under ``force``, reverse F* for that tip) on one assembled system."""
-    n = tables[0].shape[1]
-    phi = np.empty((n, n))
-    omega = np.empty(n)
-    couple = np.empty(n)
-    q_c2 = np.empty(n)
-    _assemble(l, l0, c2, stiffness, tables, cut_z, cut_u, phi, omega, couple, q_c2)
-    target = _forward(phi, omega, couple, q_c2, force, fc).sum()
-    g = np.empty(n)
-    f_star = _reverse(phi, omega, couple, q_c2, target, fc, g)
-    if not np.isfinite(f_star):
-        f_star = np.nan
-    return target, f_star
 
 
 @njit(cache=True)
