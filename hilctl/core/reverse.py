@@ -82,6 +82,6 @@ class ReverseModel:
 
     def apply(self, raw_force_n: float, next_depth_mm: float) -> ForceReference:
         """The removal rules on an F* computed by the caller (e.g. with
-        :meth:`RitzModel.predict_and_reverse`)."""
+        :meth:`RitzModel.reverse_to`)."""
         force, removal = self.rules.apply(raw_force_n, next_depth_mm)
         return ForceReference(raw_force_n, force, removal)
