@@ -234,6 +234,8 @@ class FENeedle:
         # δ as the last settle saw it (it sets s(δ) of the next solves) and the dashpot ε.
         self._delta = [0.0]
         self._creep = [0.0]
+        self._cut_key: tuple[int, ...] = ()
+        self._cut: tuple[FloatArray, FloatArray] = (np.empty(0), np.empty(0))
 
     @property
     def n_elements(self) -> int:
@@ -250,7 +252,9 @@ class FENeedle:
             n = max(1, math.ceil((l - z_prev) / self.tissue_element_mm - 1e-9))
             parts.append(np.linspace(z_prev, l, n + 1)[1:])
         inside = self._extra[(self._extra > self.l0) & (self._extra < z_prev)]
-        z = np.unique(np.concatenate([*parts, inside]))
+        z = np.concatenate([*parts, inside])
+        if inside.size:  # else the parts are in order already (np.unique would return them)
+            z = np.unique(z)
         keep = np.concatenate([[True], np.diff(z) > 1e-9])
         return np.asarray(z[keep])
 
@@ -273,8 +277,7 @@ class FENeedle:
         ndof = 2 * (ne + 1)
         z_prev = min(max(self.cut_z[-1], self.l0), l)
         u_prev = self.cut_u[-1]
-        cz = np.asarray(self.cut_z)
-        cu = np.asarray(self.cut_u)
+        cz, cu = self._cut_arrays()
 
         zg = z[:-1, None] + h[:, None] * _GAUSS_S[None, :]  # (ne, 4) Gauss points
         kg = np.ascontiguousarray(self.tissue(zg) * (zg > self.l0))
@@ -292,7 +295,8 @@ class FENeedle:
         work = np.zeros((2 * lower + upper + 1, ndof))
         ab = work[lower:]
         rhs = np.zeros(ndof)
-        _assemble_banded(z, kg, self.EI, z_prev, u_prev, l, cz, cu, upper, ab, rhs)
+        ut = np.interp(zg, cz, cu)  # the cut path at the Gauss points behind the newest step
+        _assemble_banded(z, kg, self.EI, z_prev, u_prev, l, ut, upper, ab, rhs)
 
         i_c2 = int(np.argmin(np.abs(z - self.c2)))
         rhs_all = np.repeat(rhs[:, None], len(loads), axis=1)
@@ -309,6 +313,14 @@ class FENeedle:
             sol = np.concatenate([[0.0, 0.0], x[:, k]])
             out.append(FESolution(z, sol[0::2].copy(), sol[1::2].copy()))
         return out
+
+    def _cut_arrays(self) -> tuple[FloatArray, FloatArray]:
+        """The cut path as arrays, made again only when it has grown (or been replaced)."""
+        key = (id(self.cut_z), len(self.cut_z), id(self.cut_u), len(self.cut_u))
+        if self._cut_key != key:
+            self._cut_key = key
+            self._cut = (np.asarray(self.cut_z), np.asarray(self.cut_u))
+        return self._cut
 
     def record_tip(self, free_length_mm: float, tip_mm: float) -> None:
         """Append a tip to the cut path (when the caller has the solution already)."""
@@ -353,8 +365,7 @@ def _assemble_banded(
     z_prev: float,
     u_prev: float,
     l: float,
-    cz: FloatArray,
-    cu: FloatArray,
+    ut: FloatArray,
     upper: int,
     ab: FloatArray,
     rhs: FloatArray,
@@ -403,7 +414,7 @@ def _assemble_banded(
                 coupled = True
             else:
                 s_new = 0.0
-                ut_fixed = np.interp(zg, cz, cu)
+                ut_fixed = ut[e, g]  # the cut path there (np.interp, by the caller)
             for a in range(4):
                 fe[a] += kw * ut_fixed * n[a]
                 couple[a] += kw * s_new * n[a]

@@ -128,8 +128,8 @@ class EndEffectorPlant:
         # Nodal curvature (the mean of the two elements' ends at each node), interpolated
         # linearly between nodes at every tick.
         self._kz = self._base.z_mm
-        self._k_base = _nodal(*self._base.curvature_ends())
-        self._k_unit = _nodal(*self._unit.curvature_ends())
+        self._k_base = _nodal_curvature(self._kz, self._base.w_mm, self._base.theta)
+        self._k_unit = _nodal_curvature(self._kz, self._unit.w_mm, self._unit.theta)
         self._tip_base, self._tip_unit = self._base.tip_mm, self._unit.tip_mm
 
     def _advance_needle(self) -> None:
@@ -214,11 +214,21 @@ class EndEffectorPlant:
         return self.fbg.frames(self.time_s, self._kx, self._ky, self.axial_strain())
 
 
-def _nodal(left: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """Per-node curvature from per-element end values: the mean where two elements meet."""
-    out = np.empty(left.size + 1)
-    out[0], out[-1] = left[0], right[-1]
-    out[1:-1] = 0.5 * (right[:-1] + left[1:])
+@numba.njit(cache=True)
+def _nodal_curvature(z: np.ndarray, w: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """w'' at each node from :meth:`FESolution.curvature_ends`' per-element end values, in
+    one pass: the mean of the two elements' ends where two meet."""
+    n = z.size
+    out = np.empty(n)
+    right_prev = 0.0
+    for e in range(n - 1):
+        h = z[e + 1] - z[e]
+        chord = 6.0 * (w[e + 1] - w[e]) / h**2
+        left = chord - (4.0 * theta[e] + 2.0 * theta[e + 1]) / h
+        right = -chord + (2.0 * theta[e] + 4.0 * theta[e + 1]) / h
+        out[e] = left if e == 0 else 0.5 * (right_prev + left)
+        right_prev = right
+    out[n - 1] = right_prev
     return out
 
 

@@ -268,3 +268,31 @@ def test_the_load_cell_reads_with_its_gain_error_and_drifts() -> None:
     expected_end = 1.05 * force + p.load_cell_offset_n + 0.01 * t[-1]
     assert readings[-1] == pytest.approx(expected_end, rel=1e-9)
     assert readings[-1] - readings[-1001] == pytest.approx(0.01 * 1.0, rel=1e-6)  # 1 s of drift
+
+
+def test_the_plants_nodal_curvature_is_the_mean_of_the_element_ends() -> None:
+    """The compiled per-step curvature (firmware_sim.plant) against FESolution's own
+    per-element ends, meaned where two elements meet, on a layered needle's solution."""
+    from firmware_sim.plant import _nodal_curvature
+
+    tissue = LayeredTissue(40.0, ((10.0, 0.03), (math.inf, 0.08)), heterogeneity=0.2, seed=3)
+    needle = FENeedle(2.0e6, 40.0, 20.0, tissue, extra_nodes_mm=tissue.boundaries_mm())
+    for d in np.arange(0.5, 30.0, 0.5):
+        needle.step(40.0 + d, 1.5, 0.4)
+    sol = needle.solve(40.0 + 30.25, -2.0, 0.4)
+    left, right = sol.curvature_ends()
+    expected = np.concatenate([[left[0]], 0.5 * (right[:-1] + left[1:]), [right[-1]]])
+    got = _nodal_curvature(sol.z_mm, sol.w_mm, sol.theta)
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_the_mesh_has_every_interface_inside_the_cut_path_and_no_node_twice() -> None:
+    tissue = LayeredTissue(40.0, ((4.0, 0.03), (6.0, 0.05), (math.inf, 0.08)))
+    needle = FENeedle(2.0e6, 40.0, 20.0, tissue, extra_nodes_mm=tissue.boundaries_mm())
+    for d in (0.3, 3.9, 4.0, 7.7, 12.0):
+        needle.step(40.0 + d, 0.0, 0.4)
+        z = needle._mesh(40.0 + d + 0.25)
+        assert np.all(np.diff(z) > 1e-9)
+        for edge in tissue.boundaries_mm():
+            if edge < needle.cut_z[-1]:
+                assert np.min(np.abs(z - edge)) < 1e-12
