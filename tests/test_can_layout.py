@@ -112,3 +112,18 @@ def test_a_clipping_codec_sends_what_cantools_makes_of_the_clipped_values(
     expected = bytearray(msg.encode({**clipped, "Crc": 0, "Counter": 0}, strict=False))
     expected[0] = profile2_crc(expected, DATA_IDS_OF[name])
     assert bytes(frame.data) == bytes(expected)
+
+
+@settings(max_examples=300, deadline=None)
+@given(payload=st.binary(min_size=8, max_size=8), name=st.sampled_from(MESSAGES))
+@example(payload=b"\x00" * 8, name="Sync")
+@example(payload=b"\xff" * 8, name="EmergencyStop")
+def test_the_compiled_crc_is_profile2s(payload: bytes, name: str) -> None:
+    """A compiled decoder takes exactly the frames whose byte 0 is profile 2's CRC over the
+    rest (whatever their values: a refusal for range is not a refusal for the CRC)."""
+    data_id = DATA_IDS_OF[name]
+    decode = CODEC._rx_by_id[DB.get_message_by_name(name).frame_id][2]
+    good = bytes([profile2_crc(payload, data_id)]) + payload[1:]
+    bad = bytes([good[0] ^ 0x5A]) + payload[1:]
+    assert decode(int.from_bytes(good, "little")) != ("bad_crc", f"{name}: CRC mismatch")
+    assert decode(int.from_bytes(bad, "little")) == ("bad_crc", f"{name}: CRC mismatch")

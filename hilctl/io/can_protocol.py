@@ -319,10 +319,43 @@ def compile_layout(layout: tuple[_Field, ...]) -> Packer:
 
 def _crc_lines(length: int, data_id: int) -> list[str]:
     """Statements that leave in ``c`` the E2E Profile 2 CRC of the payload word ``w``
-    (:func:`profile2_crc`, unrolled: bytes 1..7 of the word, then the data ID)."""
+    (:func:`profile2_crc`). An 8-byte payload takes four look-ups in :func:`_crc_word_tables`
+    (bytes 1–2, 3–4, 5–6 and 7, the data ID folded into a constant); a shorter one the
+    byte-by-byte table, unrolled."""
+    if length == 8:
+        return [
+            f"    c = {_crc_constant(data_id)} ^ CRC12[(w >> 8) & 0xFFFF] ^ "
+            "CRC34[(w >> 24) & 0xFFFF] ^ CRC56[(w >> 40) & 0xFFFF] ^ CRC7[w >> 56]"
+        ]
     lines = ["    c = 0xFF"]
-    lines += [f"    c = CRC[c ^ ((w >> {8 * i}) & 0xFF)]" for i in range(1, min(length, 8))]
+    lines += [f"    c = CRC[c ^ ((w >> {8 * i}) & 0xFF)]" for i in range(1, length)]
     return [*lines, f"    c = CRC[c ^ {data_id}] ^ 0xFF"]
+
+
+def _crc_power(x: int, times: int) -> int:
+    """The CRC table applied ``times`` times: a GF(2)-linear map of one byte."""
+    for _ in range(times):
+        x = _TABLE[x]
+    return x
+
+
+def _crc_constant(data_id: int) -> int:
+    """The part of an 8-byte payload's CRC that does not depend on bytes 1–7: the init
+    value 0xFF through all eight table steps, the data ID through the last, the xorout."""
+    return _crc_power(0xFF, 8) ^ _crc_power(data_id, 1) ^ 0xFF
+
+
+@functools.cache
+def _crc_word_tables() -> dict[str, list[int]]:
+    """Each payload byte's share of the CRC (the table is linear: byte k of 1–7 goes
+    through 9 − k steps), paired into 16-bit tables so that a frame takes four look-ups."""
+    share = {k: [_crc_power(b, 9 - k) for b in range(256)] for k in range(1, 8)}
+
+    def pair(lo: int, hi: int) -> list[int]:
+        a, b = share[lo], share[hi]
+        return [a[x & 0xFF] ^ b[x >> 8] for x in range(1 << 16)]
+
+    return {"CRC12": pair(1, 2), "CRC34": pair(3, 4), "CRC56": pair(5, 6), "CRC7": share[7]}
 
 
 def _range_fits_field(f: _Field, lo: float, hi: float, tol: float) -> bool:
@@ -355,7 +388,8 @@ def compile_frame(entry: _Entry, strict: bool) -> FrameCodec:
     which the tests hold equal to cantools."""
     env: dict[str, Any] = {
         "EncodeError": cantools.database.EncodeError, "round": round, "min": min, "max": max,
-        "Message": can.Message, "bytearray": bytearray, "CRC": _TABLE, "COUNTER": [-1],
+        "Message": can.Message, "bytearray": bytearray, "CRC": _TABLE, **_crc_word_tables(),
+        "COUNTER": [-1],
         "REQUIRED": entry.names - set(entry.optional), "ALL": entry.all_names,
         "EXPECTED": sorted(entry.names), "sorted": sorted,
     }  # fmt: skip
