@@ -190,19 +190,25 @@ def test_a_recorder_that_dies_mid_run_costs_the_file_not_the_run(
 
 
 def test_a_frame_the_columns_cannot_hold_is_refused_and_counted() -> None:
-    from hilctl.recording.rings import CAN, FBG, Rings, Sizes
+    from hilctl.core.frames import WavelengthFrame
+    from hilctl.recording.rings import CAN, CYCLES, FBG, Rings, Sizes
 
     rings = Rings(Sizes(cycles=4, columns=12, can=2, fbg=2, fbg_values=18))
     try:
-        rings.add_fbg(0.0, 1, 0, np.zeros((3, 5)))  # not the layout's shape
-        rings.add_fbg(0.0, 2, 0, np.zeros((3, 6), dtype=np.float32))  # not doubles
-        rings.add_fbg(0.001, 3, 1, np.ones((3, 6)))
+        fbg = [
+            WavelengthFrame(1, 0, np.zeros((3, 5))),  # not the layout's shape
+            WavelengthFrame(2, 0, np.zeros((3, 6), dtype=np.float32)),  # not doubles
+            WavelengthFrame(3, 1, np.ones((3, 6))),
+        ]
+        rings.add_cycle(0.001, [], [], fbg, 1)
         assert (rings.count(FBG), rings.refused(FBG)) == (1, 2)
         assert rings.fbg[0]["seq"] == 3 and rings.fbg[0]["wl"].tolist() == [1.0] * 18
+        assert rings.fbg[0]["t"] == 0.001 and rings.count(CYCLES) == 1
         frames = [can.Message(arbitration_id=0x100 + k, data=bytes([k] * 8)) for k in range(3)]
-        rings.add_can_batch(0.002, frames[:2], frames[2:])  # one more than it holds
+        rings.add_cycle(0.002, frames[:2], frames[2:], [], 2)  # one more than it holds
         assert (rings.count(CAN), rings.refused(CAN)) == (2, 1)
         assert rings.can[1]["id"] == 0x101 and rings.can[1]["tx"] == 1
+        assert rings.can[1]["t"] == 0.002 and rings.count(CYCLES) == 2
     finally:
         rings.close()
         rings.unlink()

@@ -224,15 +224,11 @@ class Recording:
     def publish_cycles(self, n: int) -> None:
         """A cycle's row is written (Recorder.add): the frames since the last one go into the
         shared file, at this tick, and the counts are published."""
-        t = self._loop.ticks * self._period
-        if self._sent or self._received:
-            self.rings.add_can_batch(t, self._sent, self._received)
-            self._sent.clear()
-            self._received.clear()
-        for frame in self._frames:
-            self.rings.add_fbg(t, frame.sequence, frame.timestamp_ns, frame.wavelengths_nm)
-        self._frames.clear()
-        self.rings.publish_cycles(n)
+        sent, received, frames = self._sent, self._received, self._frames
+        self.rings.add_cycle(self._loop.ticks * self._period, sent, received, frames, n)
+        sent.clear()
+        received.clear()
+        frames.clear()
 
     def event(self, name: str, fields: dict[str, object]) -> None:
         if name == "internal_error":

@@ -17,6 +17,7 @@ Columns:
 
 from __future__ import annotations
 
+import contextlib
 import mmap
 import os
 import struct
@@ -67,10 +68,16 @@ class Rings:
             where = "/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir()
             fd, path = tempfile.mkstemp(prefix="hilctl-recording-", dir=where)
             os.ftruncate(fd, sizes.nbytes())
+            # Its pages allocated now, and mapped below: the run does not take a page fault
+            # in its cycle for each new 4 KiB of records (~1 300 in a lockstep insertion).
+            with contextlib.suppress(OSError):
+                os.posix_fallocate(fd, 0, sizes.nbytes())
         else:
             fd = os.open(path, os.O_RDWR)
         try:
-            self._map = mmap.mmap(fd, sizes.nbytes())
+            self._map = mmap.mmap(
+                fd, sizes.nbytes(), flags=mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+            )
         finally:
             os.close(fd)
         self.path = path
@@ -84,6 +91,7 @@ class Rings:
         self.can = np.ndarray((s.can,), CAN_DTYPE, buffer=self._map, offset=at)
         at += s.can * CAN_RECORD.size
         self._fbg_at = at
+        self._fbg_values = s.fbg_values
         self._fbg_size = FBG_HEAD.size + 8 * s.fbg_values
         fbg_dtype = np.dtype(
             [("t", "<f8"), ("seq", "<i8"), ("stamp", "<i8"), ("wl", "<f8", (s.fbg_values,))]
@@ -94,48 +102,41 @@ class Rings:
         self._n_can = self._n_fbg = 0
 
     # ------------------------------------------------------------------ the run's side
-    def add_can(self, t_s: float, frame_id: int, data: bytes, tx: bool) -> None:
-        i = self._n_can
-        if i >= self.sizes.can:
-            self._hdr[_HEADER // 2 + CAN] += 1
-            return
-        CAN_RECORD.pack_into(
-            self._map, self._can_at + i * CAN_RECORD.size, t_s, frame_id, data, len(data), tx
-        )
-        self._n_can = i + 1
-        self._hdr[CAN] = i + 1
-
-    def add_can_batch(self, t_s: float, sent: list[Any], received: list[Any]) -> None:
-        """The python-can messages sent and received since the last batch, all at ``t_s``
-        (one tick: lockstep's frames of a tick share it), in that order; one count."""
-        pack, at, size = CAN_RECORD.pack_into, self._can_at, CAN_RECORD.size
-        i, room = self._n_can, self.sizes.can
-        for msgs, tx in ((sent, True), (received, False)):
-            for m in msgs:
-                if i >= room:
-                    self._hdr[_HEADER // 2 + CAN] += 1
+    def add_cycle(
+        self, t_s: float, sent: list[Any], received: list[Any], frames: list[Any], n: int
+    ) -> None:
+        """One cycle's records (the run's path, every cycle): the python-can messages sent
+        and received and the FBG frames given since the last cycle, all at ``t_s`` (one
+        tick: lockstep's frames of a tick share it), sent before received, then the counts,
+        cycles last (``n``). A record a column cannot hold (full, or an FBG frame that is
+        not the layout's shape or not doubles: a bad frame, which the loop counts as such)
+        is refused and counted, never an exception in the loop's cycle."""
+        hdr, buf = self._hdr, self._map
+        if sent or received:
+            pack, at, size = CAN_RECORD.pack_into, self._can_at, CAN_RECORD.size
+            i, room = self._n_can, self.sizes.can
+            for msgs, tx in ((sent, True), (received, False)):
+                for m in msgs:
+                    if i >= room:
+                        hdr[_HEADER // 2 + CAN] += 1
+                        continue
+                    data = m.data
+                    pack(buf, at + i * size, t_s, m.arbitration_id, data, len(data), tx)
+                    i += 1
+            self._n_can = hdr[CAN] = i
+        if frames:
+            i, size = self._n_fbg, self._fbg_size
+            for f in frames:
+                wl = f.wavelengths_nm
+                if i >= self.sizes.fbg or wl.dtype != np.float64 or wl.size != self._fbg_values:
+                    hdr[_HEADER // 2 + FBG] += 1
                     continue
-                data = m.data
-                pack(self._map, at + i * size, t_s, m.arbitration_id, data, len(data), tx)
+                at = self._fbg_at + i * size
+                FBG_HEAD.pack_into(buf, at, t_s, f.sequence, f.timestamp_ns)
+                buf[at + FBG_HEAD.size : at + size] = wl.tobytes()
                 i += 1
-        self._n_can = i
-        self._hdr[CAN] = i
-
-    def add_fbg(self, t_s: float, sequence: int, stamp_ns: int, wavelengths: np.ndarray) -> None:
-        i = self._n_fbg
-        if i >= self.sizes.fbg or wavelengths.nbytes != self._fbg_size - FBG_HEAD.size:
-            # Full, or a frame that is not the layout's (a bad frame: the loop counts it as
-            # such): refused and counted, never an exception in the loop's cycle.
-            self._hdr[_HEADER // 2 + FBG] += 1
-            return
-        at = self._fbg_at + i * self._fbg_size
-        FBG_HEAD.pack_into(self._map, at, t_s, sequence, stamp_ns)
-        self._map[at + FBG_HEAD.size : at + self._fbg_size] = wavelengths.tobytes()
-        self._n_fbg = i + 1
-        self._hdr[FBG] = i + 1
-
-    def publish_cycles(self, n: int) -> None:
-        self._hdr[CYCLES] = n
+            self._n_fbg = hdr[FBG] = i
+        hdr[CYCLES] = n
 
     # ------------------------------------------------------------------ either side
     def count(self, column: int) -> int:
