@@ -231,8 +231,8 @@ class SimNode:
             {
                 "State": int(state),
                 "Faults": int(self.faults),
-                "ForceN": _clip(p.load_cell_n, 32.0),
-                "PositionMm": _clip(p.drive.position_mm, 80.0),
+                "ForceN": min(max(p.load_cell_n, -FORCE_CLIP_N), FORCE_CLIP_N),
+                "PositionMm": min(max(p.drive.position_mm, -POSITION_CLIP_MM), POSITION_CLIP_MM),
             },
         )
         stage_state = (
@@ -248,7 +248,7 @@ class SimNode:
             "StageStatus",
             {
                 "State": stage_state,
-                "DepthMm": _clip(p.depth_mm, 160.0),
+                "DepthMm": min(max(p.depth_mm, -DEPTH_CLIP_MM), DEPTH_CLIP_MM),
                 "SpeedMmS": p.speed_mm_s if p.stage_enabled else 0.0,
             },
         )
@@ -342,5 +342,7 @@ class LatencyStamps:
         }
 
 
-def _clip(v: float, limit: float) -> float:
-    return min(max(v, -limit + 1e-3), limit - 1e-3)
+#: What the status frames carry, clipped just inside the DBC's ranges (±32 N, ±80 mm, 160 mm).
+FORCE_CLIP_N = 32.0 - 1e-3
+POSITION_CLIP_MM = 80.0 - 1e-3
+DEPTH_CLIP_MM = 160.0 - 1e-3

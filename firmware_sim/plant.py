@@ -197,10 +197,9 @@ class EndEffectorPlant:
         if self.stage_enabled and self.depth_mm < self.target_depth_mm:
             step = min(self.speed_mm_s * p.tick_s, self.target_depth_mm - self.depth_mm)
             self.depth_mm = min(self.depth_mm + step, p.max_depth_mm)
+        # The needle at c2 affine in the force (needle_compliance_mm_per_n, needle_offset_mm).
         self.load_cell_n = self.drive.tick(
-            self.drive_setpoint_mm,
-            needle_compliance_mm_per_n=self._c2_unit,
-            needle_offset_mm=self._c2_base,
+            self.drive_setpoint_mm, None, self._c2_unit, self._c2_base
         )
         self.force_n = self.drive.force_n
         self._force_sum += self.force_n

@@ -112,15 +112,13 @@ class RlApid:
             dtype=np.float64,
         )  # fmt: skip
         self.gain_max = unit * params.gain_max_factor
-        self.w = np.zeros((3, h))
-        self.v = np.zeros(h)
-        self.mu = np.zeros((3, h))
-        self.sigma = np.zeros(h)
-        self.mem = np.zeros(6)
-        self.x_prev = np.zeros(3)
-        self.theta_prev = np.zeros(3)
-        self.phi_prev = np.zeros(h)
-        self.gains = np.zeros(3)
+        # The learner's state: views into one array, so that a cycle hands the compiled
+        # step one array, not nine (each array argument costs the call ~0.1 µs).
+        self._state = np.zeros(_state_size(h))
+        (
+            self.w, self.v, self.mu, self.sigma, self.mem, self.x_prev, self.theta_prev,
+            self.phi_prev, self.gains,
+        ) = _state_views(self._state, h)  # fmt: skip
         self.reset()
 
     def reset(self) -> None:
@@ -146,10 +144,34 @@ class RlApid:
     def update(self, reference_n: float, measured_n: float) -> float:
         if not (math.isfinite(reference_n) and math.isfinite(measured_n)):
             return float(self.mem[_U])
-        return float(
-            _step(self.cfg, self.w, self.v, self.mu, self.sigma, self.mem, self.x_prev,
-                  self.theta_prev, self.phi_prev, self.gains, reference_n, measured_n)
-        )  # fmt: skip
+        return float(_update(self.cfg, self._state, self.params.nodes, reference_n, measured_n))
+
+
+def _state_size(h: int) -> int:
+    """w (3·h), v (h), μ (3·h), σ (h), mem (6), x_prev (3), θ_prev (3), φ_prev (h), gains (3)."""
+    return 9 * h + 15
+
+
+@njit(cache=True)
+def _state_views(state: FloatArray, h: int) -> tuple[FloatArray, ...]:
+    """The learner's arrays as views into ``state`` (:func:`_state_size`), in that order."""
+    w = state[0 : 3 * h].reshape((3, h))
+    v = state[3 * h : 4 * h]
+    mu = state[4 * h : 7 * h].reshape((3, h))
+    sigma = state[7 * h : 8 * h]
+    mem = state[8 * h : 8 * h + 6]
+    x_prev = state[8 * h + 6 : 8 * h + 9]
+    theta_prev = state[8 * h + 9 : 8 * h + 12]
+    phi_prev = state[8 * h + 12 : 9 * h + 12]
+    gains = state[9 * h + 12 : 9 * h + 15]
+    return w, v, mu, sigma, mem, x_prev, theta_prev, phi_prev, gains
+
+
+@njit(cache=True)
+def _update(cfg: FloatArray, state: FloatArray, h: int, ref: float, y: float) -> float:
+    """One :func:`_step` on the state's views."""
+    w, v, mu, sigma, mem, x_prev, theta_prev, phi_prev, gains = _state_views(state, h)
+    return _step(cfg, w, v, mu, sigma, mem, x_prev, theta_prev, phi_prev, gains, ref, y)
 
 
 @njit(cache=True)
