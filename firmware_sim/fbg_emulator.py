@@ -172,15 +172,15 @@ class FbgEmulator:
             if self._axial[0] != p.axial_strain:  # the params replaced (a test's fault)
                 self._axial = np.full(self._axial.size, p.axial_strain)
             axial_strain = self._axial
+        ramp = self._ramp(t_s)
         if self.needle.has_gradient:
-            ramp = self._ramp(t_s)
             np.multiply(
                 self.needle.fibre_temperature_k, self._nm_per_k * ramp, out=self._fibre_shift
             )
         _wavelengths(
             self._cx, self._cy, self._lam0, self._gain, kappa_x, kappa_y,
             axial_strain,
-            self._nm_per_k * (self.temperature_k(t_s) + self.temperature_offset_k),
+            self._nm_per_k * (p.drift_k * ramp + self.temperature_offset_k),  # temperature_k
             self._fibre_shift, self._noise.array() if p.noise_pm else self._no_noise,
             p.noise_pm * 1e-3, wl,
         )  # fmt: skip
@@ -198,7 +198,7 @@ class FbgEmulator:
         if u < p.drop_rate + p.late_rate:
             self._late.append((self.sequence + p.late_frames, frame))
             return out
-        return [*out, frame]
+        return [*out, frame] if out else [frame]
 
     def encode(self, frame: WavelengthFrame) -> bytes:
         """The serial bytes of ``frame``, with one byte flipped at ``corrupt_rate``."""

@@ -127,3 +127,14 @@ def test_the_compiled_crc_is_profile2s(payload: bytes, name: str) -> None:
     bad = bytes([good[0] ^ 0x5A]) + payload[1:]
     assert decode(int.from_bytes(good, "little")) != ("bad_crc", f"{name}: CRC mismatch")
     assert decode(int.from_bytes(bad, "little")) == ("bad_crc", f"{name}: CRC mismatch")
+
+
+def test_a_strict_codec_takes_exactly_the_messages_signals() -> None:
+    codec = Codec.load()
+    codec.encode("DriveCommand", {"Enable": 1, "SetpointMm": 0.5})  # optional ones left out
+    with pytest.raises(cantools.database.EncodeError, match="expected"):
+        codec.encode("DriveCommand", {"Enable": 1, "SetpointMm": 0.5, "Speed": 1.0})
+    with pytest.raises(cantools.database.EncodeError, match="expected"):
+        codec.encode("DriveCommand", {"Enable": 1})
+    with pytest.raises(cantools.database.EncodeError, match="SetpointMm"):
+        codec.encode("DriveCommand", {"Enable": 1, "SetpointMm": 1e6})  # beyond the range

@@ -395,10 +395,9 @@ def compile_frame(entry: _Entry, strict: bool) -> FrameCodec:
     }  # fmt: skip
     ranges = {sig: (lo, hi, tol) for sig, lo, hi, tol in entry.caller_ranges}
     enc = ["def encode(s):"]
-    if strict:
+    if strict:  # exactly the message's signals (the optional ones may be left out)
         enc += [
-            "    k = s.keys()",
-            "    if not (REQUIRED <= k and k <= ALL):",
+            "    if not ALL.issuperset(s) or not REQUIRED.issubset(s):",
             f"        raise EncodeError(f'{entry.message.name}: signals {{sorted(s)}}, "
             "expected {EXPECTED}')",
         ]
