@@ -189,3 +189,23 @@ def test_a_realtime_session_is_for_the_daemon(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "session.clock" in err and "session submit" in err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("rows", [0, 1, 3])
+def test_the_report_reads_cycles_csv_as_genfromtxt_does(tmp_path: Path, rows: int) -> None:
+    from hilctl.control.recorder import COLUMNS
+    from hilctl.experiments.report import read_cycles
+
+    data = np.arange(rows * len(COLUMNS), dtype=float).reshape(rows, len(COLUMNS)) / 7.0
+    if rows:
+        data[0, 3] = np.nan  # the truth where there is none
+    path = tmp_path / "cycles.csv"
+    np.savetxt(path, data, delimiter=",", header=",".join(COLUMNS), comments="", fmt="%.9g")
+    got = read_cycles(path)
+    assert got.dtype.names == tuple(COLUMNS) and got.shape == (rows,)
+    if rows > 1:  # genfromtxt gives a 0-d array for one row, nothing usable for none
+        expected = np.genfromtxt(path, delimiter=",", names=True)
+        for name in COLUMNS:
+            np.testing.assert_array_equal(got[name], expected[name])
+    for i, name in enumerate(COLUMNS):
+        np.testing.assert_allclose(got[name], data[:, i], rtol=1e-8)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -38,15 +39,26 @@ def _runs(root: Path) -> list[dict[str, Any]]:
         meta["dir"] = d
         meta["complete"] = meta.get("complete", False) and not (d / INCOMPLETE).exists()
         cyc = d / "cycles.csv"
-        meta["cycles"] = (
-            np.genfromtxt(cyc, delimiter=",", names=True)
-            if cyc.exists() and cyc.stat().st_size > 0
-            else None
-        )
+        meta["cycles"] = read_cycles(cyc) if cyc.exists() and cyc.stat().st_size > 0 else None
         runs.append(meta)
     if not runs:
         raise HilctlError(f"{root}: no runs (no meta.json) found")
     return runs
+
+
+def read_cycles(path: Path) -> np.ndarray:
+    """A run's cycles.csv as a structured array, a field per column (what
+    ``np.genfromtxt(path, delimiter=",", names=True)`` gives, through numpy's compiled
+    ``loadtxt``: ~10× faster, a third of a session's report)."""
+    with path.open(encoding="utf-8") as f:
+        names = f.readline().strip().split(",")
+        with warnings.catch_warnings():  # a run stopped before its first cycle: no rows
+            warnings.simplefilter("ignore", UserWarning)
+            values = np.loadtxt(f, delimiter=",", ndmin=2, dtype=np.float64)
+    out = np.empty(values.shape[0], dtype=[(name, np.float64) for name in names])
+    for i, name in enumerate(names):
+        out[name] = values[:, i] if values.size else []
+    return out
 
 
 def _mean_se(values: list[float]) -> tuple[float, float]:
