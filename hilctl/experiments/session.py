@@ -251,6 +251,9 @@ def _run_parallel(
     total = len(work)
     interrupted = False
     futures: dict[cf.Future[tuple[bool, bool]], str] = {}
+    reported = False
+    from hilctl.experiments.report import write_report
+
     with _stop_on_signals():
         pool = cf.ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init)
         try:
@@ -278,13 +281,19 @@ def _run_parallel(
                 for proc in list(getattr(pool, "_processes", {}).values()):
                     with contextlib.suppress(OSError):
                         proc.terminate()  # SIGTERM: the worker stops its run and records it
+            else:
+                # Every run has ended (its meta.json and cycles.csv written): the report is
+                # made while the workers' recorders finish the run.mcap files.
+                if progress is not None:
+                    progress("report", total, total)
+                write_report(root)
+                reported = True
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
-    if progress is not None:
-        progress("report", total, total)
-    from hilctl.experiments.report import write_report
-
-    write_report(root)
+    if not reported:
+        if progress is not None:
+            progress("report", total, total)
+        write_report(root)
     if interrupted:
         raise SessionInterrupted("interrupted (SIGINT/SIGTERM)")
 
