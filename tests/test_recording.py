@@ -200,15 +200,41 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted() -> None:
             WavelengthFrame(2, 0, np.zeros((3, 6), dtype=np.float32)),  # not doubles
             WavelengthFrame(3, 1, np.ones((3, 6))),
         ]
-        rings.add_cycle(0.001, [], [], fbg, 1)
+        rings.add_cycles([(0.001, 0, 0, 3)], [], [], fbg, 1)
         assert (rings.count(FBG), rings.refused(FBG)) == (1, 2)
         assert rings.fbg[0]["seq"] == 3 and rings.fbg[0]["wl"].tolist() == [1.0] * 18
         assert rings.fbg[0]["t"] == 0.001 and rings.count(CYCLES) == 1
         frames = [can.Message(arbitration_id=0x100 + k, data=bytes([k] * 8)) for k in range(3)]
-        rings.add_cycle(0.002, frames[:2], frames[2:], [], 2)  # one more than it holds
+        rings.add_cycles([(0.002, 2, 1, 0)], frames[:2], frames[2:], [], 2)  # one too many
         assert (rings.count(CAN), rings.refused(CAN)) == (2, 1)
         assert rings.can[1]["id"] == 0x101 and rings.can[1]["tx"] == 1
         assert rings.can[1]["t"] == 0.002 and rings.count(CYCLES) == 2
+    finally:
+        rings.close()
+        rings.unlink()
+
+
+def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came() -> None:
+    from hilctl.core.frames import WavelengthFrame
+    from hilctl.recording.rings import CAN, CYCLES, FBG, Rings, Sizes
+
+    rings = Rings(Sizes(cycles=8, columns=12, can=16, fbg=8, fbg_values=18))
+    try:
+        tx = [can.Message(arbitration_id=0x80, data=bytes([k] * 8)) for k in range(3)]
+        rx = [can.Message(arbitration_id=0x110, data=bytes([9, k])) for k in range(2)]
+        fbg = [WavelengthFrame(k, 10 * k, np.full((3, 6), float(k))) for k in range(2)]
+        # cycle 1 (t = 0.001): tx0 tx1, rx0, fbg0; cycle 2: nothing; cycle 3: tx2, rx1, fbg1
+        marks = [(0.001, 2, 1, 1), (0.002, 2, 1, 1), (0.003, 3, 2, 2)]
+        rings.add_cycles(marks, tx, rx, fbg, 3)
+        got = rings.can[: rings.count(CAN)]
+        assert got["t"].tolist() == [0.001, 0.001, 0.001, 0.003, 0.003]
+        assert got["tx"].tolist() == [1, 1, 0, 1, 0]
+        assert got["len"].tolist() == [8, 8, 2, 8, 2]
+        assert bytes(got["data"][2]).ljust(8, b"\0") == bytes([9, 0]) + bytes(6)
+        assert bytes(got["data"][3]) == bytes([2] * 8)
+        kept = rings.fbg[: rings.count(FBG)]
+        assert kept["t"].tolist() == [0.001, 0.003] and kept["stamp"].tolist() == [0, 10]
+        assert kept[1]["wl"].tolist() == [1.0] * 18 and rings.count(CYCLES) == 3
     finally:
         rings.close()
         rings.unlink()

@@ -35,6 +35,11 @@ from hilctl.recording.writer import RunStart
 
 #: How long the recorder may take to take a run (s; its first start imports foxglove).
 START_TIMEOUT_S = 30.0
+#: The run hands its frames over in batches: of this many cycles, or of what came in this
+#: much wall time (s), whichever is first (~10 ms of wall time in lockstep, 20 cycles in real
+#: time). What a crash of the run's own process loses, besides the recorder's last chunk.
+BATCH_CYCLES = 128
+BATCH_S = 0.02
 
 
 class RecorderProcess:
@@ -150,6 +155,9 @@ class Recording:
         self.can_tx = self._sent.append
         self.can_rx = self._received.append
         self._frames: list[Any] = []  # the FBG frames since the last cycle, likewise
+        # The cycles since the last batch: (run time, how many frames of each list by then).
+        self._marks: list[tuple[float, int, int, int]] = []
+        self._batch_due = time.monotonic() + BATCH_S
         self._recorder: Any = None
         self.note = ""  # why the recording is not whole ("" if it is)
 
@@ -222,13 +230,24 @@ class Recording:
         return self.rings.cycles
 
     def publish_cycles(self, n: int) -> None:
-        """A cycle's row is written (Recorder.add): the frames since the last one go into the
-        shared file, at this tick, and the counts are published."""
-        sent, received, frames = self._sent, self._received, self._frames
-        self.rings.add_cycle(self._loop.ticks * self._period, sent, received, frames, n)
-        sent.clear()
-        received.clear()
-        frames.clear()
+        """A cycle's row is written (Recorder.add): its mark is taken, and every
+        :data:`BATCH_CYCLES` cycles or :data:`BATCH_S` the batch's frames go into the shared
+        file and the counts are published."""
+        marks = self._marks
+        marks.append(
+            (self._loop.ticks * self._period, len(self._sent), len(self._received),
+             len(self._frames))
+        )  # fmt: skip
+        if len(marks) >= BATCH_CYCLES or time.monotonic() >= self._batch_due:
+            self._publish(n)
+
+    def _publish(self, n: int) -> None:
+        self.rings.add_cycles(self._marks, self._sent, self._received, self._frames, n)
+        self._sent.clear()
+        self._received.clear()
+        self._frames.clear()
+        self._marks.clear()
+        self._batch_due = time.monotonic() + BATCH_S
 
     def event(self, name: str, fields: dict[str, object]) -> None:
         if name == "internal_error":
@@ -240,7 +259,11 @@ class Recording:
         """The run is over (its cycles.csv written): the rows back in the run's own memory,
         the recorder told to finish the file. Returns what meta.json says of it."""
         if self._recorder is not None:
-            self.publish_cycles(self._recorder.n)  # the frames after the last cycle
+            # The batch so far, and the frames after the last cycle, at the time now.
+            self._marks.append(
+                (self.clock(), len(self._sent), len(self._received), len(self._frames))
+            )
+            self._publish(self._recorder.n)
             self._recorder.unshare()
         sent = self.process.send(("end", self.run))
         if not sent and not self.note:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import mmap
+import operator
 import os
 import struct
 import tempfile
@@ -40,6 +41,10 @@ CAN_DTYPE = np.dtype([("t", "<f8"), ("id", "<i8"), ("data", "S8"), ("len", "<i8"
 #: One FBG record's head: run time (s), sequence, the frame's own stamp (ns); the
 #: wavelengths follow (fibres × gratings doubles).
 FBG_HEAD = struct.Struct("<dqq")
+
+_DATA, _ID = operator.attrgetter("data"), operator.attrgetter("arbitration_id")
+_WAVELENGTHS, _SEQUENCE = operator.attrgetter("wavelengths_nm"), operator.attrgetter("sequence")
+_STAMP = operator.attrgetter("timestamp_ns")
 
 
 @dataclass(frozen=True)
@@ -102,41 +107,88 @@ class Rings:
         self._n_can = self._n_fbg = 0
 
     # ------------------------------------------------------------------ the run's side
-    def add_cycle(
-        self, t_s: float, sent: list[Any], received: list[Any], frames: list[Any], n: int
+    def add_cycles(
+        self,
+        marks: list[tuple[float, int, int, int]],
+        sent: list[Any],
+        received: list[Any],
+        frames: list[Any],
+        n: int,
     ) -> None:
-        """One cycle's records (the run's path, every cycle): the python-can messages sent
-        and received and the FBG frames given since the last cycle, all at ``t_s`` (one
-        tick: lockstep's frames of a tick share it), sent before received, then the counts,
-        cycles last (``n``). A record a column cannot hold (full, or an FBG frame that is
-        not the layout's shape or not doubles: a bad frame, which the loop counts as such)
-        is refused and counted, never an exception in the loop's cycle."""
-        hdr, buf = self._hdr, self._map
-        if sent or received:
-            pack, at, size = CAN_RECORD.pack_into, self._can_at, CAN_RECORD.size
-            i, room = self._n_can, self.sizes.can
-            for msgs, tx in ((sent, True), (received, False)):
-                for m in msgs:
-                    if i >= room:
-                        hdr[_HEADER // 2 + CAN] += 1
-                        continue
-                    data = m.data
-                    pack(buf, at + i * size, t_s, m.arbitration_id, data, len(data), tx)
-                    i += 1
-            self._n_can = hdr[CAN] = i
-        if frames:
-            i, size = self._n_fbg, self._fbg_size
-            for f in frames:
-                wl = f.wavelengths_nm
-                if i >= self.sizes.fbg or wl.dtype != np.float64 or wl.size != self._fbg_values:
-                    hdr[_HEADER // 2 + FBG] += 1
-                    continue
-                at = self._fbg_at + i * size
-                FBG_HEAD.pack_into(buf, at, t_s, f.sequence, f.timestamp_ns)
-                buf[at + FBG_HEAD.size : at + size] = wl.tobytes()
-                i += 1
-            self._n_fbg = hdr[FBG] = i
-        hdr[CYCLES] = n
+        """A batch of cycles' records, then the counts (cycles last: ``n``).
+
+        ``sent``, ``received``: the python-can messages sent and received since the last
+        batch; ``frames``: the FBG frames given. ``marks``, one per cycle: its run time and
+        how many of each list had arrived by its end (any after the last mark belong to the
+        last cycle). A frame is stored at the time of the cycle it arrived in (lockstep's
+        frames of a tick share it), in order, sent before received within a cycle. A record
+        a column cannot hold (full, or an FBG frame that is not the layout's shape or not
+        doubles: a bad frame, which the loop counts as such) is refused and counted, never
+        an exception in the loop's cycle.
+
+        A column at a time, over the batch (C-level ``map`` and numpy), not a struct per
+        record: in the loop's cycle every Python statement costs 2–3× what it costs warm,
+        and a record per statement was ~10 % of a lockstep cycle."""
+        if marks:
+            mark = np.array(marks, dtype=np.float64).reshape(-1, 4)
+            ends = mark[:, 1:].astype(np.int64)
+            ends[-1] = len(sent), len(received), len(frames)
+            per_cycle = np.diff(ends, axis=0, prepend=np.zeros((1, 3), np.int64))
+            if sent or received:
+                self._add_can(mark[:, 0], per_cycle, sent, received)
+            if frames:
+                self._add_fbg(np.repeat(mark[:, 0], per_cycle[:, 2]), frames)
+        self._hdr[CYCLES] = n
+
+    def _add_can(
+        self, t: np.ndarray, per_cycle: np.ndarray, sent: list[Any], received: list[Any]
+    ) -> None:
+        msgs = sent + received
+        n = len(msgs)
+        datas = list(map(_DATA, msgs))
+        lengths = np.fromiter(map(len, datas), np.int64, n)
+        if (lengths == 8).all():
+            data = np.frombuffer(b"".join(datas), "S8")
+        else:  # zero-padded or cut to the record's 8 bytes (its length says how many count)
+            data = np.array([bytes(d).ljust(8, b"\0")[:8] for d in datas], "S8")
+        # Each frame's cycle (twice, +1 for received): the records' order, sent first.
+        cycle = np.arange(len(t))
+        key = np.concatenate(
+            [np.repeat(2 * cycle, per_cycle[:, 0]), np.repeat(2 * cycle + 1, per_cycle[:, 1])]
+        )
+        order = np.argsort(key, kind="stable")
+        i = self._n_can
+        room = min(n, self.sizes.can - i)
+        if room < n:
+            self._hdr[_HEADER // 2 + CAN] += n - room
+            order = order[:room]
+        view = self.can[i : i + room]
+        view["t"] = t[key[order] // 2]
+        view["id"] = np.fromiter(map(_ID, msgs), np.int64, n)[order]
+        view["data"] = data[order]
+        view["len"] = lengths[order]
+        view["tx"] = order < len(sent)
+        self._n_can = self._hdr[CAN] = i + room
+
+    def _add_fbg(self, t: np.ndarray, frames: list[Any]) -> None:
+        wls = list(map(_WAVELENGTHS, frames))
+        size = self._fbg_values
+        good = [k for k, w in enumerate(wls) if w.dtype == np.float64 and w.size == size]
+        i = self._n_fbg
+        room = min(len(good), self.sizes.fbg - i)
+        if len(frames) - room:
+            self._hdr[_HEADER // 2 + FBG] += len(frames) - room
+        if room == 0:
+            return
+        if room < len(frames):
+            good = good[:room]
+            frames, wls, t = [frames[k] for k in good], [wls[k] for k in good], t[good]
+        view = self.fbg[i : i + room]
+        view["t"] = t
+        view["seq"] = np.fromiter(map(_SEQUENCE, frames), np.int64, room)
+        view["stamp"] = np.fromiter(map(_STAMP, frames), np.int64, room)
+        view["wl"] = np.stack(wls).reshape(room, size)
+        self._n_fbg = self._hdr[FBG] = i + room
 
     # ------------------------------------------------------------------ either side
     def count(self, column: int) -> int:
