@@ -63,6 +63,8 @@ class _Run:
     flushed_at: float = 0.0
     path_z: list[float] = field(default_factory=list)
     path_u: list[float] = field(default_factory=list)
+    #: Per CAN ID: its DBC name, length and compiled unpack (looked up once).
+    decoders: dict[int, tuple[str, int, Any]] = field(default_factory=dict)
 
 
 class Live:
@@ -213,53 +215,55 @@ def _log(run: _Run, view: Live | None, topic: str, t_s: float, payload: Any) -> 
 
 
 def _drain(run: _Run, view: Live | None) -> None:
-    """Everything published since the last call, each column in order."""
+    """Everything published since the last call, each column in order. (orjson writes a
+    NaN as null, which is what the topics' JSON says of a value the run does not have.)"""
     rings, done = run.rings, run.done
     from hilctl.control.recorder import COLUMNS
 
+    t0_ns, dumps = run.start.t0_ns, orjson.dumps
     n = rings.count(CYCLES)
-    rows = rings.cycles[done[CYCLES] : n].copy()
-    for row in rows:
-        values = dict(zip(COLUMNS, (None if v != v else float(v) for v in row), strict=True))
-        t_s = float(row[0])
-        _log(run, view, topics.CYCLE, t_s, orjson.dumps(values))
+    log = run.channels[topics.CYCLE].log
+    for row in rings.cycles[done[CYCLES] : n].tolist():
+        t_s = row[0]
+        payload = dumps(dict(zip(COLUMNS, row, strict=True)))
+        log(payload, log_time=t0_ns + int(t_s * 1e9))
+        if view is not None:
+            view.offer(topics.CYCLE, t_s, payload, t0_ns + int(t_s * 1e9))
         if row[2] == row[2]:  # a tip estimate (not NaN): the cut path grows, the shape is drawn
-            _grow_path(run, float(row[1]), float(row[2]))
+            _grow_path(run, row[1], row[2])
             if t_s - run.shape_at_s >= topics.SHAPE_PERIOD_S:
                 run.shape_at_s = t_s
                 _log(run, view, topics.SHAPE, t_s, _shape(run, t_s))  # every 50 ms: as is
     done[CYCLES] = n
 
     n = rings.count(CAN)
+    log = run.channels[topics.CAN_FRAMES].log
     for t_s, frame_id, padded, length, tx in rings.can[done[CAN] : n].tolist():
         data = padded.ljust(8, b"\0")[:length]  # numpy's S8 drops trailing zero bytes
-        message = {
-            "t_s": t_s,
-            "id": frame_id,
-            "data": list(data),
-            "direction": "tx" if tx else "rx",
-            "name": run.codec.name_of(frame_id),
-            "signals": _signals(run.codec, frame_id, data),
-        }
-        _log(run, view, topics.CAN_FRAMES, t_s, orjson.dumps(message))
+        name, signals = _decoded(run, frame_id, data)
+        payload = dumps(
+            {"t_s": t_s, "id": frame_id, "data": list(data), "direction": "tx" if tx else "rx",
+             "name": name, "signals": signals}
+        )  # fmt: skip
+        log(payload, log_time=t0_ns + int(t_s * 1e9))
+        if view is not None:
+            view.offer(topics.CAN_FRAMES, t_s, payload, t0_ns + int(t_s * 1e9))
     done[CAN] = n
 
     n = rings.count(FBG)
-    fibres, gratings = run.start.fbg_shape
     block = rings.fbg[done[FBG] : n]
+    log = run.channels[topics.FBG_FRAMES].log
+    wavelengths = block["wl"].reshape(len(block), *run.start.fbg_shape)
     for (t_s, seq, stamp), wl in zip(
-        block[["t", "seq", "stamp"]].tolist(), block["wl"].tolist(), strict=True
+        block[["t", "seq", "stamp"]].tolist(), wavelengths, strict=True
     ):
-        message = {
-            "t_s": t_s,
-            "sequence": seq,
-            "timestamp_ns": stamp,
-            "wavelengths_nm": [
-                [None if v != v else v for v in wl[f * gratings : (f + 1) * gratings]]
-                for f in range(fibres)
-            ],
-        }
-        _log(run, view, topics.FBG_FRAMES, t_s, orjson.dumps(message))
+        payload = dumps(
+            {"t_s": t_s, "sequence": seq, "timestamp_ns": stamp, "wavelengths_nm": wl},
+            option=orjson.OPT_SERIALIZE_NUMPY,
+        )
+        log(payload, log_time=t0_ns + int(t_s * 1e9))
+        if view is not None:
+            view.offer(topics.FBG_FRAMES, t_s, payload, t0_ns + int(t_s * 1e9))
     done[FBG] = n
     now = time.monotonic()
     if now - run.flushed_at >= FLUSH_S:
@@ -267,13 +271,22 @@ def _drain(run: _Run, view: Live | None) -> None:
         run.flushed_at = now
 
 
-def _signals(codec: Any, frame_id: int, data: bytes) -> dict[str, Any] | None:
-    """The frame's signals by the DBC (its layout, cantools' values), None if it has none."""
-    entry = codec._by_id.get(frame_id)
-    if entry is None or len(data) < entry.length:
-        return None
-    signals: dict[str, Any] = entry.packer.unpack(int.from_bytes(data[: entry.length], "little"))
-    return signals
+def _decoded(run: _Run, frame_id: int, data: bytes) -> tuple[str, dict[str, Any] | None]:
+    """The frame's DBC name ("" if none) and its signals by the DBC (its layout, cantools'
+    values; None if it has none or is too short)."""
+    known = run.decoders.get(frame_id)
+    if known is None:
+        entry = run.codec._by_id.get(frame_id)
+        known = run.decoders[frame_id] = (
+            ("", 0, None)
+            if entry is None
+            else (entry.message.name, entry.length, entry.packer.unpack)
+        )
+    name, length, unpack = known
+    if unpack is None or len(data) < length:
+        return name, None
+    signals: dict[str, Any] = unpack(int.from_bytes(data[:length], "little"))
+    return name, signals
 
 
 def _grow_path(run: _Run, depth_mm: float, tip_mm: float) -> None:
