@@ -1,0 +1,101 @@
+#!/usr/bin/env python3
+"""Lockstep insertions of another revision and of this tree, paired in one sitting.
+
+This VM's speed moves by ±25 % within an hour, so two `hilctl bench lockstep` invocations
+minutes apart do not compare. This tool keeps one warmed worker process per code base
+(``REV`` checked out in a temporary git worktree, and this tree) and has them run one
+insertion each, in turn, alternating which goes first; each pair is run at the same
+moment, and the ratio of the two is what it prints, with the medians.
+
+Usage: python tools/lockstep_ab.py REV [--pairs 10] [--controller rl-apid]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: The worker: warm (JIT caches, imports, one insertion), then one insertion per seed read.
+WORKER = """
+import json, sys
+from hilctl.config import HilctlConfig
+from hilctl.experiments.simulate import nominal_plan, simulate
+cfg = HilctlConfig(); plan = nominal_plan(cfg); controller = sys.argv[1]
+simulate(cfg, controller, seed=0, plan=plan)
+print("ready", flush=True)
+for line in sys.stdin:
+    out = simulate(cfg, controller, seed=int(line), plan=plan)
+    print(json.dumps({"wall_s": out["wall_s"]}), flush=True)
+"""
+
+
+def _worker(root: Path, controller: str) -> subprocess.Popen[str]:
+    env = dict(os.environ, PYTHONPATH=str(root))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WORKER, controller],
+        cwd=root, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    if proc.stdout.readline().strip() != "ready":
+        raise SystemExit(f"lockstep_ab: the worker in {root} did not start")
+    return proc
+
+
+def _run(proc: subprocess.Popen[str], seed: int) -> float:
+    assert proc.stdin is not None and proc.stdout is not None
+    proc.stdin.write(f"{seed}\n")
+    proc.stdin.flush()
+    return float(json.loads(proc.stdout.readline())["wall_s"])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("rev", help="the other revision (a commit, a tag, a branch)")
+    ap.add_argument("--pairs", type=int, default=10)
+    ap.add_argument("--controller", default="rl-apid")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        other = Path(tmp) / "other"
+        subprocess.run(
+            ["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(other), args.rev],
+            check=True,
+        )
+        try:
+            roots = {"other": other, "this": ROOT}
+            procs = {name: _worker(root, args.controller) for name, root in roots.items()}
+            walls: dict[str, list[float]] = {"other": [], "this": []}
+            for i in range(args.pairs):
+                seed = 1 + i % 5
+                for name in ("this", "other") if i % 2 else ("other", "this"):
+                    walls[name].append(_run(procs[name], seed))
+                print(
+                    f"seed {seed}: {args.rev} {walls['other'][-1]:.3f} s, "
+                    f"this tree {walls['this'][-1]:.3f} s, "
+                    f"ratio {walls['this'][-1] / walls['other'][-1]:.3f}",
+                    flush=True,
+                )
+            for proc in procs.values():
+                proc.kill()
+            ratios = [b / a for a, b in zip(walls["other"], walls["this"], strict=True)]
+            print(
+                f"median {args.rev} {statistics.median(walls['other']):.3f} s, this tree "
+                f"{statistics.median(walls['this']):.3f} s, median ratio "
+                f"{statistics.median(ratios):.3f}"
+            )
+        finally:
+            subprocess.run(
+                ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(other)], check=False
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
