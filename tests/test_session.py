@@ -209,3 +209,25 @@ def test_the_report_reads_cycles_csv_as_genfromtxt_does(tmp_path: Path, rows: in
             np.testing.assert_array_equal(got[name], expected[name])
     for i, name in enumerate(COLUMNS):
         np.testing.assert_allclose(got[name], data[:, i], rtol=1e-8)
+
+
+def test_a_cycles_csv_cut_short_or_not_one_is_read_or_refused_in_one_line(
+    tmp_path: Path,
+) -> None:
+    from hilctl.control.recorder import COLUMNS
+    from hilctl.errors import HilctlError
+    from hilctl.experiments.report import read_cycles
+
+    header, row = ",".join(COLUMNS), ",".join(["1.5"] * len(COLUMNS))
+    path = tmp_path / "cycles.csv"
+    path.write_text(f"{header}\n{row}\n{row}\n1.5,2.5,3", encoding="utf-8")  # killed mid-row
+    assert read_cycles(path).shape == (2,)
+    for text, what in [
+        ("garbage,x\n1,2\n", "its header lacks time_s"),
+        (f"{header}\n{row.replace('1.5', 'x', 1)}\n{row}\n", "could not convert"),
+        (f"{header}\n1.5,2.5\n{row}\n", "not a cycles.csv"),
+    ]:
+        path.write_text(text, encoding="utf-8")
+        with pytest.raises(HilctlError, match=what) as info:
+            read_cycles(path)
+        assert "\n" not in str(info.value) and str(path) in str(info.value)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -49,16 +48,42 @@ def _runs(root: Path) -> list[dict[str, Any]]:
 def read_cycles(path: Path) -> np.ndarray:
     """A run's cycles.csv as a structured array, a field per column (what
     ``np.genfromtxt(path, delimiter=",", names=True)`` gives, through numpy's compiled
-    ``loadtxt``: ~10× faster, a third of a session's report)."""
-    with path.open(encoding="utf-8") as f:
-        names = f.readline().strip().split(",")
-        with warnings.catch_warnings():  # a run stopped before its first cycle: no rows
-            warnings.simplefilter("ignore", UserWarning)
-            values = np.loadtxt(f, delimiter=",", ndmin=2, dtype=np.float64)
+    ``loadtxt``: ~10× faster, a third of a session's report).
+
+    A last line cut short (the run's process killed while it wrote the file) is left out;
+    a header without the Recorder's columns, or another line that is not the header's
+    numbers, is a HilctlError naming the file."""
+    lines = path.read_text(encoding="utf-8").splitlines()
+    from hilctl.control.recorder import COLUMNS
+
+    names = lines[0].strip().split(",") if lines else []
+    missing = [c for c in COLUMNS if c not in names]
+    if missing or len(set(names)) != len(names):
+        raise HilctlError(
+            f"{path}: not a cycles.csv: its header lacks {', '.join(missing) or 'nothing'}"
+            f"{'' if len(set(names)) == len(names) else ' and names a column twice'}"
+        )
+    try:
+        values = _numbers(lines[1:], len(names))
+    except ValueError:
+        try:
+            values = _numbers(lines[1:-1], len(names))  # the last line cut short
+        except ValueError as err:
+            raise HilctlError(f"{path}: not a cycles.csv: {err}") from None
     out = np.empty(values.shape[0], dtype=[(name, np.float64) for name in names])
     for i, name in enumerate(names):
         out[name] = values[:, i] if values.size else []
     return out
+
+
+def _numbers(lines: list[str], columns: int) -> np.ndarray:
+    """The rows of ``lines``, ``columns`` numbers each (ValueError if not)."""
+    if not lines:  # a run stopped before its first cycle: no rows
+        return np.empty((0, columns))
+    values = np.loadtxt(lines, delimiter=",", ndmin=2, dtype=np.float64)
+    if values.shape[1] != columns:
+        raise ValueError(f"{values.shape[1]} columns, the header names {columns}")
+    return values
 
 
 def _mean_se(values: list[float]) -> tuple[float, float]:
