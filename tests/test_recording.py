@@ -258,3 +258,32 @@ def test_a_recorder_that_stops_reading_never_blocks_its_sender() -> None:
         os.kill(process.proc.pid, signal.SIGKILL)
         process.proc.wait()
         process.conn.close()
+
+
+def test_a_recording_that_fails_mid_run_stops_and_the_run_goes_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from hilctl.config import HilctlConfig
+    from hilctl.experiments.simulate import nominal_plan, simulate, with_overrides
+    from hilctl.recording import Recording, recorder
+    from hilctl.recording.rings import Rings
+
+    cfg = with_overrides(HilctlConfig(), insertion={"depth_mm": 3.0})
+    plan = nominal_plan(cfg)
+    calls = {"n": 0}
+    original = Rings.add_cycles
+
+    def failing(self: Rings, *args: Any) -> None:
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("injected into add_cycles")
+        original(self, *args)
+
+    monkeypatch.setattr(Rings, "add_cycles", failing)
+    rec = Recording.start(recorder(), tmp_path, cfg, plan, {"seed": "1"})
+    out = simulate(cfg, "rl-apid", seed=1, plan=plan, can_trace=rec, keep={"attach": rec.attach})
+    said = rec.close()
+    recorder().close()
+    assert out["state"] == "done" and out["depth_final_mm"] == pytest.approx(3.0)
+    assert said["complete"] is False and "injected into add_cycles" in said["note"]
+    assert calls["n"] == 3  # no batch handed over after the failure

@@ -242,7 +242,12 @@ class Recording:
             self._publish(n)
 
     def _publish(self, n: int) -> None:
-        self.rings.add_cycles(self._marks, self._sent, self._received, self._frames, n)
+        if not self.note:
+            try:
+                self.rings.add_cycles(self._marks, self._sent, self._received, self._frames, n)
+            except Exception as err:  # a recording never stops a run: it stops, and says so
+                self.note = f"the recording stopped at cycle {n}: {type(err).__name__}: {err}"
+                self._loop.events.internal_error("recording (frames)", self.note, err)
         self._sent.clear()
         self._received.clear()
         self._frames.clear()
