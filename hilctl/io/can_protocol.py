@@ -292,29 +292,44 @@ def compile_layout(layout: tuple[_Field, ...]) -> Packer:
     env: dict[str, Any] = {"EncodeError": cantools.database.EncodeError, "round": round}
     pack = ["def pack(v):", "    w = 0"]
     unpack = ["def unpack(w):"]
-    out = []
     for k, f in enumerate(layout):
         env[f"S{k}"], env[f"O{k}"], env[f"T{k}"] = f.scale, f.offset, f.to_raw
-        raw = {
-            _IDENTITY: "round(x)",
-            _LINEAR: f"round((x - O{k}) / S{k})",
-            _CANTOOLS: f"int(T{k}(x))",
-        }[f.rule]
-        pack += [
-            f"    x = v[{f.name!r}]",
-            f"    r = {raw}",
-            f"    if not {f.raw_min} <= r <= {f.raw_max}:",
-            f"        raise EncodeError(f'{f.name} = {{x}} does not fit its field')",
-            f"    w |= (r & {f.mask}) << {f.start}",
-        ]
-        unpack.append(f"    r{k} = (w >> {f.start}) & {f.mask}")
-        if f.sign_bit:
-            unpack += [f"    if r{k} & {f.sign_bit}:", f"        r{k} -= {f.mask + 1}"]
-        out.append(f"{f.name!r}: r{k} * S{k} + O{k}")
+        pack += [f"    x = v[{f.name!r}]", *_store_lines(f, k, check=True)]
+        unpack += _load_lines(f, k)
     pack.append("    return w")
-    unpack.append("    return {" + ", ".join(out) + "}")
+    unpack.append(
+        "    return {" + ", ".join(f"{f.name!r}: v{k}" for k, f in enumerate(layout)) + "}"
+    )
     exec("\n".join(pack) + "\n\n" + "\n".join(unpack), env)
     return Packer(env["pack"], env["unpack"])
+
+
+def _store_lines(f: _Field, k: int, check: bool) -> list[str]:
+    """Statements that put field ``k``'s value ``x`` into the payload word ``w`` (its
+    constants S, O, T bound as ``S{k}``…): cantools' rounding, and (``check``) an
+    EncodeError for a raw value the field cannot hold."""
+    raw = {
+        _IDENTITY: "round(x)",
+        _LINEAR: f"round((x - O{k}) / S{k})",
+        _CANTOOLS: f"int(T{k}(x))",
+    }[f.rule]
+    lines = [f"    r = {raw}"]
+    if check:
+        lines += [
+            f"    if not {f.raw_min} <= r <= {f.raw_max}:",
+            f"        raise EncodeError(f'{f.name} = {{x}} does not fit its field')",
+        ]
+    return [*lines, f"    w |= (r & {f.mask}) << {f.start}"]
+
+
+def _load_lines(f: _Field, k: int) -> list[str]:
+    """Statements that leave field ``k``'s value in ``v{k}``, from the payload word ``w``:
+    the raw integer, its sign, then cantools' scaling (an identity field's value is its raw
+    integer, as cantools' ``raw_to_scaled`` returns it)."""
+    lines = [f"    r{k} = (w >> {f.start}) & {f.mask}"]
+    if f.sign_bit:
+        lines += [f"    if r{k} & {f.sign_bit}:", f"        r{k} -= {f.mask + 1}"]
+    return [*lines, f"    v{k} = r{k}" if f.rule == _IDENTITY else f"    v{k} = r{k} * S{k} + O{k}"]
 
 
 def _crc_lines(length: int, data_id: int) -> list[str]:
@@ -432,24 +447,10 @@ def compile_frame(entry: _Entry, strict: bool) -> FrameCodec:
                     )
                 else:  # NaN fails the test above and stays NaN (round() then refuses it)
                     enc.append(f"        x = min(max(x, L{k}), H{k})")
-            raw = {
-                _IDENTITY: "round(x)",
-                _LINEAR: f"round((x - O{k}) / S{k})",
-                _CANTOOLS: f"int(T{k}(x))",
-            }[f.rule]
-            enc.append(f"    r = {raw}")
-            if not (f.name in ranges and _range_fits_field(f, *ranges[f.name])):
-                enc += [
-                    f"    if not {f.raw_min} <= r <= {f.raw_max}:",
-                    f"        raise EncodeError(f'{f.name} = {{x}} does not fit its field')",
-                ]
-            enc.append(f"    w |= (r & {f.mask}) << {f.start}")
+            fits = f.name in ranges and _range_fits_field(f, *ranges[f.name])
+            enc += _store_lines(f, k, check=not fits)
         # ---- decode
-        dec.append(f"    r{k} = (w >> {f.start}) & {f.mask}")
-        if f.sign_bit:
-            dec += [f"    if r{k} & {f.sign_bit}:", f"        r{k} -= {f.mask + 1}"]
-        # An identity field's value is its raw integer (cantools' raw_to_scaled returns it).
-        dec.append(f"    v{k} = r{k}" if f.rule == _IDENTITY else f"    v{k} = r{k} * S{k} + O{k}")
+        dec += _load_lines(f, k)
         if f.name in rx:
             env[f"RL{k}"], env[f"RH{k}"] = rx[f.name]
             dec += [
