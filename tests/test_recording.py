@@ -18,6 +18,8 @@ import can
 import cantools
 import numpy as np
 import pytest
+from hypothesis import example, given
+from hypothesis import strategies as st
 from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
 from mcap.reader import make_reader
 from mcap.records import Channel, Message
@@ -191,50 +193,81 @@ def test_a_recorder_that_dies_mid_run_costs_the_file_not_the_run(
 
 def test_a_frame_the_columns_cannot_hold_is_refused_and_counted() -> None:
     from hilctl.core.frames import WavelengthFrame
-    from hilctl.recording.rings import CAN, CYCLES, FBG, Rings, Sizes
+    from hilctl.recording.rings import CYCLES, FBG, RX, TX, Cursor, Rings, Sizes
 
-    rings = Rings(Sizes(cycles=4, columns=12, can=2, fbg=2, fbg_values=18))
+    rings = Rings(Sizes(cycles=4, columns=12, can=2, fbg=3, fbg_values=18))
     try:
         fbg = [
             WavelengthFrame(1, 0, np.zeros((3, 5))),  # not the layout's shape
             WavelengthFrame(2, 0, np.zeros((3, 6), dtype=np.float32)),  # not doubles
             WavelengthFrame(3, 1, np.ones((3, 6))),
+            WavelengthFrame(4, 2, np.ones((3, 6))),  # no room
         ]
-        rings.add_cycles([(0.001, 0, 0, 3)], [], [], fbg, 1)
-        assert (rings.count(FBG), rings.refused(FBG)) == (1, 2)
-        assert rings.fbg[0]["seq"] == 3 and rings.fbg[0]["wl"].tolist() == [1.0] * 18
-        assert rings.fbg[0]["t"] == 0.001 and rings.count(CYCLES) == 1
+        rings.add_cycles([(0.001, 0, 0, 4)], [], [], fbg, 1)
+        cursor = Cursor()
+        _, kept = rings.read(cursor)
+        assert (rings.count(FBG), rings.refused(FBG), rings.malformed()) == (3, 1, 2)
+        assert kept["seq"].tolist() == [1, 2, 3] and kept["t"].tolist() == [0.001] * 3
+        assert np.isnan(kept["wl"][:2]).all() and kept["wl"][2].tolist() == [1.0] * 18
+        assert rings.count(CYCLES) == 1
         frames = [can.Message(arbitration_id=0x100 + k, data=bytes([k] * 8)) for k in range(3)]
-        rings.add_cycles([(0.002, 2, 1, 0)], frames[:2], frames[2:], [], 2)  # one too many
-        assert (rings.count(CAN), rings.refused(CAN)) == (2, 1)
-        assert rings.can[1]["id"] == 0x101 and rings.can[1]["tx"] == 1
-        assert rings.can[1]["t"] == 0.002 and rings.count(CYCLES) == 2
+        rings.add_cycles([(0.002, 3, 0, 0)], frames, [], [], 2)  # one too many
+        got, _ = rings.read(cursor)
+        assert (rings.count(TX), rings.refused(TX), rings.count(RX)) == (2, 1, 0)
+        assert got["id"].tolist() == [0x100, 0x101] and got["tx"].tolist() == [1, 1]
+        assert got["t"].tolist() == [0.002, 0.002] and rings.count(CYCLES) == 2
+        rings.add_cycles([(0.003, 0, 0, 1)], [], [], fbg[3:], 3)  # still no room
+        got, kept = rings.read(cursor)
+        assert len(got) == len(kept) == 0 and rings.refused(FBG) == 2
     finally:
         rings.close()
         rings.unlink()
 
 
-def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came() -> None:
+@example(splits=[0, 0, 0, 0, 0])
+@given(st.lists(st.integers(0, 3), min_size=1, max_size=12))
+def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came(
+    splits: list[int],
+) -> None:
+    """Frames given over batches of any size (a batch per entry of ``splits``: its cycles)
+    read back each at its cycle's time, sent before received within a cycle, every byte
+    and length as given, whatever the batches and however often the reader reads."""
     from hilctl.core.frames import WavelengthFrame
-    from hilctl.recording.rings import CAN, CYCLES, FBG, Rings, Sizes
+    from hilctl.recording.rings import CYCLES, Cursor, Rings, Sizes
 
-    rings = Rings(Sizes(cycles=8, columns=12, can=16, fbg=8, fbg_values=18))
+    rings = Rings(Sizes(cycles=64, columns=12, can=128, fbg=64, fbg_values=18))
     try:
-        tx = [can.Message(arbitration_id=0x80, data=bytes([k] * 8)) for k in range(3)]
-        rx = [can.Message(arbitration_id=0x110, data=bytes([9, k])) for k in range(2)]
-        fbg = [WavelengthFrame(k, 10 * k, np.full((3, 6), float(k))) for k in range(2)]
-        # cycle 1 (t = 0.001): tx0 tx1, rx0, fbg0; cycle 2: nothing; cycle 3: tx2, rx1, fbg1
-        marks = [(0.001, 2, 1, 1), (0.002, 2, 1, 1), (0.003, 3, 2, 2)]
-        rings.add_cycles(marks, tx, rx, fbg, 3)
-        got = rings.can[: rings.count(CAN)]
-        assert got["t"].tolist() == [0.001, 0.001, 0.001, 0.003, 0.003]
-        assert got["tx"].tolist() == [1, 1, 0, 1, 0]
-        assert got["len"].tolist() == [8, 8, 2, 8, 2]
-        assert bytes(got["data"][2]).ljust(8, b"\0") == bytes([9, 0]) + bytes(6)
-        assert bytes(got["data"][3]) == bytes([2] * 8)
-        kept = rings.fbg[: rings.count(FBG)]
-        assert kept["t"].tolist() == [0.001, 0.003] and kept["stamp"].tolist() == [0, 10]
-        assert kept[1]["wl"].tolist() == [1.0] * 18 and rings.count(CYCLES) == 3
+        expected_can, expected_fbg, cursor = [], [], Cursor()
+        got_can, got_fbg = [], []
+        cycle = 0
+        for batch, cycles in enumerate(splits):
+            tx, rx, fbg, marks = [], [], [], []
+            for _ in range(cycles):
+                cycle += 1
+                t = cycle / 1000
+                for k in range(cycle % 3):
+                    tx.append(can.Message(arbitration_id=0x80 + k, data=bytes([cycle, k] * 4)))
+                    expected_can.append((t, 0x80 + k, bytes([cycle, k] * 4), 8, 1))
+                for _ in range(cycle % 2):
+                    rx.append(can.Message(arbitration_id=0x110, data=bytes([9, cycle, 0])))
+                    expected_can.append((t, 0x110, bytes([9, cycle, 0]), 3, 0))
+                fbg.append(WavelengthFrame(cycle, 10 * cycle, np.full((3, 6), float(cycle))))
+                expected_fbg.append((t, cycle, 10 * cycle))
+                marks.append((t, len(tx), len(rx), len(fbg)))
+            rings.add_cycles(marks, tx, rx, fbg, cycle)
+            if batch % 2:  # the reader reads after some batches only
+                got, kept = rings.read(cursor)
+                got_can += got.tolist()
+                got_fbg += kept.tolist()
+        got, kept = rings.read(cursor)
+        got_can += got.tolist()
+        got_fbg += kept.tolist()
+        assert [(t, i, d.ljust(8, b"\0")[:n], n, tx) for t, i, d, n, tx in got_can] == (
+            expected_can
+        )
+        assert [(t, seq, stamp) for t, seq, stamp, _ in got_fbg] == expected_fbg
+        assert all(wl.tolist() == [float(seq)] * 18 for _, seq, _, wl in got_fbg)
+        assert rings.count(CYCLES) == cycle
     finally:
         rings.close()
         rings.unlink()

@@ -44,7 +44,8 @@ class Recorder:
         rows = rings.cycles
         rows[: self.n] = self.data[: self.n]
         self.data, self.shared = rows, rings
-        rings.publish_cycles(self.n)
+        if self.n:
+            rings.publish_cycles(self.n)
 
     def unshare(self) -> None:
         """The rows back in this process's own memory (before the recording's map closes)."""

@@ -35,9 +35,10 @@ from hilctl.recording.writer import RunStart
 
 #: How long the recorder may take to take a run (s; its first start imports foxglove).
 START_TIMEOUT_S = 30.0
-#: The run hands its frames over in batches: of this many cycles, or of what came in this
-#: much wall time (s), whichever is first (~10 ms of wall time in lockstep, 20 cycles in real
-#: time). What a crash of the run's own process loses, besides the recorder's last chunk.
+#: The run hands its frames over in batches of at most this many cycles, and of no more
+#: than about this much wall time (s): the batch's size follows the cycles' rate (128 in
+#: lockstep, ~20 at 1 kHz). What a crash of the run's own process loses, besides the
+#: recorder's last chunk.
 BATCH_CYCLES = 128
 BATCH_S = 0.02
 
@@ -155,9 +156,10 @@ class Recording:
         self.can_tx = self._sent.append
         self.can_rx = self._received.append
         self._frames: list[Any] = []  # the FBG frames since the last cycle, likewise
-        # The cycles since the last batch: (run time, how many frames of each list by then).
-        self._marks: list[tuple[float, int, int, int]] = []
-        self._batch_due = time.monotonic() + BATCH_S
+        # The cycles since the last batch: how many frames of each list had come by each.
+        self._marks: list[tuple[int, int, int]] = []
+        self._flush_at = 1  # the row count that ends this batch
+        self._batch_started = time.monotonic()
         self._recorder: Any = None
         self.note = ""  # why the recording is not whole ("" if it is)
 
@@ -177,7 +179,7 @@ class Recording:
         cycles = int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * rate * 1.5) + 1000
         layout = cfg.fbg.layout()
         fibres, gratings = layout.shape
-        sizes = Sizes(cycles, len(_columns()), cycles * 8, cycles * 2, fibres * gratings)
+        sizes = Sizes(cycles, len(_columns()), cycles * 4, cycles * 2, fibres * gratings)
         rings = Rings(sizes)
         path = run_dir / "run.mcap"
         from firmware_sim.config import resolved_dump
@@ -230,29 +232,37 @@ class Recording:
         return self.rings.cycles
 
     def publish_cycles(self, n: int) -> None:
-        """A cycle's row is written (Recorder.add): its mark is taken, and every
-        :data:`BATCH_CYCLES` cycles or :data:`BATCH_S` the batch's frames go into the shared
-        file and the counts are published."""
-        marks = self._marks
-        marks.append(
-            (self._loop.ticks * self._period, len(self._sent), len(self._received),
-             len(self._frames))
-        )  # fmt: skip
-        if len(marks) >= BATCH_CYCLES or time.monotonic() >= self._batch_due:
+        """A cycle's row is written (Recorder.add): the frames so far are its, and when the
+        batch is full they go into the shared file and the counts are published. (All
+        this runs in the loop's cycle: two statements.)"""
+        self._marks.append((len(self._sent), len(self._received), len(self._frames)))
+        if n >= self._flush_at:
             self._publish(n)
 
-    def _publish(self, n: int) -> None:
+    def _publish(self, n: int, t_end: float | None = None) -> None:
+        """The batch to the shared file: each mark at its row's time (``t_end``: a last
+        mark for the frames after the last row, at that time)."""
+        marks, k = self._marks, len(self._marks) - (t_end is not None)
+        n = min(n, len(self.rings.cycles))  # beyond: rows the Recorder keeps to itself
         if not self.note:
             try:
-                self.rings.add_cycles(self._marks, self._sent, self._received, self._frames, n)
+                times = self.rings.cycles[n - k : n, 0].tolist() if k else []
+                rows = [(t, *m) for t, m in zip(times, marks, strict=False)]
+                if t_end is not None:
+                    rows.append((t_end, *marks[-1]))
+                self.rings.add_cycles(rows, self._sent, self._received, self._frames, n)
             except Exception as err:  # a recording never stops a run: it stops, and says so
                 self.note = f"the recording stopped at cycle {n}: {type(err).__name__}: {err}"
                 self._loop.events.internal_error("recording (frames)", self.note, err)
         self._sent.clear()
         self._received.clear()
         self._frames.clear()
-        self._marks.clear()
-        self._batch_due = time.monotonic() + BATCH_S
+        marks.clear()
+        # The next batch: BATCH_S of cycles at the rate this one came, at most BATCH_CYCLES.
+        now = time.monotonic()
+        rate = k / max(now - self._batch_started, 1e-6)
+        self._flush_at = n + max(1, min(BATCH_CYCLES, int(rate * BATCH_S)))
+        self._batch_started = now
 
     def event(self, name: str, fields: dict[str, object]) -> None:
         if name == "internal_error":
@@ -265,10 +275,8 @@ class Recording:
         the recorder told to finish the file. Returns what meta.json says of it."""
         if self._recorder is not None:
             # The batch so far, and the frames after the last cycle, at the time now.
-            self._marks.append(
-                (self.clock(), len(self._sent), len(self._received), len(self._frames))
-            )
-            self._publish(self._recorder.n)
+            self._marks.append((len(self._sent), len(self._received), len(self._frames)))
+            self._publish(self._recorder.n, t_end=self.clock())
             self._recorder.unshare()
         sent = self.process.send(("end", self.run))
         if not sent and not self.note:

@@ -1,18 +1,24 @@
 """Shared-memory columns that a run writes and the recorder process reads: one file per run
 in ``/dev/shm`` (the temporary directory where there is none), mapped by both processes.
 
-The run side only stores numbers into preallocated arrays and then publishes the new count;
+The run side only copies bytes into preallocated columns and then publishes the new counts;
 nothing is serialised, locked or sent on the cycle's path. The reader copies what lies below
 the published counts (x86 and arm64 keep the stores of one thread in order for another
 reader, which is all this needs). A column that fills up stops taking records and counts
 what it refused; its capacity is the run's worst case, so that it does not happen.
 
-Columns:
+Columns, each a plain array of one type (so that the run fills it with one copy of bytes
+that C-level ``map``, ``bytes.join`` and ``struct`` made, not numpy's indexing):
 
 - ``cycles``: the Recorder's rows (:data:`hilctl.control.recorder.COLUMNS`): the Recorder
   writes them here directly;
-- ``can``: every frame on the bus: run time, ID, payload (as an integer), length, direction;
-- ``fbg``: every FBG frame the loop was given: run time, sequence, stamp, wavelengths.
+- ``marks``: one per cycle: its run time, and how many frames each of ``tx``, ``rx`` and
+  ``fbg`` had been given by its end (the frames of a cycle lie between its mark and the
+  one before; :meth:`Rings.read` gives each frame its cycle's time);
+- ``tx``, ``rx``: every frame hilctl sent, and received: ID, payload (8 bytes,
+  zero-padded), length;
+- ``fbg``: every FBG frame the loop was given: sequence, stamp, wavelengths (NaN where the
+  frame's were not the layout's doubles).
 """
 
 from __future__ import annotations
@@ -23,44 +29,67 @@ import operator
 import os
 import struct
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-#: header[i]: how many records column i holds (published after they are written), then how
-#: many each refused for lack of room.
-CYCLES, CAN, FBG = 0, 1, 2
-_HEADER = 8
-
-
-#: One CAN record: run time (s), ID, payload (8 bytes, zero-padded), length, Tx (1) / Rx.
-CAN_RECORD = struct.Struct("<dq8sqq")
+#: header[i]: how many records column i holds (published after they are written); at
+#: _REFUSED + i, how many it refused for lack of room.
+CYCLES, MARKS, TX, RX, FBG = 0, 1, 2, 3, 4
+_REFUSED = 8
+#: header[MALFORMED]: the FBG frames kept without their wavelengths (not the layout's doubles).
+MALFORMED = 15
+_HEADER = 16
+#: The records :meth:`Rings.read` gives.
 CAN_DTYPE = np.dtype([("t", "<f8"), ("id", "<i8"), ("data", "S8"), ("len", "<i8"), ("tx", "<i8")])
-#: One FBG record's head: run time (s), sequence, the frame's own stamp (ns); the
-#: wavelengths follow (fibres × gratings doubles).
-FBG_HEAD = struct.Struct("<dqq")
 
 _DATA, _ID = operator.attrgetter("data"), operator.attrgetter("arbitration_id")
 _WAVELENGTHS, _SEQUENCE = operator.attrgetter("wavelengths_nm"), operator.attrgetter("sequence")
 _STAMP = operator.attrgetter("timestamp_ns")
+_DTYPE, _SIZE = operator.attrgetter("dtype"), operator.attrgetter("size")
+_FLOAT64 = np.dtype(np.float64)
 
 
 @dataclass(frozen=True)
 class Sizes:
     cycles: int
     columns: int
-    can: int
+    can: int  # frames of each direction
     fbg: int
     fbg_values: int  # fibres × gratings
 
+    @property
+    def marks(self) -> int:
+        return self.cycles + 2  # and the frames after the last cycle (Recording.close)
+
     def nbytes(self) -> int:
         return (
-            8 * (_HEADER + self.cycles * self.columns)
-            + self.can * CAN_RECORD.size
-            + self.fbg * (FBG_HEAD.size + 8 * self.fbg_values)
+            8 * (_HEADER + self.cycles * self.columns + 4 * self.marks)
+            + 2 * self.can * (8 + 8 + 1)
+            + self.fbg * (8 + 8 + 8 * self.fbg_values)
         )
+
+
+@dataclass
+class Cursor:
+    """What a reader has read of each column."""
+
+    marks: int = 0
+    tx: int = 0
+    rx: int = 0
+    fbg: int = 0
+    cycles: int = 0
+
+
+@dataclass
+class _Column:
+    """Where one frame column's arrays lie in the file (byte offsets) and their views."""
+
+    at: dict[str, int] = field(default_factory=dict)
+    view: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 class Rings:
@@ -88,23 +117,29 @@ class Rings:
         self.path = path
         s = sizes
         self._hdr = memoryview(self._map)[: 8 * _HEADER].cast("q")  # counts: one store each
-        self.header = np.ndarray((_HEADER,), np.int64, buffer=self._map)
         at = 8 * _HEADER
         self.cycles = np.ndarray((s.cycles, s.columns), np.float64, buffer=self._map, offset=at)
         at += 8 * s.cycles * s.columns
-        self._can_at = at
-        self.can = np.ndarray((s.can,), CAN_DTYPE, buffer=self._map, offset=at)
-        at += s.can * CAN_RECORD.size
-        self._fbg_at = at
-        self._fbg_values = s.fbg_values
-        self._fbg_size = FBG_HEAD.size + 8 * s.fbg_values
-        fbg_dtype = np.dtype(
-            [("t", "<f8"), ("seq", "<i8"), ("stamp", "<i8"), ("wl", "<f8", (s.fbg_values,))]
-        )
-        self.fbg = np.ndarray((s.fbg,), fbg_dtype, buffer=self._map, offset=at)
+        self._marks_at = at
+        self.marks = np.ndarray((s.marks, 4), np.float64, buffer=self._map, offset=at)
+        at += 8 * 4 * s.marks
+        self._columns: dict[int, _Column] = {}
+        for column, parts in (
+            (TX, (("id", "<i8", 8, ()), ("data", "S8", 8, ()), ("len", "u1", 1, ()))),
+            (RX, (("id", "<i8", 8, ()), ("data", "S8", 8, ()), ("len", "u1", 1, ()))),
+            (FBG, (("seq", "<i8", 8, ()), ("stamp", "<i8", 8, ()),
+                   ("wl", "<f8", 8 * s.fbg_values, (s.fbg_values,)))),
+        ):  # fmt: skip
+            n = s.fbg if column == FBG else s.can
+            col = self._columns[column] = _Column()
+            for name, dtype, size, shape in parts:
+                col.at[name] = at
+                col.view[name] = np.ndarray((n, *shape), dtype, buffer=self._map, offset=at)
+                at += n * size
         if create:
-            self.header[:] = 0
-        self._n_can = self._n_fbg = 0
+            self._map[: 8 * _HEADER] = bytes(8 * _HEADER)
+        self._n = [0] * _HEADER  # the run's side: what each column holds
+        self._given = [0] * _HEADER  # ... and how many frames it was given (held or refused)
 
     # ------------------------------------------------------------------ the run's side
     def add_cycles(
@@ -120,85 +155,170 @@ class Rings:
         ``sent``, ``received``: the python-can messages sent and received since the last
         batch; ``frames``: the FBG frames given. ``marks``, one per cycle: its run time and
         how many of each list had arrived by its end (any after the last mark belong to the
-        last cycle). A frame is stored at the time of the cycle it arrived in (lockstep's
-        frames of a tick share it), in order, sent before received within a cycle. A record
-        a column cannot hold (full, or an FBG frame that is not the layout's shape or not
-        doubles: a bad frame, which the loop counts as such) is refused and counted, never
-        an exception in the loop's cycle.
+        last cycle). A record a column cannot hold (it is full) is refused and counted, an
+        FBG frame whose wavelengths are not the layout's doubles (a bad frame, which the
+        loop counts as such) kept without them and counted: never an exception in the
+        loop's cycle.
 
-        A column at a time, over the batch (C-level ``map`` and numpy), not a struct per
-        record: in the loop's cycle every Python statement costs 2–3× what it costs warm,
-        and a record per statement was ~10 % of a lockstep cycle."""
+        A column at a time, over the batch, with C-level ``map``, ``bytes.join`` and
+        ``struct`` into the map: in the loop's cycle every Python statement costs 2–3× what
+        it costs warm, and numpy's indexing here, one batch in 128 cycles, cost the cycles
+        after it ~6 % of a lockstep insertion."""
         if marks:
-            mark = np.array(marks, dtype=np.float64).reshape(-1, 4)
-            ends = mark[:, 1:].astype(np.int64)
-            ends[-1] = len(sent), len(received), len(frames)
-            per_cycle = np.diff(ends, axis=0, prepend=np.zeros((1, 3), np.int64))
-            if sent or received:
-                self._add_can(mark[:, 0], per_cycle, sent, received)
-            if frames:
-                self._add_fbg(np.repeat(mark[:, 0], per_cycle[:, 2]), frames)
+            t_end = marks[-1][0]
+            base_tx, base_rx, base_fbg = self._given[TX], self._given[RX], self._given[FBG]
+            self._add_can(TX, sent)
+            self._add_can(RX, received)
+            self._add_fbg(frames)
+            rows = [(t, base_tx + a, base_rx + b, base_fbg + c) for t, a, b, c in marks]
+            rows[-1] = (t_end, self._given[TX], self._given[RX], self._given[FBG])
+            packed = struct.pack(f"<{4 * len(rows)}d", *chain.from_iterable(rows))
+            self._put(MARKS, self._marks_at, 32, packed)
         self._hdr[CYCLES] = n
 
-    def _add_can(
-        self, t: np.ndarray, per_cycle: np.ndarray, sent: list[Any], received: list[Any]
-    ) -> None:
-        msgs = sent + received
-        n = len(msgs)
-        datas = list(map(_DATA, msgs))
-        lengths = np.fromiter(map(len, datas), np.int64, n)
-        if (lengths == 8).all():
-            data = np.frombuffer(b"".join(datas), "S8")
-        else:  # zero-padded or cut to the record's 8 bytes (its length says how many count)
-            data = np.array([bytes(d).ljust(8, b"\0")[:8] for d in datas], "S8")
-        # Each frame's cycle (twice, +1 for received): the records' order, sent first.
-        cycle = np.arange(len(t))
-        key = np.concatenate(
-            [np.repeat(2 * cycle, per_cycle[:, 0]), np.repeat(2 * cycle + 1, per_cycle[:, 1])]
-        )
-        order = np.argsort(key, kind="stable")
-        i = self._n_can
-        room = min(n, self.sizes.can - i)
-        if room < n:
-            self._hdr[_HEADER // 2 + CAN] += n - room
-            order = order[:room]
-        view = self.can[i : i + room]
-        view["t"] = t[key[order] // 2]
-        view["id"] = np.fromiter(map(_ID, msgs), np.int64, n)[order]
-        view["data"] = data[order]
-        view["len"] = lengths[order]
-        view["tx"] = order < len(sent)
-        self._n_can = self._hdr[CAN] = i + room
+    def _put(self, column: int, at: int, size: int, data: bytes) -> None:
+        """``data`` (records of ``size`` bytes) appended to the column at ``at``, as many
+        as there is room for."""
+        i, k = self._n[column], len(data) // size
+        room = min(k, self._capacity(column) - i)
+        if room < k:
+            self._hdr[_REFUSED + column] += k - room
+        self._map[at + size * i : at + size * (i + room)] = data[: size * room]
+        self._n[column] = self._hdr[column] = i + room
 
-    def _add_fbg(self, t: np.ndarray, frames: list[Any]) -> None:
-        wls = list(map(_WAVELENGTHS, frames))
-        size = self._fbg_values
-        good = [k for k, w in enumerate(wls) if w.dtype == np.float64 and w.size == size]
-        i = self._n_fbg
-        room = min(len(good), self.sizes.fbg - i)
-        if len(frames) - room:
-            self._hdr[_HEADER // 2 + FBG] += len(frames) - room
-        if room == 0:
+    def _capacity(self, column: int) -> int:
+        s = self.sizes
+        return {MARKS: s.marks, TX: s.can, RX: s.can, FBG: s.fbg}[column]
+
+    def _add_can(self, column: int, msgs: list[Any]) -> None:
+        k = len(msgs)
+        if not k:
             return
-        if room < len(frames):
-            good = good[:room]
-            frames, wls, t = [frames[k] for k in good], [wls[k] for k in good], t[good]
-        view = self.fbg[i : i + room]
-        view["t"] = t
-        view["seq"] = np.fromiter(map(_SEQUENCE, frames), np.int64, room)
-        view["stamp"] = np.fromiter(map(_STAMP, frames), np.int64, room)
-        view["wl"] = np.stack(wls).reshape(room, size)
-        self._n_fbg = self._hdr[FBG] = i + room
+        self._given[column] += k
+        i = self._n[column]
+        room = min(k, self._capacity(column) - i)
+        if room < k:
+            self._hdr[_REFUSED + column] += k - room
+            msgs = msgs[:room]
+        if room <= 0:
+            return
+        datas = list(map(_DATA, msgs))
+        try:
+            lengths = bytes(map(len, datas))
+        except ValueError:  # a payload of over 255 bytes (not CAN's)
+            lengths = b""
+        blob = b"".join(datas)
+        if len(blob) != 8 * room or not lengths or max(lengths) > 8:
+            # zero-padded or cut to the record's 8 bytes (its length says how many count)
+            blob = b"".join(bytes(d[:8]).ljust(8, b"\0") for d in datas)
+            lengths = bytes(min(len(d), 255) for d in datas)
+        at = self._columns[column].at
+        ids = struct.pack(f"<{room}q", *map(_ID, msgs))
+        self._map[at["id"] + 8 * i : at["id"] + 8 * (i + room)] = ids
+        self._map[at["data"] + 8 * i : at["data"] + 8 * (i + room)] = blob
+        self._map[at["len"] + i : at["len"] + i + room] = lengths
+        self._n[column] = self._hdr[column] = i + room
+
+    def _add_fbg(self, frames: list[Any]) -> None:
+        k = len(frames)
+        if not k:
+            return
+        self._given[FBG] += k
+        i = self._n[FBG]
+        room = min(k, self.sizes.fbg - i)
+        if room < k:
+            self._hdr[_REFUSED + FBG] += k - room
+            frames = frames[:room]
+        if room <= 0:
+            return
+        wls = list(map(_WAVELENGTHS, frames))
+        size = self.sizes.fbg_values
+        try:  # every frame the layout's doubles, in order in memory: one join
+            good = set(map(_DTYPE, wls)) == {_FLOAT64} and set(map(_SIZE, wls)) == {size}
+            blob = b"".join(wls) if good else b""
+        except (AttributeError, TypeError, BufferError):
+            blob = b""
+        if len(blob) != 8 * size * room:
+            blob = b"".join(map(self._wavelength_bytes, wls))
+        at = self._columns[FBG].at
+        self._map[at["seq"] + 8 * i : at["seq"] + 8 * (i + room)] = struct.pack(
+            f"<{room}q", *map(_SEQUENCE, frames)
+        )
+        self._map[at["stamp"] + 8 * i : at["stamp"] + 8 * (i + room)] = struct.pack(
+            f"<{room}q", *map(_STAMP, frames)
+        )
+        self._map[at["wl"] + 8 * size * i : at["wl"] + 8 * size * (i + room)] = blob
+        self._n[FBG] = self._hdr[FBG] = i + room
+
+    def _wavelength_bytes(self, wavelengths: Any) -> bytes:
+        size = self.sizes.fbg_values
+        if getattr(wavelengths, "dtype", None) == _FLOAT64 and wavelengths.size == size:
+            return np.ascontiguousarray(wavelengths).tobytes()
+        self._hdr[MALFORMED] += 1
+        return np.full(size, np.nan).tobytes()
+
+    # ------------------------------------------------------------------ the reader's side
+    def read(self, cursor: Cursor) -> tuple[np.ndarray, np.ndarray]:
+        """The CAN and FBG records published since ``cursor`` (which moves on), each at its
+        cycle's time: CAN (:data:`CAN_DTYPE`) in order, what hilctl sent in a cycle before
+        what it received; FBG as ``(t, seq, stamp, wl)``."""
+        m = self.count(MARKS)
+        marks = np.array(self.marks[cursor.marks : m])
+        cursor.marks = m
+        t = marks[:, 0]
+        parts, keys = [], []
+        for column, k, tx in ((TX, 1, 1), (RX, 2, 0)):
+            first, ends = self._span(cursor, column, marks[:, k])
+            last = int(ends[-1]) if len(ends) else first
+            idx = np.arange(first, last)
+            cycle = np.searchsorted(ends, idx, "right")
+            view = self._columns[column].view
+            part = np.empty(len(idx), CAN_DTYPE)
+            part["t"] = t[cycle]
+            part["id"] = view["id"][first:last]
+            part["data"] = view["data"][first:last]
+            part["len"] = view["len"][first:last]
+            part["tx"] = tx
+            parts.append(part)
+            keys.append(2 * cycle + 1 - tx)
+        can = np.concatenate(parts)
+        can = can[np.argsort(np.concatenate(keys), kind="stable")]
+        first, ends = self._span(cursor, FBG, marks[:, 3])
+        last = int(ends[-1]) if len(ends) else first
+        view = self._columns[FBG].view
+        fbg_dtype = np.dtype(
+            [("t", "<f8"), ("seq", "<i8"), ("stamp", "<i8"),
+             ("wl", "<f8", (self.sizes.fbg_values,))]
+        )  # fmt: skip
+        fbg = np.empty(last - first, fbg_dtype)
+        fbg["t"] = t[np.searchsorted(ends, np.arange(first, last), "right")]
+        for name in ("seq", "stamp", "wl"):
+            fbg[name] = view[name][first:last]
+        return can, fbg
+
+    def _span(self, cursor: Cursor, column: int, ends: np.ndarray) -> tuple[int, np.ndarray]:
+        """The column's records to read: from the cursor to the last mark's end (no further
+        than the column holds: a full one refused the rest); the marks' ends so clamped."""
+        name = {TX: "tx", RX: "rx", FBG: "fbg"}[column]
+        first = getattr(cursor, name)
+        ends = np.minimum(ends.astype(np.int64), self.count(column))
+        setattr(cursor, name, int(ends[-1]) if len(ends) else first)
+        return first, ends
 
     # ------------------------------------------------------------------ either side
     def count(self, column: int) -> int:
         return int(self._hdr[column])
 
     def refused(self, column: int) -> int:
-        return int(self._hdr[_HEADER // 2 + column])
+        return int(self._hdr[_REFUSED + column])
+
+    def malformed(self) -> int:
+        return int(self._hdr[MALFORMED])
 
     def close(self) -> None:
         """Unmap (the views over the map go first: a map with views cannot close)."""
+        for col in self._columns.values():
+            col.view.clear()
         for name in [k for k, v in vars(self).items() if isinstance(v, np.ndarray | memoryview)]:
             if isinstance(v := getattr(self, name), memoryview):
                 v.release()

@@ -27,7 +27,7 @@ import numpy as np
 import orjson
 
 from hilctl.recording import topics
-from hilctl.recording.rings import CAN, CYCLES, FBG, Rings, Sizes
+from hilctl.recording.rings import CYCLES, FBG, RX, TX, Cursor, Rings, Sizes
 
 #: How often the columns are read (s).
 POLL_S = 0.02
@@ -58,7 +58,7 @@ class _Run:
     channels: dict[str, Any]
     codec: Any
     context: Any  # the foxglove context: its channels close when it goes
-    done: dict[int, int] = field(default_factory=lambda: {CYCLES: 0, CAN: 0, FBG: 0})
+    done: Cursor = field(default_factory=Cursor)
     shape_at_s: float = -math.inf
     flushed_at: float = 0.0
     path_z: list[float] = field(default_factory=list)
@@ -223,7 +223,7 @@ def _drain(run: _Run, view: Live | None) -> None:
     t0_ns, dumps = run.start.t0_ns, orjson.dumps
     n = rings.count(CYCLES)
     log = run.channels[topics.CYCLE].log
-    for row in rings.cycles[done[CYCLES] : n].tolist():
+    for row in rings.cycles[done.cycles : n].tolist():
         t_s = row[0]
         payload = dumps(dict(zip(COLUMNS, row, strict=True)))
         log(payload, log_time=t0_ns + int(t_s * 1e9))
@@ -234,11 +234,11 @@ def _drain(run: _Run, view: Live | None) -> None:
             if t_s - run.shape_at_s >= topics.SHAPE_PERIOD_S:
                 run.shape_at_s = t_s
                 _log(run, view, topics.SHAPE, t_s, _shape(run, t_s))  # every 50 ms: as is
-    done[CYCLES] = n
+    done.cycles = n
 
-    n = rings.count(CAN)
+    can_records, block = rings.read(done)
     log = run.channels[topics.CAN_FRAMES].log
-    for t_s, frame_id, padded, length, tx in rings.can[done[CAN] : n].tolist():
+    for t_s, frame_id, padded, length, tx in can_records.tolist():
         data = padded.ljust(8, b"\0")[:length]  # numpy's S8 drops trailing zero bytes
         name, signals = _decoded(run, frame_id, data)
         payload = dumps(
@@ -248,10 +248,7 @@ def _drain(run: _Run, view: Live | None) -> None:
         log(payload, log_time=t0_ns + int(t_s * 1e9))
         if view is not None:
             view.offer(topics.CAN_FRAMES, t_s, payload, t0_ns + int(t_s * 1e9))
-    done[CAN] = n
 
-    n = rings.count(FBG)
-    block = rings.fbg[done[FBG] : n]
     log = run.channels[topics.FBG_FRAMES].log
     wavelengths = block["wl"].reshape(len(block), *run.start.fbg_shape)
     for (t_s, seq, stamp), wl in zip(
@@ -264,7 +261,6 @@ def _drain(run: _Run, view: Live | None) -> None:
         log(payload, log_time=t0_ns + int(t_s * 1e9))
         if view is not None:
             view.offer(topics.FBG_FRAMES, t_s, payload, t0_ns + int(t_s * 1e9))
-    done[FBG] = n
     now = time.monotonic()
     if now - run.flushed_at >= FLUSH_S:
         run.writer.flush()
@@ -307,11 +303,14 @@ def _shape(run: _Run, t_s: float) -> Any:
 
 
 def _finish(run: _Run, view: Live | None) -> None:
-    for column, name in ((CAN, "can"), (FBG, "fbg")):
+    for column, name in ((TX, "can tx"), (RX, "can rx"), (FBG, "fbg")):
         refused = run.rings.refused(column)
         if refused:
             full = {"event": "recording_full", "column": name, "refused": refused}
             _log(run, view, topics.EVENTS, 0.0, orjson.dumps(full))
+    if malformed := run.rings.malformed():
+        said = {"event": "fbg_frames_without_wavelengths", "count": malformed}
+        _log(run, view, topics.EVENTS, 0.0, orjson.dumps(said))
     run.writer.close()
     run.rings.close()
     Path(run.start.path).touch()  # its mtime: when it was complete
