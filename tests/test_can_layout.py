@@ -138,3 +138,30 @@ def test_a_strict_codec_takes_exactly_the_messages_signals() -> None:
         codec.encode("DriveCommand", {"Enable": 1})
     with pytest.raises(cantools.database.EncodeError, match="SetpointMm"):
         codec.encode("DriveCommand", {"Enable": 1, "SetpointMm": 1e6})  # beyond the range
+
+
+def test_a_codec_frame_is_the_can_message_python_can_would_make() -> None:
+    """Each message's frames (its own can.Message subclass, the constant fields class
+    attributes) read as the can.Message made with python-can's constructor, field by field;
+    a field set on one frame is that frame's alone."""
+    import can
+
+    codec = Codec.load(strict=False)
+    made_by: dict[str, tuple[can.Message, dict[str, int]]] = {}
+    for name in codec._encoders:
+        signals = {
+            s.name: 0 for s in codec.message(name).signals if s.name not in ("Crc", "Counter")
+        }
+        frame = codec.encode(name, signals)
+        made = can.Message(
+            arbitration_id=codec.message(name).frame_id, is_extended_id=False, data=frame.data
+        )
+        assert isinstance(frame, can.Message)
+        for slot in (s for s in can.Message.__slots__ if s != "__weakref__"):
+            assert getattr(frame, slot) == getattr(made, slot), (name, slot)
+        made_by[name] = frame, signals
+    frame, signals = made_by["DriveCommand"]
+    frame.timestamp, frame.is_rx = 2.5, False
+    again = codec.encode("DriveCommand", signals)
+    assert (frame.timestamp, frame.is_rx) == (2.5, False)
+    assert (again.timestamp, again.is_rx) == (0.0, True)

@@ -395,6 +395,24 @@ class FrameCodec(NamedTuple):
     decode: Callable[[int], dict[str, Any] | tuple[str, str]]
 
 
+def frame_class(frame_id: int, length: int, name: str) -> type[can.Message]:
+    """The can.Message subclass of one DBC message's frames, as the codec makes them: every
+    field but the payload is the same for each, so it is a class attribute (a frame's own
+    value, once set, is the instance's), and making a frame sets one attribute instead of
+    the thirteen of ``can.Message.__init__`` (0.74 µs; four frames a lockstep tick). A
+    plain can.Message to everything that reads it: python-can, cantools, the tests."""
+
+    def init(self: can.Message, data: bytearray) -> None:
+        self.data = data
+
+    fields = {
+        "timestamp": 0.0, "arbitration_id": frame_id, "is_extended_id": False,
+        "is_remote_frame": False, "is_error_frame": False, "channel": None, "dlc": length,
+        "is_fd": False, "is_rx": True, "bitrate_switch": False, "error_state_indicator": False,
+    }  # fmt: skip
+    return type(name, (can.Message,), {"__init__": init, **fields})
+
+
 def compile_frame(entry: _Entry, strict: bool) -> FrameCodec:
     """:meth:`Codec.encode` and the per-message part of :meth:`Codec.receive` for one
     message as straight-line code: the defaults, the range rule, the layout, the alive
@@ -403,7 +421,8 @@ def compile_frame(entry: _Entry, strict: bool) -> FrameCodec:
     which the tests hold equal to cantools."""
     env: dict[str, Any] = {
         "EncodeError": cantools.database.EncodeError, "round": round, "min": min, "max": max,
-        "Message": can.Message, "bytearray": bytearray, "CRC": _TABLE, **_crc_word_tables(),
+        "Frame": frame_class(entry.frame_id, entry.length, entry.message.name),
+        "bytearray": bytearray, "CRC": _TABLE, **_crc_word_tables(),
         "COUNTER": [-1],
         "REQUIRED": entry.names - set(entry.optional), "ALL": entry.all_names,
         "EXPECTED": sorted(entry.names), "sorted": sorted,
@@ -468,10 +487,7 @@ def compile_frame(entry: _Entry, strict: bool) -> FrameCodec:
             "not in the DBC')",
         ]
     enc += _crc_lines(entry.length, entry.data_id)
-    enc.append(
-        f"    return Message(arbitration_id={entry.frame_id}, is_extended_id=False, "
-        f"data=bytearray(((w & ~0xFF) | c).to_bytes({entry.length}, 'little')))"
-    )
+    enc.append(f"    return Frame(bytearray(((w & ~0xFF) | c).to_bytes({entry.length}, 'little')))")
     dec.append("    return {" + ", ".join(out) + "}")
     exec("\n".join(enc) + "\n\n" + "\n".join(dec), env)
     return FrameCodec(env["encode"], env["decode"])
