@@ -347,3 +347,20 @@ def test_simulate_cli_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert out["controller"] == "pid" and out["cycles"] == 2000
     assert math.isfinite(out["tip_deflection_final_mm"]) and len(out["seed_errors_mm"]) == 2
     assert np.isfinite(out["force_tracking_rms_n"])
+
+
+def test_a_lockstep_run_keeps_the_objects_before_it_out_of_the_collector_and_gives_them_back(
+    short_cfg: HilctlConfig,
+) -> None:
+    import gc
+
+    during: list[int] = []
+    out = simulate(short_cfg, "pid", seed=1, poll=lambda: during.append(gc.get_freeze_count()))
+    assert out["state"] == "done" and during and min(during) > 0  # frozen while it ran
+    assert gc.get_freeze_count() == 0  # and given back
+    gc.freeze()  # frozen already (as the daemon's are): left so
+    try:
+        simulate(short_cfg, "pid", seed=1)
+        assert gc.get_freeze_count() > 0  # not given back (the run's own may have gone)
+    finally:
+        gc.unfreeze()

@@ -9,10 +9,12 @@ counter checks both ways: the real CAN code path, bit-for-bit reproducible from 
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from typing import Any
 
@@ -111,51 +113,71 @@ def simulate(
         ctl_bus.trace = traced(False)
         sim_bus.trace = traced(True)
     t0 = time.perf_counter()
-    try:
-        loop.configure()
-        loop.activate()
-        max_ticks = (
-            int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * cfg.drive.tick_hz * 1.2) + 1000
-        )
-        after = 0
-        for tick in range(max_ticks):
-            try:
-                ctl_bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
+    with objects_before_the_run_frozen():
+        try:
+            loop.configure()
+            loop.activate()
+            max_ticks = (
+                int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * cfg.drive.tick_hz * 1.2)
+                + 1000
+            )
+            after = 0
+            for tick in range(max_ticks):
+                try:
+                    ctl_bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
+                    node.poll()
+                    loop.on_bus()
+                    loop.on_tick()
+                    while frames:
+                        loop.on_fbg(frames.popleft())
+                    if poll is not None and tick % POLL_TICKS == 0:
+                        poll()
+                except SessionInterrupted:
+                    raise  # asked to stop: handled below, not a failure
+                except Exception as err:  # the loop's parts guard themselves; this is the rest
+                    if loop.stop_reason.startswith("internal error"):
+                        break  # a second failure: no more ticks
+                    loop.internal_error("simulation (poll, plant)", err)
+                after = _countdown(loop, after)
+                if after > AFTER_STOP_TICKS:
+                    break
+            if loop.state == LoopState.ACTIVE:
+                loop.safe_stop("insertion did not finish in time")
+            final_true_tip = plant.true_tip_mm()
+        except (KeyboardInterrupt, SessionInterrupted):
+            loop.safe_stop("interrupted (SIGINT/SIGTERM)")
+            for _ in range(AFTER_STOP_TICKS):  # let the drive see the stop and ramp down
+                ctl_bus.send(loop.codec.encode("Sync", {"Tick": 0}))
                 node.poll()
-                loop.on_bus()
-                loop.on_tick()
-                while frames:
-                    loop.on_fbg(frames.popleft())
-                if poll is not None and tick % POLL_TICKS == 0:
-                    poll()
-            except SessionInterrupted:
-                raise  # asked to stop: handled below, not a failure
-            except Exception as err:  # the loop's parts guard themselves; this is the rest
-                if loop.stop_reason.startswith("internal error"):
-                    break  # a second failure: no more ticks
-                loop.internal_error("simulation (poll, plant)", err)
-            after = _countdown(loop, after)
-            if after > AFTER_STOP_TICKS:
-                break
-        if loop.state == LoopState.ACTIVE:
-            loop.safe_stop("insertion did not finish in time")
-        final_true_tip = plant.true_tip_mm()
-    except (KeyboardInterrupt, SessionInterrupted):
-        loop.safe_stop("interrupted (SIGINT/SIGTERM)")
-        for _ in range(AFTER_STOP_TICKS):  # let the drive see the stop and ramp down
-            ctl_bus.send(loop.codec.encode("Sync", {"Tick": 0}))
-            node.poll()
-            frames.clear()
-        raise
-    finally:
-        ctl_bus.shutdown()
-        node.close()
+                frames.clear()
+            raise
+        finally:
+            ctl_bus.shutdown()
+            node.close()
     wall = time.perf_counter() - t0
     return _summary(cfg, name, seed, loop, node, plan, final_true_tip, wall)
 
 
 #: How long firmware_sim may take to answer one Sync (s); scaled on an emulated machine.
 SYNC_ANSWER_S = 2.0 * TIMEOUT_SCALE
+
+
+@contextlib.contextmanager
+def objects_before_the_run_frozen() -> Iterator[None]:
+    """The objects that exist before a lockstep run (modules, caches, the plan) out of the
+    cyclic collector's way while it runs (``gc.freeze``, as the real-time loop does at its
+    start), given back after it: a collection in the run scans the run's own objects only.
+    A full scan of them all takes ~50 ms, 4 % of an insertion, and a run that holds its
+    frames for a batch (a recorded one) set one off every other run. Left alone where they
+    are frozen already (the daemon freezes its own at start)."""
+    if gc.get_freeze_count():
+        yield
+        return
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> dict[str, Any]:
