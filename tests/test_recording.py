@@ -224,6 +224,29 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted() -> None:
         rings.unlink()
 
 
+def test_a_frame_whose_wavelengths_are_not_in_order_in_memory_is_kept_whole() -> None:
+    """Wavelengths that are a view (a transpose, Fortran order) cannot be joined as bytes:
+    they are copied in C order, with every other frame of the batch as it was."""
+    from hilctl.core.frames import WavelengthFrame
+    from hilctl.recording.rings import Cursor, Rings, Sizes
+
+    rings = Rings(Sizes(cycles=4, columns=12, can=2, fbg=4, fbg_values=18))
+    try:
+        wl = np.arange(18.0).reshape(3, 6)
+        fbg = [
+            WavelengthFrame(1, 0, wl),
+            WavelengthFrame(2, 0, np.ascontiguousarray(wl.T).T),  # (3, 6), not C order
+            WavelengthFrame(3, 0, np.asfortranarray(wl)),
+        ]
+        rings.add_cycles([(0.001, 0, 0, 3)], [], [], fbg, 1)
+        _, kept = rings.read(Cursor())
+        assert [k.tolist() for k in kept["wl"]] == [wl.ravel().tolist()] * 3
+        assert rings.malformed() == 0
+    finally:
+        rings.close()
+        rings.unlink()
+
+
 @example(splits=[0, 0, 0, 0, 0])
 @given(st.lists(st.integers(0, 3), min_size=1, max_size=12))
 def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came(
