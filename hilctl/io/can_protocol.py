@@ -399,8 +399,9 @@ def frame_class(frame_id: int, length: int, name: str) -> type[can.Message]:
     """The can.Message subclass of one DBC message's frames, as the codec makes them: every
     field but the payload is the same for each, so it is a class attribute (a frame's own
     value, once set, is the instance's), and making a frame sets one attribute instead of
-    the thirteen of ``can.Message.__init__`` (0.74 µs; four frames a lockstep tick). A
-    plain can.Message to everything that reads it: python-can, cantools, the tests."""
+    the twelve of ``can.Message.__init__`` (0.16 against 0.48 µs, four frames a lockstep
+    tick). A plain can.Message to everything that reads it: python-can, cantools, the
+    tests."""
 
     def init(self: can.Message, data: bytearray) -> None:
         self.data = data
