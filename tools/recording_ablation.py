@@ -7,6 +7,7 @@ Variants (each an 80 mm insertion of the default config, seeds in turn):
 
 - ``unrecorded``: no recording;
 - ``attached``: a recording attached to the loop, its taps off, nothing stored;
+- ``let_go``: the taps on, the frames let go at the end of each cycle, nothing stored;
 - ``held``: the taps on, each cycle's mark taken, the frames held for a batch, not stored;
 - ``stored``: the batches stored in the shared file, the recorder process stopped (SIGSTOP);
 - ``recorded``: all of it, the recorder writing run.mcap beside the run.
@@ -34,7 +35,7 @@ from hilctl.experiments.simulate import nominal_plan, simulate
 from hilctl.recording import Recording, recorder
 from hilctl.recording.rings import Rings
 
-VARIANTS = ("unrecorded", "attached", "held", "stored", "recorded")
+VARIANTS = ("unrecorded", "attached", "let_go", "held", "stored", "recorded")
 
 
 def run(variant: str, cfg: HilctlConfig, plan: Any, seed: int, run_dir: Path) -> float:
@@ -44,17 +45,25 @@ def run(variant: str, cfg: HilctlConfig, plan: Any, seed: int, run_dir: Path) ->
     run_dir.mkdir(parents=True)
     rec = Recording.start(recorder(), run_dir, cfg, plan, {"seed": str(seed)})
     add_cycles = Rings.add_cycles
-    if variant in ("attached", "held"):
+    if variant in ("attached", "let_go", "held"):
         Rings.add_cycles = lambda self, *args: None  # type: ignore[method-assign]
     if variant == "attached":
         rec.publish_cycles = lambda n: None  # type: ignore[method-assign]
+    if variant == "let_go":
+
+        def let_go(n: int) -> None:
+            rec._sent.clear()
+            rec._received.clear()
+            rec._frames.clear()
+
+        rec.publish_cycles = let_go  # type: ignore[method-assign]
 
     def attach(loop: Any) -> None:
         rec.attach(loop)
         if variant == "attached":
             loop.fbg_tap = None
 
-    stopped = variant in ("attached", "held", "stored")
+    stopped = variant in ("attached", "let_go", "held", "stored")
     if stopped:
         os.kill(rec.process.proc.pid, signal.SIGSTOP)
     try:
