@@ -117,12 +117,8 @@ def simulate(
         try:
             loop.configure()
             loop.activate()
-            max_ticks = (
-                int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * cfg.drive.tick_hz * 1.2)
-                + 1000
-            )
             after = 0
-            for tick in range(max_ticks):
+            for tick in range(_max_ticks(cfg)):
                 try:
                     ctl_bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
                     node.poll()
@@ -160,6 +156,11 @@ def simulate(
 
 #: How long firmware_sim may take to answer one Sync (s); scaled on an emulated machine.
 SYNC_ANSWER_S = 2.0 * TIMEOUT_SCALE
+
+
+def _max_ticks(cfg: HilctlConfig) -> int:
+    """The ticks a lockstep insertion may take: its planned time and a fifth, and 1 s."""
+    return int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * cfg.drive.tick_hz * 1.2) + 1000
 
 
 @contextlib.contextmanager
@@ -204,12 +205,8 @@ def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> di
             demod.open()
             loop.configure()
             loop.activate()
-            max_ticks = (
-                int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * cfg.drive.tick_hz * 1.2)
-                + 1000
-            )
             after = 0
-            for tick in range(max_ticks):
+            for tick in range(_max_ticks(cfg)):
                 bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
                 try:
                     frame = demod.read_frame(SYNC_ANSWER_S)

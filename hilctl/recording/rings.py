@@ -179,29 +179,25 @@ class Rings:
     def _put(self, column: int, at: int, size: int, data: bytes) -> None:
         """``data`` (records of ``size`` bytes) appended to the column at ``at``, as many
         as there is room for."""
-        i, k = self._n[column], len(data) // size
-        room = min(k, self._capacity(column) - i)
-        if room < k:
-            self._hdr[_REFUSED + column] += k - room
+        i, room = self._room(column, len(data) // size)
         self._map[at + size * i : at + size * (i + room)] = data[: size * room]
         self._n[column] = self._hdr[column] = i + room
 
-    def _capacity(self, column: int) -> int:
-        s = self.sizes
-        return {MARKS: s.marks, TX: s.can, RX: s.can, FBG: s.fbg}[column]
-
-    def _add_can(self, column: int, msgs: list[Any]) -> None:
-        k = len(msgs)
-        if not k:
-            return
-        self._given[column] += k
-        i = self._n[column]
-        room = min(k, self._capacity(column) - i)
+    def _room(self, column: int, k: int) -> tuple[int, int]:
+        """Where ``k`` new records of the column go, and how many of them it has room for
+        (the rest refused and counted)."""
+        s, i = self.sizes, self._n[column]
+        room = max(0, min(k, {MARKS: s.marks, TX: s.can, RX: s.can, FBG: s.fbg}[column] - i))
         if room < k:
             self._hdr[_REFUSED + column] += k - room
-            msgs = msgs[:room]
-        if room <= 0:
+        return i, room
+
+    def _add_can(self, column: int, msgs: list[Any]) -> None:
+        self._given[column] += len(msgs)
+        i, room = self._room(column, len(msgs))
+        if not room:
             return
+        msgs = msgs[:room]
         datas = list(map(_DATA, msgs))
         try:
             lengths = bytes(map(len, datas))
@@ -220,17 +216,11 @@ class Rings:
         self._n[column] = self._hdr[column] = i + room
 
     def _add_fbg(self, frames: list[Any]) -> None:
-        k = len(frames)
-        if not k:
+        self._given[FBG] += len(frames)
+        i, room = self._room(FBG, len(frames))
+        if not room:
             return
-        self._given[FBG] += k
-        i = self._n[FBG]
-        room = min(k, self.sizes.fbg - i)
-        if room < k:
-            self._hdr[_REFUSED + FBG] += k - room
-            frames = frames[:room]
-        if room <= 0:
-            return
+        frames = frames[:room]
         wls = list(map(_WAVELENGTHS, frames))
         size = self.sizes.fbg_values
         try:  # every frame the layout's doubles, in order in memory: one join
