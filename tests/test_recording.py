@@ -247,6 +247,31 @@ def test_a_frame_whose_wavelengths_are_not_in_order_in_memory_is_kept_whole() ->
         rings.unlink()
 
 
+def test_a_payload_longer_than_classic_cans_is_kept_cut_to_8_bytes_with_its_length() -> None:
+    """A CAN FD frame (12 bytes) or a python-can Message with any longer payload (300) on the
+    bus: its first 8 bytes kept, its length said (at most 255), the other frames whole."""
+    from hilctl.recording.rings import Cursor, Rings, Sizes
+
+    rings = Rings(Sizes(cycles=4, columns=12, can=4, fbg=1, fbg_values=18))
+    try:
+        frames = [
+            can.Message(arbitration_id=0x100, data=bytes(range(8))),
+            can.Message(arbitration_id=0x101, data=bytes(range(12)), is_fd=True),
+            can.Message(arbitration_id=0x102, data=bytes(300)),
+        ]
+        rings.add_cycles([(0.001, 0, 3, 0)], [], frames, [], 1)
+        got, _ = rings.read(Cursor())
+        assert got["len"].tolist() == [8, 12, 255] and got["tx"].tolist() == [0, 0, 0]
+        assert [bytes(d).ljust(8, b"\0") for d in got["data"]] == [
+            bytes(range(8)),
+            bytes(range(8)),
+            bytes(8),
+        ]
+    finally:
+        rings.close()
+        rings.unlink()
+
+
 @example(splits=[0, 0, 0, 0, 0])
 @given(st.lists(st.integers(0, 3), min_size=1, max_size=12))
 def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came(
