@@ -10,6 +10,7 @@ import gc
 import json
 import random
 import socket
+import time
 from pathlib import Path
 from typing import Any
 
@@ -213,6 +214,45 @@ def test_an_absent_demodulator_is_retried_only_after_the_retry_period() -> None:
             pass
     finally:
         devices.close()
+
+
+def test_a_demodulator_lost_and_found_again_is_read_again() -> None:
+    """firmware_sim restarted under an idle daemon (seen 2026-12-17): the Hyperion
+    demodulator closes its socket when the stream ends, so its entry in the selector must
+    go by the number it had. Left behind, it refused the next connection's socket, which
+    the kernel gives the same number (KeyError), and the daemon waited for good."""
+    server = socket.create_server(("127.0.0.1", 0))
+    cfg = with_overrides(
+        HilctlConfig(),
+        demodulator={"kind": "hyperion", "tcp_port": server.getsockname()[1]},
+        daemon={"demodulator_retry_ms": 1.0},
+    )
+    devices = Devices(Codec.load(), LOG)
+    try:
+        assert devices.connect_demodulator(cfg) == ""
+        first, _ = server.accept()
+        assert devices.demod is not None
+        fd = devices.demod.fileno()
+        first.close()
+        lost = ""
+        for _ in range(20):
+            lost = lost or devices.service(0.05)
+        assert "closed the connection" in lost and devices.demod.fileno() == -1
+        devices.drop_demodulator()
+        assert fd not in devices.sel.get_map()
+        time.sleep(0.01)
+        assert devices.connect_demodulator(cfg) == ""
+        second, _ = server.accept()
+        assert devices.demod is not None and devices.demod.fileno() == fd  # the same number
+        assert devices.sel.get_map()[fd].data == "demod"
+        second.close()
+        lost = ""
+        for _ in range(20):
+            lost = lost or devices.service(0.05)
+        assert "closed the connection" in lost  # the new socket is the one watched
+    finally:
+        devices.close()
+        server.close()
 
 
 def test_the_idle_bus_feeds_the_view_and_carries_the_fault_reset() -> None:

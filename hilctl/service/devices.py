@@ -40,6 +40,7 @@ class Devices:
         self.heartbeat: HeartbeatProducer | None = None
         self.end_effector = EndEffectorView()
         self._next_demod_try = 0.0
+        self._demod_fd = -1  # the number the demodulator is in the selector under
         self._signal_pipe = socket.socketpair()
         self._signals_installed = False
 
@@ -87,9 +88,8 @@ class Devices:
 
     def drop_demodulator(self) -> None:
         demod, self.demod = self.demod, None
+        self._unwatch_demodulator()
         if demod is not None:
-            with contextlib.suppress(KeyError, ValueError, OSError):
-                self.sel.unregister(demod.fileno())
             demod.close()
 
     def service(self, timeout: float) -> str:
@@ -128,9 +128,7 @@ class Devices:
             raise DeviceLostError("the bus or the demodulator is not up")
         with contextlib.suppress(KeyError, ValueError):
             self.sel.unregister(bus.fileno())
-        if demod.fileno() >= 0:
-            with contextlib.suppress(KeyError, ValueError):
-                self.sel.unregister(demod.fileno())
+        self._unwatch_demodulator()
         try:
             yield bus, demod
         finally:
@@ -156,7 +154,18 @@ class Devices:
 
     def _watch_demodulator(self) -> None:
         if self.demod is not None and self.demod.fileno() >= 0:
-            self.sel.register(self.demod.fileno(), selectors.EVENT_READ, "demod")
+            self._unwatch_demodulator()
+            self._demod_fd = self.demod.fileno()
+            self.sel.register(self._demod_fd, selectors.EVENT_READ, "demod")
+
+    def _unwatch_demodulator(self) -> None:
+        """The demodulator out of the selector, by the number it was put in under: one
+        that lost its connection has closed its socket itself and says -1 by now, and an
+        entry left behind refuses the next socket given that number (KeyError)."""
+        fd, self._demod_fd = self._demod_fd, -1
+        if fd >= 0:
+            with contextlib.suppress(KeyError, ValueError):
+                self.sel.unregister(fd)
 
     def _drain_bus(self) -> None:
         assert self.bus is not None
