@@ -284,6 +284,30 @@ def test_the_idle_bus_feeds_the_view_and_carries_the_fault_reset() -> None:
         devices.close()
 
 
+def test_an_internal_error_is_logged_with_its_traceback(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The daemon's "internal error in the daemon's loop" as a JSON line (journald): the
+    traceback is in it, not only ``"exc_info": true`` (as it was until 2026-12-17)."""
+    import json
+
+    import structlog
+
+    from hilctl.service import logs
+
+    logs.configure(json_lines=True)
+    try:
+        try:
+            {}["missing"]
+        except KeyError:
+            logs.get("test").exception("internal error in the daemon's loop")
+        line = json.loads(capsys.readouterr().err.strip().splitlines()[-1])
+    finally:
+        structlog.reset_defaults()
+    assert line["event"] == "internal error in the daemon's loop"
+    assert "Traceback" in line["exception"] and "KeyError: 'missing'" in line["exception"]
+
+
 # --------------------------------------------------------------------------- privileges
 
 

@@ -22,10 +22,13 @@ def configure(json_lines: bool | None = None, level: int = logging.INFO) -> None
         if json_lines
         else structlog.dev.ConsoleRenderer(colors=sys.stderr.isatty())
     )
+    # A JSON line carries its traceback as text ("exception"); the console form draws it.
+    tracebacks: list[Any] = [structlog.processors.format_exc_info] if json_lines else []
     structlog.configure(
         processors=[
             structlog.processors.add_log_level,
             structlog.processors.TimeStamper(fmt="iso", utc=True),
+            *tracebacks,
             renderer,
         ],
         wrapper_class=structlog.make_filtering_bound_logger(level),
