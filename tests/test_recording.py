@@ -47,6 +47,57 @@ def _session(tmp_path: Path, depth_mm: float, speed_mm_s: float = 5.0) -> Path:
     return path
 
 
+#: The field types Lichtblick's and Foxglove's JSON-schema reader takes (parseJsonSchema in
+#: Lichtblick's packages/mcap-support, 1.28): one type per field; arrays of these but
+#: "array". A schema outside them is refused whole: the topic cannot be plotted at all.
+_READER_TYPES = {"boolean", "string", "number", "integer", "object", "array"}
+
+
+def _lichtblick_refuses(schema: dict[str, Any], at: str = "") -> list[str]:
+    """Why Lichtblick's parseJsonSchema would refuse ``schema`` (an object's), [] if it
+    would not: its rules, in its order."""
+    if schema.get("type") != "object":
+        return [f'{at or "root"}: expected "type": "object", got {schema.get("type")!r}']
+    why = []
+    for name, field in schema.get("properties", {}).items():
+        where = f"{at}.{name}" if at else name
+        kind = field.get("type")
+        if not isinstance(kind, str) or kind not in _READER_TYPES:
+            why.append(f"{where}: unsupported type {kind!r}")
+        elif kind == "object":
+            why += _lichtblick_refuses(field, where)
+        elif kind == "array":
+            item = field.get("items", {}).get("type")
+            if item == "object":
+                why += _lichtblick_refuses(field["items"], where)
+            elif not isinstance(item, str) or item not in _READER_TYPES - {"array", "object"}:
+                why.append(f"{where}: unsupported type {item!r} for array item")
+    return why
+
+
+def test_the_rules_of_lichtblicks_schema_reader_refuse_what_it_refuses() -> None:
+    """The check below, on the three schemas Lichtblick 1.28 refused in a run.mcap of
+    2026-12-16 (its alerts: "Unsupported type [...] for time_s", for signals, and
+    "Unsupported type "array" for array item wavelengths_nm"), and on what it reads."""
+    number_or_null = {"type": "object", "properties": {"time_s": {"type": ["number", "null"]}}}
+    assert _lichtblick_refuses(number_or_null) == ["time_s: unsupported type ['number', 'null']"]
+    nested = {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}
+    assert _lichtblick_refuses({"type": "object", "properties": {"wl": nested}}) == [
+        "wl: unsupported type 'array' for array item"
+    ]
+    fine = {
+        "type": "object",
+        "properties": {
+            "n": {"type": "number"},
+            "a": {"type": "array", "items": {"type": "integer"}},
+            "o": {"type": "object", "properties": {"x": {"type": "number"}}},
+            "p": {"type": "array", "items": {"type": "object", "properties": {}}},
+        },
+    }
+    assert _lichtblick_refuses(fine) == []
+    assert _lichtblick_refuses({"type": "object", "properties": {"o": {"type": "null"}}})
+
+
 def _messages(path: Path, topic: str) -> list[dict[str, Any]]:
     with path.open("rb") as f:
         return [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
@@ -102,6 +153,26 @@ def test_a_session_run_is_recorded_in_one_mcap_file(tmp_path: Path) -> None:
     assert hilctl["hilctl_version"] == meta["hilctl_version"]
     events = [e["event"] for e in _messages(mcap, topics.EVENTS)]
     assert events[0] == "activated" and events[-1] == "done"
+
+    # Lichtblick and Foxglove read every JSON schema in the file (else a topic cannot be
+    # plotted), and the messages are what their schemas say: NaN as null in a number.
+    with mcap.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    schemas = {
+        summary.channels[c].topic: json.loads(summary.schemas[summary.channels[c].schema_id].data)
+        for c in summary.channels
+        if summary.channels[c].message_encoding == "json"
+    }
+    assert set(schemas) == TOPICS - {topics.SHAPE}
+    for topic, schema in schemas.items():
+        assert _lichtblick_refuses(schema) == [], topic
+        for message in _messages(mcap, topic)[:50]:  # an event has its own fields besides
+            assert set(message) <= set(schema["properties"]) or topic == topics.EVENTS
+    fbg = _messages(mcap, topics.FBG_FRAMES)[0]
+    assert len(fbg["wavelengths_nm"]) == fbg["fibres"] * fbg["gratings"] == 18
+    assert all(isinstance(v, float) for v in fbg["wavelengths_nm"])
+    assert all(set(f["signals"]) <= set(topics.signal_names()) for f in frames)
 
 
 def _stream(path: Path) -> tuple[dict[str, int], float]:

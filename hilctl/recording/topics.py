@@ -6,7 +6,8 @@ topic                   encoding       one message per
 ``/hilctl/cycle``       JSON           control cycle: the columns of ``cycles.csv``
 ``/can/frames``         JSON           CAN frame on the bus: id, data, direction, the
                                        message's name and its decoded signals
-``/fbg/frames``         JSON           FBG frame: sequence, stamp, wavelengths (nm)
+``/fbg/frames``         JSON           FBG frame: sequence, stamp, wavelengths (nm), fibre
+                                       by fibre in one array
 ``/hilctl/events``      JSON           state change, fault, stop reason, overrun warning
 ``/needle/shape``       protobuf       ~20 Hz: the estimated needle (foxglove.SceneUpdate,
                                        a line strip in the frame ``needle``, mm)
@@ -14,10 +15,16 @@ topic                   encoding       one message per
 
 Times: each message's log time is the run's start (wall clock) plus its run time, so that
 the five topics line up on one time axis.
+
+The JSON schemas are of the kind Lichtblick and Foxglove read (their ``parseJsonSchema``):
+one type per field, arrays of numbers, integers, strings or objects, never of arrays. A
+value the run does not have (a NaN) is written as null in a "number" field, which both
+draw as a gap.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 from hilctl.control.recorder import COLUMNS
@@ -32,7 +39,21 @@ CHUNK_BYTES = 256 * 1024
 SHAPE_PERIOD_S = 0.05  # 20 Hz
 SHAPE_FRAME = "needle"
 
-_NUMBER = {"type": ["number", "null"]}
+_NUMBER = {"type": "number"}
+
+
+@functools.cache
+def signal_names() -> tuple[str, ...]:
+    """Every signal of the shipped DBC, the properties of a CAN frame's ``signals``."""
+    import cantools
+
+    from hilctl.io.can_protocol import dbc_text
+
+    db = cantools.database.load_string(dbc_text(), database_format="dbc")
+    assert isinstance(db, cantools.database.can.Database)
+    return tuple(sorted({s.name for m in db.messages for s in m.signals}))
+
+
 SCHEMAS: dict[str, dict[str, Any]] = {
     CYCLE: {
         "title": "hilctl.Cycle",
@@ -48,7 +69,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "data": {"type": "array", "items": {"type": "integer"}},
             "direction": {"type": "string", "enum": ["tx", "rx"]},
             "name": {"type": "string"},
-            "signals": {"type": ["object", "null"], "additionalProperties": {"type": "number"}},
+            # The message's signals ({} for a frame the DBC does not decode)
+            "signals": {"type": "object", "properties": {n: _NUMBER for n in signal_names()}},
         },
     },
     FBG_FRAMES: {
@@ -58,10 +80,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "t_s": {"type": "number"},
             "sequence": {"type": "integer"},
             "timestamp_ns": {"type": "integer"},
-            "wavelengths_nm": {
-                "type": "array",
-                "items": {"type": "array", "items": _NUMBER},
-            },
+            "fibres": {"type": "integer", "minimum": 0},
+            "gratings": {"type": "integer", "minimum": 0},
+            # fibre 0's gratings from the tip, then fibre 1's, … (fibres × gratings values)
+            "wavelengths_nm": {"type": "array", "items": _NUMBER},
         },
     },
     EVENTS: {

@@ -250,14 +250,16 @@ def _drain(run: _Run, view: Live | None) -> None:
             view.offer(topics.CAN_FRAMES, t_s, payload, t0_ns + int(t_s * 1e9))
 
     log = run.channels[topics.FBG_FRAMES].log
-    wavelengths = block["wl"].reshape(len(block), *run.start.fbg_shape)
+    fibres, gratings = run.start.fbg_shape
+    wavelengths = block["wl"].reshape(len(block), fibres * gratings)
     for (t_s, seq, stamp), wl in zip(
         block[["t", "seq", "stamp"]].tolist(), wavelengths, strict=True
     ):
         payload = dumps(
-            {"t_s": t_s, "sequence": seq, "timestamp_ns": stamp, "wavelengths_nm": wl},
+            {"t_s": t_s, "sequence": seq, "timestamp_ns": stamp, "fibres": fibres,
+             "gratings": gratings, "wavelengths_nm": wl},
             option=orjson.OPT_SERIALIZE_NUMPY,
-        )
+        )  # fmt: skip
         log(payload, log_time=t0_ns + int(t_s * 1e9))
         if view is not None:
             view.offer(topics.FBG_FRAMES, t_s, payload, t0_ns + int(t_s * 1e9))
@@ -267,9 +269,9 @@ def _drain(run: _Run, view: Live | None) -> None:
         run.flushed_at = now
 
 
-def _decoded(run: _Run, frame_id: int, data: bytes) -> tuple[str, dict[str, Any] | None]:
+def _decoded(run: _Run, frame_id: int, data: bytes) -> tuple[str, dict[str, Any]]:
     """The frame's DBC name ("" if none) and its signals by the DBC (its layout, cantools'
-    values; None if it has none or is too short)."""
+    values; none if the DBC has no such frame or it is too short)."""
     known = run.decoders.get(frame_id)
     if known is None:
         entry = run.codec._by_id.get(frame_id)
@@ -280,7 +282,7 @@ def _decoded(run: _Run, frame_id: int, data: bytes) -> tuple[str, dict[str, Any]
         )
     name, length, unpack = known
     if unpack is None or len(data) < length:
-        return name, None
+        return name, {}
     signals: dict[str, Any] = unpack(int.from_bytes(data[:length], "little"))
     return name, signals
 
