@@ -52,6 +52,12 @@ def test_the_shipped_layout_is_the_tools_output() -> None:
     values = json.dumps(layout["configById"])
     for topic in (topics.CYCLE, topics.SHAPE, topics.EVENTS):
         assert topic in values
+    # Lichtblick draws a series or a custom x axis only if it says "enabled" (an empty
+    # plot, seen 2026-12-17), and a synced plot takes the time range of the others.
+    plots = {k: v for k, v in layout["configById"].items() if k.startswith("Plot!")}
+    series = [p for v in plots.values() for p in v["paths"]]
+    assert series and all(p["enabled"] and p["timestampMethod"] for p in series)
+    assert plots["Plot!tip"]["xAxisPath"]["enabled"] and not plots["Plot!tip"]["isSynced"]
 
 
 def _free_port() -> int:

@@ -25,10 +25,21 @@ OUT = Path(__file__).resolve().parent.parent / "config" / "foxglove" / "hilctl-l
 CYCLE = "/hilctl/cycle"
 
 
-def _depth_series(field: str, label: str, color: str, style: str = "solid") -> L.PlotSeries:
+def _series(field: str, label: str, color: str, **more: Any) -> L.PlotSeries:
+    """A series of /hilctl/cycle by receive time, said to be on: Lichtblick (a fork of
+    Foxglove Studio 1.87) draws a series or an x axis only when its ``enabled`` is set, and
+    takes its time from ``timestampMethod``; Foxglove assumes both."""
     return L.PlotSeries(
-        value=f"{CYCLE}.{field}", x_value_path=f"{CYCLE}.depth_mm", label=label, color=color,
-        line_style=style,  # type: ignore[arg-type]
+        value=f"{CYCLE}.{field}", label=label, color=color, enabled=True,
+        timestamp_method="receiveTime", **more,
+    )  # fmt: skip
+
+
+def _depth_series(field: str, label: str, color: str, style: str = "solid") -> L.PlotSeries:
+    """Against depth: Foxglove's own x of the series; Lichtblick's is the panel's x axis,
+    and it draws every line solid (it has no ``lineStyle``)."""
+    return _series(
+        field, label, color, x_value_path=f"{CYCLE}.depth_mm", line_style=style,
     )  # fmt: skip
 
 
@@ -43,9 +54,10 @@ def panels() -> dict[str, Any]:
                 _depth_series("tip_planned_mm", "plan", "#7f7f7f", "dashed"),
             ],
             x_axis_val="custom",
-            x_axis_path=L.PlotXAxisPath(value=f"{CYCLE}.depth_mm"),
+            x_axis_path=L.PlotXAxisPath(value=f"{CYCLE}.depth_mm", enabled=True),
             x_axis_label="depth (mm)",
             y_axis_label="tip deflection (mm)",
+            is_synced=False,  # its x is depth, not the time the other plot shares
             show_legend=True,
         ),
     )
@@ -53,13 +65,9 @@ def panels() -> dict[str, Any]:
         title="Corrective force (Fig 15)",
         config=L.PlotConfig(
             paths=[
-                L.PlotSeries(
-                    value=f"{CYCLE}.f_star_n", label="F* (reverse model)", color="#ff7f0e"
-                ),
-                L.PlotSeries(
-                    value=f"{CYCLE}.force_reference_n", label="reference", color="#d62728"
-                ),
-                L.PlotSeries(value=f"{CYCLE}.force_measured_n", label="load cell", color="#9467bd"),
+                _series("f_star_n", "F* (reverse model)", "#ff7f0e"),
+                _series("force_reference_n", "reference", "#d62728"),
+                _series("force_measured_n", "load cell", "#9467bd"),
             ],
             x_axis_val="timestamp",
             y_axis_label="force (N)",
@@ -76,7 +84,14 @@ def panels() -> dict[str, Any]:
     events = L.StateTransitionsPanel(
         title="Loop state and faults",
         config=L.StateTransitionsConfig(
-            paths=[L.StateTransitionsSeries(value="/hilctl/events.event", label="event")],
+            paths=[
+                L.StateTransitionsSeries(
+                    value="/hilctl/events.event",
+                    label="event",
+                    enabled=True,
+                    timestamp_method="receiveTime",
+                )
+            ],
             show_points=True,
         ),
     )
