@@ -78,6 +78,19 @@ def panels() -> dict[str, Any]:
         title="Needle shape (mm)",
         config=L.ThreeDeeConfig(
             follow_tf="needle",
+            # From above, the whole needle in view: guide (x = 0) to tip at full depth
+            camera_state=L.ThreeDeeCameraState(
+                distance=150.0,
+                perspective=False,
+                phi=0.0,
+                theta_offset=0.0,
+                target=(0.0, 0.0, 0.0),
+                target_offset=(60.0, 0.0, 0.0),
+                target_orientation=(0.0, 0.0, 0.0, 1.0),
+                fovy=45.0,
+                near=0.5,
+                far=5000.0,
+            ),
             topics={"/needle/shape": L.BaseRendererSceneUpdateTopicSettings(visible=True)},
         ),
     )
