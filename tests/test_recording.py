@@ -439,3 +439,66 @@ def test_a_recording_that_fails_mid_run_stops_and_the_run_goes_on(
     assert out["state"] == "done" and out["depth_final_mm"] == pytest.approx(3.0)
     assert said["complete"] is False and "injected into add_cycles" in said["note"]
     assert calls["n"] == 3  # no batch handed over after the failure
+
+
+def test_each_can_frame_is_written_with_cantools_signals_or_none() -> None:
+    """The writer's CAN path on frames a session never sends: a payload shorter than its
+    message (no signals), one longer (its first 8 bytes kept and decoded), an ID
+    the DBC lacks (no name, no signals), and trailing zero bytes kept."""
+    from types import SimpleNamespace
+
+    from hilctl.io.can_protocol import Codec
+    from hilctl.recording.rings import Rings, Sizes
+    from hilctl.recording.writer import _drain, _Run
+
+    codec = Codec.load(strict=False)
+    good = codec.encode("StageStatus", {"State": 1, "DepthMm": 12.5, "SpeedMmS": 5.0})
+    db = cantools.database.load_string(codec.db.as_dbc_string(), database_format="dbc")
+    stage = db.get_message_by_name("StageStatus")
+    frames = [
+        good,
+        can.Message(arbitration_id=good.arbitration_id, data=good.data[:-1]),  # short
+        can.Message(arbitration_id=good.arbitration_id, data=bytes(good.data) + b"\x07\x09"),
+        can.Message(arbitration_id=0x7AB, data=b"\x01\x00\x00"),  # not in the DBC
+    ]
+    logged: list[dict[str, Any]] = []
+    sink = SimpleNamespace(
+        base=SimpleNamespace(log=lambda p, t, s: logged.append(json.loads(p))),
+        log=lambda message, log_time: None,  # the needle's shape (a SceneUpdate)
+    )
+    rings = Rings(Sizes(cycles=4, columns=12, can=8, fbg=1, fbg_values=18))
+    try:
+        rings.add_cycles([(0.001, 4, 0, 0)], frames, [], [], 1)
+        start = SimpleNamespace(t0_ns=0, fbg_shape=(3, 6), guide_to_tissue_mm=40.0)
+        channels = dict.fromkeys(TOPICS, sink)
+        writer = SimpleNamespace(flush=lambda: None)
+        _drain(_Run(start, rings, writer, channels, codec, None), None)  # type: ignore[arg-type]
+    finally:
+        rings.close()
+        rings.unlink()
+    whole, short, long, unknown = [m for m in logged if "direction" in m]
+    expected = stage.decode(bytes(good.data), decode_choices=False)
+    assert whole["signals"] == expected and whole["name"] == "StageStatus"
+    assert whole["data"] == list(good.data)
+    assert short["signals"] == {} and short["data"] == list(good.data[:-1])
+    assert stage.length == 8  # the longer payload is cut to 8 bytes, decoded as the whole
+    assert long["signals"] == expected and long["data"] == list(good.data)
+    assert unknown == {**unknown, "name": "", "signals": {}, "data": [1, 0, 0], "id": 0x7AB}
+
+
+def test_the_recorder_runs_only_on_a_core_no_one_else_wants() -> None:
+    """SCHED_IDLE, whatever its owner's policy: a run sharing a core with it loses next to
+    nothing (under nice 10 it lost ~10 % of that core), and a SCHED_FIFO daemon's recorder
+    can never hold up the loop."""
+    from hilctl.recording import RecorderProcess
+
+    proc = RecorderProcess()
+    try:
+        deadline = time.monotonic() + 20.0
+        policy = os.sched_getscheduler(proc.proc.pid)
+        while policy != os.SCHED_IDLE and time.monotonic() < deadline:
+            time.sleep(0.05)
+            policy = os.sched_getscheduler(proc.proc.pid)
+        assert policy == os.SCHED_IDLE
+    finally:
+        proc.close()

@@ -18,6 +18,7 @@ import os
 import sys
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -63,8 +64,8 @@ class _Run:
     flushed_at: float = 0.0
     path_z: list[float] = field(default_factory=list)
     path_u: list[float] = field(default_factory=list)
-    #: Per CAN ID: its DBC name, length and compiled unpack (looked up once).
-    decoders: dict[int, tuple[str, int, Any]] = field(default_factory=dict)
+    #: Per CAN ID: its DBC name, length, byte mask and compiled unpack (:func:`_decoder`).
+    decoders: dict[int, tuple[str, int, int, Any]] = field(default_factory=dict)
 
 
 class Live:
@@ -214,6 +215,14 @@ def _log(run: _Run, view: Live | None, topic: str, t_s: float, payload: Any) -> 
         view.offer(topic, t_s, payload, log_time)
 
 
+def _logger(run: _Run, topic: str) -> Callable[[bytes, int, None], None]:
+    """The channel's own log, ``log(json_bytes, log_time, None)``: foxglove-sdk's
+    ``Channel.log`` less its wrapper, which asks the channel's encoding and the message's
+    type at every call (~0.3 of a 0.7 µs call, ~100 000 calls an 80 mm run)."""
+    log: Callable[[bytes, int, None], None] = run.channels[topic].base.log
+    return log
+
+
 def _drain(run: _Run, view: Live | None) -> None:
     """Everything published since the last call, each column in order. (orjson writes a
     NaN as null, which is what the topics' JSON says of a value the run does not have.)"""
@@ -222,11 +231,11 @@ def _drain(run: _Run, view: Live | None) -> None:
 
     t0_ns, dumps = run.start.t0_ns, orjson.dumps
     n = rings.count(CYCLES)
-    log = run.channels[topics.CYCLE].log
+    log = _logger(run, topics.CYCLE)
     for row in rings.cycles[done.cycles : n].tolist():
         t_s = row[0]
         payload = dumps(dict(zip(COLUMNS, row, strict=True)))
-        log(payload, log_time=t0_ns + int(t_s * 1e9))
+        log(payload, t0_ns + int(t_s * 1e9), None)
         if view is not None:
             view.offer(topics.CYCLE, t_s, payload, t0_ns + int(t_s * 1e9))
         if row[2] == row[2]:  # a tip estimate (not NaN): the cut path grows, the shape is drawn
@@ -236,20 +245,29 @@ def _drain(run: _Run, view: Live | None) -> None:
                 _log(run, view, topics.SHAPE, t_s, _shape(run, t_s))  # every 50 ms: as is
     done.cycles = n
 
-    can_records, block = rings.read(done)
-    log = run.channels[topics.CAN_FRAMES].log
-    for t_s, frame_id, padded, length, tx in can_records.tolist():
-        data = padded.ljust(8, b"\0")[:length]  # numpy's S8 drops trailing zero bytes
-        name, signals = _decoded(run, frame_id, data)
+    can, block = rings.read(done)
+    log = _logger(run, topics.CAN_FRAMES)
+    # The payloads as 8 bytes each (numpy's S8 drops trailing zero bytes: read as bytes they
+    # are padded again) and as the little-endian word the DBC's layout unpacks.
+    payload8 = np.ascontiguousarray(can["data"]).view(np.uint8).reshape(-1, 8)
+    words = payload8.view("<u8").ravel().tolist()
+    decoders = run.decoders
+    for t_s, frame_id, data, word, length, tx in zip(
+        can["t"].tolist(), can["id"].tolist(), payload8.tolist(), words,
+        can["len"].tolist(), can["tx"].tolist(), strict=True,
+    ):  # fmt: skip
+        known = decoders.get(frame_id) or _decoder(run, frame_id)
+        name, need, mask, unpack = known
+        signals = unpack(word & mask) if unpack is not None and length >= need else {}
         payload = dumps(
-            {"t_s": t_s, "id": frame_id, "data": list(data), "direction": "tx" if tx else "rx",
+            {"t_s": t_s, "id": frame_id, "data": data[:length], "direction": "tx" if tx else "rx",
              "name": name, "signals": signals}
         )  # fmt: skip
-        log(payload, log_time=t0_ns + int(t_s * 1e9))
+        log(payload, t0_ns + int(t_s * 1e9), None)
         if view is not None:
             view.offer(topics.CAN_FRAMES, t_s, payload, t0_ns + int(t_s * 1e9))
 
-    log = run.channels[topics.FBG_FRAMES].log
+    log = _logger(run, topics.FBG_FRAMES)
     fibres, gratings = run.start.fbg_shape
     wavelengths = block["wl"].reshape(len(block), fibres * gratings)
     for (t_s, seq, stamp), wl in zip(
@@ -260,7 +278,7 @@ def _drain(run: _Run, view: Live | None) -> None:
              "gratings": gratings, "wavelengths_nm": wl},
             option=orjson.OPT_SERIALIZE_NUMPY,
         )  # fmt: skip
-        log(payload, log_time=t0_ns + int(t_s * 1e9))
+        log(payload, t0_ns + int(t_s * 1e9), None)
         if view is not None:
             view.offer(topics.FBG_FRAMES, t_s, payload, t0_ns + int(t_s * 1e9))
     now = time.monotonic()
@@ -269,22 +287,18 @@ def _drain(run: _Run, view: Live | None) -> None:
         run.flushed_at = now
 
 
-def _decoded(run: _Run, frame_id: int, data: bytes) -> tuple[str, dict[str, Any]]:
-    """The frame's DBC name ("" if none) and its signals by the DBC (its layout, cantools'
-    values; none if the DBC has no such frame or it is too short)."""
-    known = run.decoders.get(frame_id)
-    if known is None:
-        entry = run.codec._by_id.get(frame_id)
-        known = run.decoders[frame_id] = (
-            ("", 0, None)
-            if entry is None
-            else (entry.message.name, entry.length, entry.packer.unpack)
-        )
-    name, length, unpack = known
-    if unpack is None or len(data) < length:
-        return name, {}
-    signals: dict[str, Any] = unpack(int.from_bytes(data[:length], "little"))
-    return name, signals
+def _decoder(run: _Run, frame_id: int) -> tuple[str, int, int, Any]:
+    """A CAN ID's DBC name ("" if none), its length, the mask of its bytes in the payload
+    word and its compiled unpack of them (cantools' values; None if the DBC has no such
+    frame), looked up once. A frame shorter than its length has no signals."""
+    entry = run.codec._by_id.get(frame_id)
+    known: tuple[str, int, int, Any] = (
+        ("", 0, 0, None)
+        if entry is None
+        else (entry.message.name, entry.length, (1 << 8 * entry.length) - 1, entry.packer.unpack)
+    )
+    run.decoders[frame_id] = known
+    return known
 
 
 def _grow_path(run: _Run, depth_mm: float, tip_mm: float) -> None:
@@ -326,11 +340,12 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the owner stops it, through the pipe
     # Never a real-time process, whatever its owner is (a SCHED_FIFO parent's child
-    # inherits it, and would starve the loop and the end effector while it encodes).
+    # inherits it, and would starve the loop and the end effector while it encodes), and
+    # below every other: SCHED_IDLE runs only on a core no one else wants (nice 10 still
+    # took ~10 % of a core it shared with the run). Its columns hold the whole run, so a
+    # recorder that waits loses nothing; the live view waits with it.
     with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    with contextlib.suppress(OSError):
-        os.nice(10)
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     np.seterr(all="ignore")
     conn = Connection(int(args[0]))
     live = json.loads(args[1]) if len(args) > 1 else None
