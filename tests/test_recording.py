@@ -502,3 +502,24 @@ def test_the_recorder_runs_only_on_a_core_no_one_else_wants() -> None:
         assert policy == os.SCHED_IDLE
     finally:
         proc.close()
+
+
+def test_the_recording_bench_reports_its_cost_three_ways() -> None:
+    """``hilctl bench lockstep --recording`` on short insertions: the cost from the medians,
+    from each seed's pair, and from the run's own CPU time, all finite (a figure, not a
+    verdict: speed is not asserted in tests)."""
+    from hilctl.config import HilctlConfig
+    from hilctl.devtools.bench import bench_lockstep
+    from hilctl.experiments.simulate import with_overrides
+
+    cfg = with_overrides(
+        HilctlConfig(),
+        insertion={"depth_mm": 4.0},
+        seeds={"depths_mm": [2.0, 4.0]},
+        plan={"force_stop_depth_mm": 3.0},
+    )
+    out = bench_lockstep(cfg, runs=2, recording=True)
+    assert len(out["recorded_wall_s_runs"]) == len(out["wall_s_runs"]) == 2
+    for key in ("recording_cost_pct", "recording_cost_pct_paired_median", "recording_cost_cpu_pct"):
+        assert np.isfinite(out[key]), key
+    assert out["recorded_cpu_s_median"] > 0

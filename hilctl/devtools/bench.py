@@ -134,7 +134,9 @@ def bench_lockstep(
 
     ``recording``: each seed also run recorded to a ``run.mcap`` (:mod:`hilctl.recording`:
     the loop's rows, every CAN and FBG frame), the two alternating, so that both see the
-    same hour of this machine; ``recording_cost_pct`` is the difference of the medians."""
+    same hour of this machine; ``recording_cost_pct`` is the difference of the medians,
+    ``recording_cost_pct_paired_median`` the median of each seed's pair, and
+    ``recording_cost_cpu_pct`` the difference in the run process's CPU time."""
     import tempfile
     from pathlib import Path
 
@@ -142,7 +144,7 @@ def bench_lockstep(
 
     plan = nominal_plan(cfg)
     simulate(cfg, controller, seed=0, plan=plan)  # JIT caches, imports
-    walls, cpus, recorded, cycles = [], [], [], 0
+    walls, cpus, recorded, recorded_cpus, cycles = [], [], [], [], 0
     with tempfile.TemporaryDirectory() as tmp:
         if recording:
             _recorded_run(cfg, controller, 0, plan, Path(tmp) / "warm-up")
@@ -153,7 +155,9 @@ def bench_lockstep(
             walls.append(float(out["wall_s"]))
             cycles = int(out["cycles"])
             if recording:
+                c0 = time.process_time()
                 recorded.append(_recorded_run(cfg, controller, seed, plan, Path(tmp) / f"r{seed}"))
+                recorded_cpus.append(time.process_time() - c0)
         if recording:
             from hilctl.recording import recorder
 
@@ -176,6 +180,14 @@ def bench_lockstep(
         out["recorded_wall_s_median"] = r
         out["recorded_wall_s_runs"] = [round(x, 3) for x in recorded]
         out["recording_cost_pct"] = 100.0 * (r - out["wall_s_median"]) / out["wall_s_median"]
+        # The same in the run's own CPU time, which a host's stall (time stolen from this
+        # VM, another process on the core) moves less than the wall time; the recorder
+        # process's own CPU is not in it.
+        paired = [100.0 * (b / a - 1.0) for a, b in zip(walls, recorded, strict=True)]
+        out["recording_cost_pct_paired_median"] = float(np.median(paired))
+        c = float(np.median(recorded_cpus))
+        out["recorded_cpu_s_median"] = c
+        out["recording_cost_cpu_pct"] = 100.0 * (c - out["cpu_s_median"]) / out["cpu_s_median"]
     return out
 
 
