@@ -51,7 +51,11 @@ def _run_with_pause(
     from hilctl.io.bus import make_bus
     from hilctl.io.demodulators import make_demodulator
 
+    # The end effector's watchdog is not what these tests try (tests/test_faults.py does, at
+    # its default): at 20 ms, a 12 ms pause left 8 ms for this VM's own stalls, which are
+    # up to several ms at any time, and one stopped the run in CI (COMM_TIMEOUT).
     cfg = _bench_config(short_cfg, 3.0)
+    cfg = cfg.model_copy(update={"end_effector": {**cfg.end_effector, "watchdog_ms": 60.0}})
     events: list[tuple[str, dict[str, Any]]] = []
     calls = {"n": 0}
     with FirmwareSim(cfg, "realtime") as sim:
@@ -83,8 +87,8 @@ def _run_with_pause(
 @pytest.mark.slow
 def test_a_pause_within_the_budget_is_an_overrun_not_a_stop(short_cfg: HilctlConfig) -> None:
     """Both processes paused 12 ms (a stall of the host): more than the 10 cycles that used to
-    stop the run, less than the 20 ms budget and the drive's 20 ms watchdog. The run goes on
-    to its end, the lapse counted and warned about."""
+    stop the run, less than the 20 ms budget. The run goes on to its end, the lapse counted
+    and warned about."""
     out, events = _run_with_pause(short_cfg, 0.012, loop_too=True)
     assert out["state"] == "done", out["stop_reason"]
     assert out["overruns"] >= 1 and out["late_ticks"] >= 10, out
@@ -106,6 +110,6 @@ def test_a_silence_beyond_the_budget_stops_safely(short_cfg: HilctlConfig) -> No
 @pytest.mark.slow
 def test_an_end_effector_silent_within_the_budget_is_no_stop(short_cfg: HilctlConfig) -> None:
     """The end effector silent for 12 ms while the loop runs on time: more than the 10
-    cycles that used to stop the run, less than the 20 ms budget and the watchdogs."""
+    cycles that used to stop the run, less than the 20 ms budget."""
     out, _ = _run_with_pause(short_cfg, 0.012, loop_too=False)
     assert out["state"] == "done", out["stop_reason"]

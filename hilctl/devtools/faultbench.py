@@ -241,7 +241,14 @@ def run_controller_kill(work_dir: str | Path, observe_s: float = 1.5) -> dict[st
                     and drive[-1]["State"] == 1
                 )
 
-            _wait(under_force, 30.0, "the insertion under force")
+            try:
+                _wait(under_force, 30.0, "the insertion under force")
+            except RuntimeError as err:  # say what the end effector said last: a fault
+                # latched before the kill (this VM stalled past a watchdog) is no result
+                said = [s for _, n, s in seen if n == "DriveStatus"][-1:]
+                said += [s for _, n, s in seen if n == "StageStatus"][-1:]
+                last = {k: v for s in said for k, v in s.items() if k != "Crc"}
+                raise RuntimeError(f"{err}; the end effector's last status: {last}") from None
             os.kill(daemon.pid, signal.SIGKILL)
             killed_at = time.monotonic()
             daemon.wait(timeout=10)
