@@ -494,12 +494,11 @@ def test_the_recorder_runs_only_on_a_core_no_one_else_wants() -> None:
 
     proc = RecorderProcess()
     try:
-        deadline = time.monotonic() + 20.0
-        policy = os.sched_getscheduler(proc.proc.pid)
-        while policy != os.SCHED_IDLE and time.monotonic() < deadline:
-            time.sleep(0.05)
-            policy = os.sched_getscheduler(proc.proc.pid)
-        assert policy == os.SCHED_IDLE
+        # At once: its start (imports, ~1 s) already runs below everything, not only once
+        # its own main() has said so (a SCHED_FIFO owner's child would inherit SCHED_FIFO).
+        assert os.sched_getscheduler(proc.proc.pid) == os.SCHED_IDLE
+        time.sleep(2.0)  # its main() sets the policy again: it stays
+        assert proc.alive and os.sched_getscheduler(proc.proc.pid) == os.SCHED_IDLE
     finally:
         proc.close()
 

@@ -19,8 +19,10 @@ recording says so in the run's meta.json (``recording`` key).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing.util
+import os
 import socket
 import subprocess
 import sys
@@ -56,6 +58,12 @@ class RecorderProcess:
         if live:
             cmd.append(json.dumps(live))
         self.proc = subprocess.Popen(cmd, pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL)
+        # SCHED_IDLE from its first instruction on, not from when its own main() says so: a
+        # SCHED_FIFO daemon's child inherits SCHED_FIFO, and its imports (numpy, cantools,
+        # foxglove: ~1 s here) would hold a core from firmware_sim and the end effector's
+        # 20 ms watchdog (a run stopped at 0.1 mm in CI, 2026-12-17).
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(self.proc.pid, os.SCHED_IDLE, os.sched_param(0))
         theirs.close()
         # Our end never blocks: a recorder that stops reading makes a send fail (the run is
         # told, and goes on), it cannot hold up the loop that sends an event.
