@@ -278,13 +278,17 @@ def test_sigterm_mid_insertion_stops_safely_and_keeps_the_recording(lab: dict) -
     reply = request(lab["sock"], {"cmd": "submit", "session": str(_session(lab["tmp"], cfg))})
     assert reply["ok"], reply
     run = Path(reply["dir"]) / "rl-apid-01"
-    end = time.monotonic() + 30
-    while time.monotonic() < end:
+    end = time.monotonic() + 60
+    while time.monotonic() < end:  # well into the insertion: 1 500 cycles, not a time (the
+        # fresh needle track and the warm-up before the first cycle vary with this VM)
         s = request(lab["sock"], {"cmd": "status"})
-        if s["state"] == "running" and run.exists() and s["run"]:
+        if (
+            s["state"] == "running"
+            and run.exists()
+            and (s["run_now"] or {}).get("cycles", 0) > 1500
+        ):
             break
-        time.sleep(0.1)
-    time.sleep(2.0)  # well into the insertion
+        time.sleep(0.05)
     t_kill = time.monotonic()
     daemon.send_signal(signal.SIGTERM)
     rc, _, err = _stop(daemon)
