@@ -4,6 +4,7 @@ client, the loopback-only rule, the shipped layout, and ``session status --follo
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import pty
@@ -226,7 +227,20 @@ def test_session_status_follow_is_a_live_panel_and_ctrl_c_ends_it(tmp_path: Path
                       "last fault", "live view", "ws://127.0.0.1:"):  # fmt: skip
             assert label in text, text[-2000:]
         os.write(fd, b"\x03")  # Ctrl-C, through the terminal
-        _, status = os.waitpid(pid, 0)
+        # ...which, like a terminal, goes on showing what the panel writes until it ends: a
+        # pty nobody reads fills, and the panel's writer blocks (a hang of this test on
+        # 2026-12-17, the panel stuck in its last write).
+        status, end = None, time.monotonic() + 30
+        while status is None and time.monotonic() < end:
+            if select.select([fd], [], [], 0.2)[0]:
+                with contextlib.suppress(OSError):
+                    os.read(fd, 65536)
+            done, code = os.waitpid(pid, os.WNOHANG)
+            status = code if done else None
+        if status is None:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+        assert status is not None, "Ctrl-C did not end session status --follow in 30 s"
         assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, status
         os.close(fd)
     finally:
