@@ -95,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
             "resets": node.stats.resets,
             "max_tick_late_ms": node.stats.max_tick_late_s * 1e3,
             "ticks_late_5": node.stats.ticks_late_5,
+            "watchdog_trip_silence_ms": node.stats.trip_silence_ms,
+            "watchdog_trip_own_stall_ms": node.stats.trip_own_stall_ms,
             "enabled": node.enabled,
             "disabled_at_monotonic": node.stats.disabled_at_monotonic,
             "faults": int(node.faults),

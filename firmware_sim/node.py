@@ -55,6 +55,12 @@ class NodeStats:
     fault_resets: int = 0
     max_tick_late_s: float = 0.0  # real time: the worst lateness of a tick
     ticks_late_5: int = 0  # real time: ticks more than 5 periods late
+    #: Real time, at the first COMM_TIMEOUT: how long (wall clock, ms) no valid DriveCommand
+    #: had come, and the longest this node itself was held up (its worst tick lateness, ms)
+    #: in that silence. This node sends no FBG frame while it is held up, so that no
+    #: controller could answer then: the silence less the stall is the controller's own.
+    trip_silence_ms: float | None = None
+    trip_own_stall_ms: float | None = None
     #: CLOCK_MONOTONIC (system-wide) when an enabled drive was last disabled (by command or
     #: by a fault).
     disabled_at_monotonic: float | None = None
@@ -92,6 +98,11 @@ class SimNode:
         self.faults = DriveFault(0)
         self.commanded_mm = 0.0
         self._since_command = 0
+        # Real time (run_realtime): when the last valid DriveCommand came, this tick's
+        # lateness and the worst since that command (s), for the watchdog trip's evidence.
+        self._command_at: float | None = None
+        self._tick_late_s = 0.0
+        self._late_since_command_s = 0.0
         self._closed = False
         self._seed_depths = list(seed_depths_mm)
         self._all_seed_depths = tuple(seed_depths_mm)
@@ -125,6 +136,9 @@ class SimNode:
                 self.latency.answered(int(s["FrameTick"]))
             self.stats.commands += 1
             self._since_command = 0
+            if not self.lockstep:
+                self._command_at = time.monotonic()
+                self._late_since_command_s = 0.0
             if not s["Enable"]:
                 if self.enabled:
                     self.stats.disabled_at_monotonic = time.monotonic()
@@ -182,9 +196,13 @@ class SimNode:
         p = self.plant
         self.stats.ticks += 1
         self._since_command += 1
+        self._late_since_command_s = max(self._late_since_command_s, self._tick_late_s)
         moving = self.enabled or (p.stage_enabled and p.depth_mm < p.target_depth_mm)
         if moving and self._since_command > self.watchdog_ticks:
             self.stats.watchdog_trips += 1
+            if self._command_at is not None and self.stats.trip_silence_ms is None:
+                self.stats.trip_silence_ms = (time.monotonic() - self._command_at) * 1e3
+                self.stats.trip_own_stall_ms = self._late_since_command_s * 1e3
             self._fault(DriveFault.COMM_TIMEOUT)
         if self._since_heartbeat is not None:
             self._since_heartbeat += 1
@@ -285,6 +303,7 @@ class SimNode:
                 self.stats.max_tick_late_s = max(self.stats.max_tick_late_s, late)
                 if late > 5 * period:
                     self.stats.ticks_late_5 += 1
+                self._tick_late_s = late
                 self.tick()
                 due += period
 

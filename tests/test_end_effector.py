@@ -150,3 +150,94 @@ def test_a_latched_end_effector_reports_it(rig: _Rig) -> None:
             got[decoded[0]] = decoded[1]
     assert got["DriveStatus"]["State"] == 2 and got["DriveStatus"]["Faults"] & DriveFault.ESTOP
     assert got["StageStatus"]["State"] == 3
+
+
+class _HeldUpClock:
+    """The node's clock in real time (run_realtime), under the test's hand: a wait on the
+    bus takes its timeout, a tick 50 µs, and ``stall_s`` holds the node up once."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+        self.stall_s = 0.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+
+def _real_time_run(
+    monkeypatch: pytest.MonkeyPatch, answered_ticks: int, stall_ms: float, answer_after: bool
+) -> SimNode:
+    """A real-time node that hilctl answers at every tick up to ``answered_ticks``; then the
+    node is held up for ``stall_ms`` (as a host's stall holds firmware_sim, which sends no
+    frame meanwhile), and hilctl answers on (``answer_after``) only from 5 ticks after the
+    hold-up's catch-up, or never."""
+    import firmware_sim.node as node_module
+
+    clock = _HeldUpClock()
+    monkeypatch.setattr(node_module, "time", clock)
+    hilctl_bus, sim_bus = lockstep_pair()
+    codec = Codec.load()
+    params, layout = plant_params(CFG), CFG.fbg.layout()
+    node = SimNode(
+        sim_bus, EndEffectorPlant(params, layout, seed=1), lambda frame: None,
+        watchdog_ms=WATCHDOG_MS, lockstep=False,
+    )  # fmt: skip
+    recv = sim_bus.recv
+
+    def waited_recv(timeout: float | None = None) -> object:
+        clock.now += timeout or 0.0
+        return recv(0.0)
+
+    sim_bus.recv = waited_recv  # type: ignore[method-assign]
+    hilctl_bus.send(codec.encode("StageCommand", {"Enable": 1, "Reset": 0, "SpeedMmS": 5.0,
+                                                  "TargetDepthMm": 80.0}))  # fmt: skip
+    stalled_at: list[int] = []
+
+    def stop() -> bool:
+        ticks = node.stats.ticks
+        if ticks == answered_ticks and not stalled_at:
+            clock.now += stall_ms / 1000.0
+            stalled_at.append(ticks)
+        caught_up = stalled_at and ticks >= answered_ticks + stall_ms + 5
+        if ticks < answered_ticks or (answer_after and caught_up):
+            hilctl_bus.send(codec.encode("DriveCommand", {"Enable": 1, "SetpointMm": 0.5}))
+        clock.now += 50e-6
+        return ticks > answered_ticks + 200 or bool(node.faults)
+
+    try:
+        node.run_realtime(stop, tick_hz=1000.0)
+    finally:
+        node.close()
+        hilctl_bus.shutdown()
+    return node
+
+
+def test_a_watchdog_trip_says_how_long_the_node_itself_was_held_up(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Issue 15: a stopped run's evidence. A hold-up of the node longer than its watchdog
+    trips it though hilctl would have answered the first frame after it: the trip says
+    the silence was nearly all the node's own."""
+    node = _real_time_run(monkeypatch, answered_ticks=100, stall_ms=25.0, answer_after=True)
+    assert node.faults & DriveFault.COMM_TIMEOUT and node.stats.watchdog_trips == 1
+    # (a tick's lateness: the hold-up less the wait it began in, under a period)
+    assert node.stats.trip_own_stall_ms == pytest.approx(25.0, abs=1.0)
+    assert node.stats.trip_silence_ms == pytest.approx(25.0, abs=1.5)
+
+
+def test_a_watchdog_trip_by_a_silent_controller_shows_no_stall_of_the_node(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    node = _real_time_run(monkeypatch, answered_ticks=100, stall_ms=0.0, answer_after=False)
+    assert node.faults & DriveFault.COMM_TIMEOUT and node.stats.watchdog_trips == 1
+    assert node.stats.trip_own_stall_ms == pytest.approx(0.0, abs=0.2)
+    # the 20 ms watchdog, within a tick, all of it the controller's silence
+    assert node.stats.trip_silence_ms == pytest.approx(WATCHDOG_MS, abs=1.5)
+
+
+def test_a_hold_up_shorter_than_the_watchdog_with_an_answer_after_it_does_not_trip(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    node = _real_time_run(monkeypatch, answered_ticks=100, stall_ms=10.0, answer_after=True)
+    assert not node.faults and node.stats.trip_silence_ms is None
+    assert node.stats.max_tick_late_s == pytest.approx(0.010, abs=1e-3)

@@ -155,6 +155,10 @@ def _run(
         "daemon_cpu_share": round(cpu / max(t1 - t0, 1e-9), 3),
         "fwsim_tick_late_ms_max": sim.report.get("max_tick_late_ms"),
         "fwsim_watchdog_trips": sim.report.get("watchdog_trips"),
+        # At its first trip (None if none): the wall-clock silence of DriveCommands, and
+        # firmware_sim's own longest hold-up in it (when it sent no frame to answer).
+        "fwsim_watchdog_trip_silence_ms": sim.report.get("watchdog_trip_silence_ms"),
+        "fwsim_watchdog_trip_own_stall_ms": sim.report.get("watchdog_trip_own_stall_ms"),
     }
     if null:
         out["host_stall_ms_max"] = result["host_stall_ms_max"]
