@@ -517,8 +517,53 @@ def test_the_recording_bench_reports_its_cost_three_ways() -> None:
         seeds={"depths_mm": [2.0, 4.0]},
         plan={"force_stop_depth_mm": 3.0},
     )
-    out = bench_lockstep(cfg, runs=2, recording=True)
-    assert len(out["recorded_wall_s_runs"]) == len(out["wall_s_runs"]) == 2
+    out = bench_lockstep(cfg, runs=3, recording=True)
+    assert len(out["recorded_wall_s_runs"]) == len(out["wall_s_runs"]) == 3
     for key in ("recording_cost_pct", "recording_cost_pct_paired_median", "recording_cost_cpu_pct"):
         assert np.isfinite(out[key]), key
     assert out["recorded_cpu_s_median"] > 0
+    paired = out["recording_cost_pct_paired_runs"]
+    assert out["recording_cost_pct_paired_median"] == pytest.approx(np.median(paired), abs=0.06)
+    lo, hi = out["recording_cost_pct_paired_ci90"]
+    median = out["recording_cost_pct_paired_median"]
+    assert min(paired) - 0.05 <= lo <= median <= hi <= max(paired) + 0.05  # (runs: 0.1 %)
+    assert out["recording_finish_s_median"] >= 0.0
+
+
+def test_a_recorder_synced_has_finished_the_file_of_every_run_that_ended(tmp_path: Path) -> None:
+    """``RecorderProcess.sync``: once it answers, the file of a run that ended before it
+    is whole (its summary and footer written: the mcap reader's non-streaming path reads
+    it), whatever the recorder had left to write when the run ended."""
+    from hilctl.config import HilctlConfig
+    from hilctl.experiments.simulate import nominal_plan, simulate, with_overrides
+    from hilctl.recording import RecorderProcess, Recording
+
+    cfg = with_overrides(
+        HilctlConfig(),
+        insertion={"depth_mm": 4.0},
+        seeds={"depths_mm": [2.0, 4.0]},
+        plan={"force_stop_depth_mm": 3.0},
+    )
+    plan = nominal_plan(cfg)
+    process = RecorderProcess()
+    try:
+        rec = Recording.start(process, tmp_path, cfg, plan, {"seed": "1"})
+        assert process.sync(), process.error  # the file is open
+        # Held still through the run: when it ended, the recorder had all of it to write.
+        os.kill(process.proc.pid, signal.SIGSTOP)
+        try:
+            keep: dict[str, Any] = {"attach": rec.attach}
+            out = simulate(cfg, "rl-apid", seed=1, plan=plan, can_trace=rec, keep=keep)
+            rec.close()
+        finally:
+            os.kill(process.proc.pid, signal.SIGCONT)
+        assert process.sync(), process.error
+        with (tmp_path / "run.mcap").open("rb") as f:
+            summary = make_reader(f).get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.channel_message_counts  # every channel's count is written
+        cycle_id = next(i for i, c in summary.channels.items() if c.topic == topics.CYCLE)
+        assert summary.statistics.channel_message_counts[cycle_id] == out["cycles"]
+    finally:
+        process.close()
+    assert not process.sync(timeout_s=1.0) and "recorder" in process.error

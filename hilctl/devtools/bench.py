@@ -10,6 +10,7 @@ import numpy as np
 from hilctl.config import HilctlConfig
 from hilctl.core.needle import ForceProfile, RitzModel, insert
 from hilctl.core.reverse import RemovalRules, ReverseModel
+from hilctl.errors import HilctlError
 
 #: Solves discarded before timing (JIT, caches, branch predictors).
 WARMUP_SOLVES = 2000
@@ -135,8 +136,13 @@ def bench_lockstep(
     ``recording``: each seed also run recorded to a ``run.mcap`` (:mod:`hilctl.recording`:
     the loop's rows, every CAN and FBG frame), the two alternating, so that both see the
     same hour of this machine; ``recording_cost_pct`` is the difference of the medians,
-    ``recording_cost_pct_paired_median`` the median of each seed's pair, and
-    ``recording_cost_cpu_pct`` the difference in the run process's CPU time."""
+    ``recording_cost_pct_paired_median`` the median of each seed's pair (with a bootstrap
+    90 % interval, ``recording_cost_pct_paired_ci90``), and ``recording_cost_cpu_pct`` the
+    difference in the run process's CPU time. The pairs run in turn unrecorded first and
+    recorded first (the order costs nothing on average), and each recorded run's file is
+    finished before the next run starts (the recorder's work after a run would otherwise
+    slow the next one): ``recording_finish_s_median`` is how long after its run a file was
+    finished."""
     import tempfile
     from pathlib import Path
 
@@ -144,20 +150,25 @@ def bench_lockstep(
 
     plan = nominal_plan(cfg)
     simulate(cfg, controller, seed=0, plan=plan)  # JIT caches, imports
-    walls, cpus, recorded, recorded_cpus, cycles = [], [], [], [], 0
+    walls, cpus, recorded, recorded_cpus, finish, cycles = [], [], [], [], [], 0
     with tempfile.TemporaryDirectory() as tmp:
         if recording:
             _recorded_run(cfg, controller, 0, plan, Path(tmp) / "warm-up")
         for seed in range(runs):
-            c0 = time.process_time()
-            out = simulate(cfg, controller, seed=seed, plan=plan)
-            cpus.append(time.process_time() - c0)
-            walls.append(float(out["wall_s"]))
-            cycles = int(out["cycles"])
-            if recording:
+            for recorded_now in (False, True) if seed % 2 == 0 else (True, False):
+                if recorded_now and not recording:
+                    continue
                 c0 = time.process_time()
-                recorded.append(_recorded_run(cfg, controller, seed, plan, Path(tmp) / f"r{seed}"))
-                recorded_cpus.append(time.process_time() - c0)
+                if recorded_now:
+                    wall, lag = _recorded_run(cfg, controller, seed, plan, Path(tmp) / f"r{seed}")
+                    recorded.append(wall)
+                    finish.append(lag)
+                    recorded_cpus.append(time.process_time() - c0)
+                    continue
+                out = simulate(cfg, controller, seed=seed, plan=plan)
+                cpus.append(time.process_time() - c0)
+                walls.append(float(out["wall_s"]))
+                cycles = int(out["cycles"])
         if recording:
             from hilctl.recording import recorder
 
@@ -183,17 +194,31 @@ def bench_lockstep(
         # The same in the run's own CPU time, which a host's stall (time stolen from this
         # VM, another process on the core) moves less than the wall time; the recorder
         # process's own CPU is not in it.
-        paired = [100.0 * (b / a - 1.0) for a, b in zip(walls, recorded, strict=True)]
+        paired = np.array([100.0 * (b / a - 1.0) for a, b in zip(walls, recorded, strict=True)])
         out["recording_cost_pct_paired_median"] = float(np.median(paired))
+        out["recording_cost_pct_paired_runs"] = [round(float(x), 1) for x in paired]
+        out["recording_cost_pct_paired_ci90"] = _median_ci90(paired)
+        out["recording_finish_s_median"] = float(np.median(finish))
         c = float(np.median(recorded_cpus))
         out["recorded_cpu_s_median"] = c
         out["recording_cost_cpu_pct"] = 100.0 * (c - out["cpu_s_median"]) / out["cpu_s_median"]
     return out
 
 
-def _recorded_run(cfg: HilctlConfig, controller: str, seed: int, plan: Any, run_dir: Any) -> float:
+def _median_ci90(values: np.ndarray, resamples: int = 2000) -> list[float]:
+    """A bootstrap 90 % interval of the median of ``values`` (percentiles of the medians of
+    resamples; a fixed seed, so that the same figures give the same interval)."""
+    rng = np.random.default_rng(0)
+    medians = np.median(rng.choice(values, (resamples, len(values))), axis=1)
+    return [round(float(q), 2) for q in np.percentile(medians, [5.0, 95.0])]
+
+
+def _recorded_run(
+    cfg: HilctlConfig, controller: str, seed: int, plan: Any, run_dir: Any
+) -> tuple[float, float]:
     """One insertion recorded as a session records it (its CAN trace to the recording only:
-    the ASC file is not what is measured); its wall time."""
+    the ASC file is not what is measured); its wall time, and how long after the run its
+    file was finished (waited for here)."""
     from hilctl.experiments.simulate import simulate
     from hilctl.recording import Recording, recorder
 
@@ -201,5 +226,8 @@ def _recorded_run(cfg: HilctlConfig, controller: str, seed: int, plan: Any, run_
     rec = Recording.start(recorder(), run_dir, cfg, plan, {"seed": str(seed)})
     keep: dict[str, Any] = {"attach": rec.attach}
     out = simulate(cfg, controller, seed=seed, plan=plan, can_trace=rec, keep=keep)
+    t_end = time.perf_counter()
     rec.close()
-    return float(out["wall_s"])
+    if not rec.process.sync():
+        raise HilctlError(f"bench: the recording of seed {seed}: {rec.process.error}")
+    return float(out["wall_s"]), time.perf_counter() - t_end

@@ -85,7 +85,11 @@ class RecorderProcess:
                 return reply
         except (EOFError, OSError):
             pass
-        self.error = "the recorder process is gone"
+        self.error = (
+            f"the recorder process did not answer within {timeout_s:g} s"
+            if self.alive
+            else "the recorder process is gone"
+        )
         return None
 
     @property
@@ -100,6 +104,14 @@ class RecorderProcess:
         except (OSError, ValueError) as err:
             self.error = f"the recorder process takes no more messages ({err})"
             return False
+
+    def sync(self, timeout_s: float = 30.0) -> bool:
+        """Wait until it has carried out every order sent so far (every run that has
+        ended has its file finished); False if it is gone or did not answer in time."""
+        if not self.send(("sync",)):
+            return False
+        reply = self._reply(timeout_s)
+        return reply is not None and reply[0] == "synced"
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Let it finish every open file, then end it. Idempotent."""

@@ -4,10 +4,12 @@ writes them into the run's ``run.mcap`` through foxglove-sdk, and, when the daem
 
 It runs apart from the control loop (its own process, so its JSON encoding never holds the
 loop's GIL) and takes its orders on a pipe: ``("start", RunStart)``, ``("event", run, t_s,
-name, fields)``, ``("end", run)``, ``("stop",)``. When the pipe closes (its owner is gone,
-even by SIGKILL) it writes what the columns still hold, closes every file and exits. MCAP
-chunks are flushed at least every :data:`FLUSH_S`, so that a recorder killed outright loses
-at most that last chunk and leaves a file that a streaming reader opens.
+name, fields)``, ``("end", run)``, ``("sync",)`` (answered ``("synced",)`` once every order
+before it is carried out: every run ended before it has its file finished), ``("stop",)``.
+When the pipe closes (its owner is gone, even by SIGKILL) it writes what the columns still
+hold, closes every file and exits. MCAP chunks are flushed at least every :data:`FLUSH_S`,
+so that a recorder killed outright loses at most that last chunk and leaves a file that a
+streaming reader opens.
 """
 
 from __future__ import annotations
@@ -139,6 +141,9 @@ def serve(conn: Connection, live: dict[str, Any] | None) -> None:
                     if message[0] == "stop":
                         closed = True
                         break
+                    if message[0] == "sync":
+                        conn.send(("synced",))
+                        continue
                     _handle(message, runs, view)
             except (EOFError, OSError):
                 closed = True  # the owner is gone: finish what there is
