@@ -133,7 +133,10 @@ class SimNode:
         name, s = decoded
         if name == "DriveCommand":
             if s["Enable"] and self.enabled:
-                self.latency.answered(int(s["FrameTick"]))
+                # In real time the frame's timestamp is its arrival (the kernel's receive
+                # stamp on udp_multicast and SocketCAN): how long it waited for this node.
+                arrived = None if self.lockstep else frame.timestamp
+                self.latency.answered(int(s["FrameTick"]), arrived)
             self.stats.commands += 1
             self._since_command = 0
             if not self.lockstep:
@@ -317,12 +320,18 @@ class LatencyStamps:
     """Spec §7's latency, stamped here: an FBG frame handed to the demodulator stream →
     the DriveCommand that answers it (its FrameTick), on CLOCK_MONOTONIC. A frame not
     answered before the next one is sent is a missed cycle. Only while the drive is enabled
-    (a run is under way)."""
+    (a run is under way).
+
+    The part of it that is this node's own: ``answer_wait``, from the command's arrival at
+    this host's socket (the kernel's receive stamp, CLOCK_REALTIME) to its stamp here, the
+    time it waited for this node to wake, finish a tick or read the frames before it. The
+    frame's side has none: it is stamped once handed to the stream."""
 
     def __init__(self) -> None:
         self._sent: dict[int, float] = {}
         self._last_key: int | None = None
         self.latencies_s: list[float] = []
+        self.answer_waits_s: list[float] = []
         self.frames = 0
         self.missed = 0
 
@@ -340,24 +349,33 @@ class LatencyStamps:
         self._sent.clear()
         self._last_key = None
 
-    def answered(self, frame_tick: int) -> None:
+    def answered(self, frame_tick: int, arrived_s: float | None = None) -> None:
+        """The command answering ``frame_tick`` is here; ``arrived_s``: when it reached
+        this host's socket (CLOCK_REALTIME; None where the bus does not say)."""
         t = self._sent.pop(frame_tick, None)
         if t is not None:
             self.latencies_s.append(time.monotonic() - t)
+            if arrived_s is not None:
+                wait = time.time() - arrived_s
+                if 0.0 <= wait < 1.0:  # a stamp of this clock (not a bus's own counter)
+                    self.answer_waits_s.append(wait)
 
     def summary(self) -> dict[str, float | int]:
-        lat = sorted(self.latencies_s)
+        lat, waits = sorted(self.latencies_s), sorted(self.answer_waits_s)
 
-        def q(p: float) -> float:
-            return lat[min(len(lat) - 1, int(p * len(lat)))] * 1e6 if lat else math.nan
+        def q(values: list[float], p: float) -> float:
+            return values[min(len(values) - 1, int(p * len(values)))] * 1e6 if values else math.nan
 
         return {
             "frames": self.frames,
             "answered": len(lat),
             "missed_cycles": self.missed,
-            "latency_us_p50": q(0.5),
-            "latency_us_p99": q(0.99),
+            "latency_us_p50": q(lat, 0.5),
+            "latency_us_p99": q(lat, 0.99),
             "latency_us_max": lat[-1] * 1e6 if lat else math.nan,
+            "answer_wait_us_p50": q(waits, 0.5),
+            "answer_wait_us_p99": q(waits, 0.99),
+            "answer_wait_us_max": waits[-1] * 1e6 if waits else math.nan,
         }
 
 

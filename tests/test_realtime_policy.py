@@ -113,3 +113,38 @@ def test_an_end_effector_silent_within_the_budget_is_no_stop(short_cfg: HilctlCo
     cycles that used to stop the run, less than the 20 ms budget."""
     out, _ = _run_with_pause(short_cfg, 0.012, loop_too=False)
     assert out["state"] == "done", out["stop_reason"]
+
+
+def test_firmware_sims_own_part_of_the_latency_is_the_commands_wait_at_its_end() -> None:
+    """LatencyStamps: a command's wait is from its arrival (the kernel's stamp, realtime
+    clock) to its stamp at the node; a bus without such a stamp adds none."""
+    from firmware_sim.node import LatencyStamps
+
+    stamps = LatencyStamps()
+    stamps.sent(1)
+    time.sleep(0.003)
+    stamps.answered(1, time.time() - 0.002)  # it came 2 ms ago
+    stamps.sent(2)
+    stamps.answered(2, None)
+    stamps.sent(3)
+    stamps.answered(3, 12.5)  # a bus's own counter, not this clock: no wait
+    out = stamps.summary()
+    assert out["answered"] == 3 and len(stamps.answer_waits_s) == 1
+    assert 2000.0 <= out["answer_wait_us_max"] < 3000.0
+    assert out["latency_us_max"] >= 3000.0
+
+
+@pytest.mark.slow
+def test_the_realtime_bench_says_how_much_of_its_floor_is_firmware_sims(
+    short_cfg: HilctlConfig,
+) -> None:
+    """``hilctl bench realtime`` on 1 s runs: the null runs' commands waited at
+    firmware_sim's end for part of their latency, which the bench reports."""
+    from hilctl.devtools.realtime_bench import bench_realtime
+
+    out = bench_realtime(short_cfg, seconds=1.0)
+    for r in out["runs"]:
+        assert r["frames"] > 500, r
+        assert 0.0 <= r["fwsim_answer_wait_us_p50"] <= r["latency_us_p50"], r
+    for q in ("p50", "p99"):
+        assert 0.0 < out[f"null_fwsim_share_{q}"] < 1.0, out

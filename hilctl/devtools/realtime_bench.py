@@ -38,9 +38,11 @@ def bench_realtime(
 ) -> dict[str, Any]:
     """Null, hilctl, null: the top level is hilctl's run (spec §7's keys), beside the null
     runs' mean (``null_*``), the difference (``overhead_us_*``) and the longest pause of the
-    host that the null runs saw (``host_stall_ms_max``). SCHED_FIFO for both processes where
-    the config asks for it (``[daemon] realtime_priority``, as the daemon) and it is
-    permitted.
+    host that the null runs saw (``host_stall_ms_max``), and the bench's own cost: the part
+    of the null latency that the commands waited at firmware_sim's end
+    (``null_fwsim_answer_wait_us_*``, and its share ``null_fwsim_share_*``). SCHED_FIFO for
+    both processes where the config asks for it (``[daemon] realtime_priority``, as the
+    daemon) and it is permitted.
 
     ``recording``: a fourth run, hilctl's recorded to a ``run.mcap`` (:mod:`hilctl.recording`),
     after the third; ``recording_*`` are its figures and their difference from the unrecorded
@@ -59,6 +61,12 @@ def bench_realtime(
     for q in ("p50", "p99"):
         out[f"overhead_us_{q}"] = out[f"latency_us_{q}"] - out[f"null_latency_us_{q}"]
     out["host_stall_ms_max"] = max(float(r["host_stall_ms_max"]) for r in nulls)
+    # The bench's own cost: how much of the null latency is firmware_sim's (the commands'
+    # wait at its end, the null runs' mean).
+    for q in ("p50", "p99"):
+        wait = float(np.mean([float(r[f"fwsim_answer_wait_us_{q}"]) for r in nulls]))
+        out[f"null_fwsim_answer_wait_us_{q}"] = wait
+        out[f"null_fwsim_share_{q}"] = wait / out[f"null_latency_us_{q}"]
     out["missed_over_null_pct"] = (
         100.0 * (out["missed_cycles"] - out["null_missed_cycles"]) / max(out["frames"], 1)
     )
@@ -152,6 +160,9 @@ def _run(
         "latency_us_p50": lat.get("latency_us_p50"),
         "latency_us_p99": lat.get("latency_us_p99"),
         "latency_us_max": lat.get("latency_us_max"),
+        # firmware_sim's own part of the latency: the command's wait at its end
+        "fwsim_answer_wait_us_p50": lat.get("answer_wait_us_p50"),
+        "fwsim_answer_wait_us_p99": lat.get("answer_wait_us_p99"),
         "daemon_cpu_share": round(cpu / max(t1 - t0, 1e-9), 3),
         "fwsim_tick_late_ms_max": sim.report.get("max_tick_late_ms"),
         "fwsim_watchdog_trips": sim.report.get("watchdog_trips"),
