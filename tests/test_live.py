@@ -51,14 +51,22 @@ def test_the_shipped_layout_is_the_tools_output() -> None:
     assert out.returncode == 0, out.stdout + out.stderr
     layout = json.loads((ROOT / "config" / "foxglove" / "hilctl-layout.json").read_text())
     values = json.dumps(layout["configById"])
-    for topic in (topics.CYCLE, topics.SHAPE, topics.EVENTS):
+    for topic in (topics.CYCLE, topics.SHAPE, topics.PATH, topics.EVENTS):
         assert topic in values
     # Lichtblick draws a series or a custom x axis only if it says "enabled" (an empty
     # plot, seen 2026-12-17), and a synced plot takes the time range of the others.
     plots = {k: v for k, v in layout["configById"].items() if k.startswith("Plot!")}
     series = [p for v in plots.values() for p in v["paths"]]
     assert series and all(p["enabled"] and p["timestampMethod"] for p in series)
-    assert plots["Plot!tip"]["xAxisPath"]["enabled"] and not plots["Plot!tip"]["isSynced"]
+    tip = plots["Plot!tip"]
+    assert tip["xAxisPath"]["enabled"] and not tip["isSynced"]
+    # From one /needle/path message's arrays (Lichtblick 1.28 draws a custom x axis from a
+    # series of messages on the live view only, never from a file)
+    assert tip["xAxisVal"] == "currentCustom"
+    assert tip["xAxisPath"]["value"] == f"{topics.PATH}.depth_mm[:]"
+    assert {p["value"] for p in tip["paths"]} == {
+        f"{topics.PATH}.{k}[:]" for k in ("tip_estimate_mm", "tip_true_mm", "tip_planned_mm")
+    }
 
 
 def _free_port() -> int:

@@ -28,7 +28,9 @@ from mcap.stream_reader import StreamReader
 from hilctl.cli import main
 from hilctl.recording import topics
 
-TOPICS = {topics.CYCLE, topics.CAN_FRAMES, topics.FBG_FRAMES, topics.EVENTS, topics.SHAPE}
+TOPICS = {
+    topics.CYCLE, topics.CAN_FRAMES, topics.FBG_FRAMES, topics.EVENTS, topics.SHAPE, topics.PATH,
+}  # fmt: skip
 
 
 def _session(tmp_path: Path, depth_mm: float, speed_mm_s: float = 5.0) -> Path:
@@ -123,12 +125,30 @@ def test_a_session_run_is_recorded_in_one_mcap_file(tmp_path: Path) -> None:
     rows = np.genfromtxt(run / "cycles.csv", delimiter=",", names=True)
     assert counts[topics.CYCLE] == rows.size == meta["rows"]
     assert 10 <= counts[topics.SHAPE] <= 40  # 1.6 s of insertion at ~20 Hz
+    assert counts[topics.PATH] == counts[topics.SHAPE]
     assert counts[topics.FBG_FRAMES] >= rows.size
 
     # The cycles are cycles.csv's rows, column for column.
     cycles = _messages(mcap, topics.CYCLE)
     assert [c["depth_mm"] for c in cycles] == pytest.approx(rows["depth_mm"].tolist())
     assert [c["tip_estimate_mm"] for c in cycles] == pytest.approx(rows["tip_estimate_mm"])
+
+    # The tip's path so far (Fig 14 in one message): the rows where it reached each next
+    # 0.25 mm of depth, the last message up to the end of the insertion.
+    paths = _messages(mcap, topics.PATH)
+    last = paths[-1]
+    n = len(last["depth_mm"])
+    keys = ("tip_estimate_mm", "tip_planned_mm", "tip_true_mm")
+    assert all(len(last[k]) == n for k in keys)
+    assert [len(p["depth_mm"]) for p in paths] == sorted(len(p["depth_mm"]) for p in paths)
+    assert np.all(np.diff(last["depth_mm"]) >= topics.PATH_STEP_MM - 1e-9)
+    assert last["depth_mm"][-1] > 8.0 - 2 * topics.PATH_STEP_MM and n > 20
+    # (the first row at that depth: cycles.csv has 9 significant digits)
+    at = [
+        int(np.flatnonzero(np.isclose(rows["depth_mm"], d, rtol=1e-8))[0]) for d in last["depth_mm"]
+    ]
+    for key in keys:
+        assert last[key] == pytest.approx(rows[key][at].tolist()), key
 
     # Every CAN frame decodes, with cantools, from the DBC attached to the file.
     db = cantools.database.load_string(attachments["hilctl.dbc"].decode(), database_format="dbc")

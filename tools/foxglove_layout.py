@@ -3,7 +3,7 @@
 key names are the apps'); the file is the layout format both apps import (Layouts → Import):
 ``configById`` (panel id → settings) and ``layout`` (the split tree). Its panels:
 
-- the tip against depth, the plan dashed (the paper's Fig 14);
+- the tip against depth, the plan dashed (the paper's Fig 14), from /needle/path;
 - F* and the force reference against the load cell (Fig 15);
 - the needle's shape in 3D (/needle/shape, frame "needle");
 - the loop's state and fault events (/hilctl/events).
@@ -23,6 +23,7 @@ from foxglove import layouts as L  # noqa: N812 (the SDK's own examples' name)
 
 OUT = Path(__file__).resolve().parent.parent / "config" / "foxglove" / "hilctl-layout.json"
 CYCLE = "/hilctl/cycle"
+PATH = "/needle/path"
 
 
 def _series(field: str, label: str, color: str, **more: Any) -> L.PlotSeries:
@@ -36,10 +37,14 @@ def _series(field: str, label: str, color: str, **more: Any) -> L.PlotSeries:
 
 
 def _depth_series(field: str, label: str, color: str, style: str = "solid") -> L.PlotSeries:
-    """Against depth: Foxglove's own x of the series; Lichtblick's is the panel's x axis,
-    and it draws every line solid (it has no ``lineStyle``)."""
-    return _series(
-        field, label, color, x_value_path=f"{CYCLE}.depth_mm", line_style=style,
+    """An array of the latest /needle/path message against its ``depth_mm``: the panel's
+    x axis in Lichtblick, the series' own in Foxglove. (A series of /hilctl/cycle against
+    its depth drew in Lichtblick 1.28 on the live view but not from a file: its
+    CustomDatasetsBuilder drops a file's preloaded messages.) Lichtblick draws every line
+    solid (it has no ``lineStyle``)."""
+    return L.PlotSeries(
+        value=f"{PATH}.{field}[:]", label=label, color=color, enabled=True,
+        timestamp_method="receiveTime", x_value_path=f"{PATH}.depth_mm[:]", line_style=style,
     )  # fmt: skip
 
 
@@ -53,8 +58,8 @@ def panels() -> dict[str, Any]:
                 _depth_series("tip_true_mm", "tip, simulator's truth", "#2ca02c"),
                 _depth_series("tip_planned_mm", "plan", "#7f7f7f", "dashed"),
             ],
-            x_axis_val="custom",
-            x_axis_path=L.PlotXAxisPath(value=f"{CYCLE}.depth_mm", enabled=True),
+            x_axis_val="currentCustom",
+            x_axis_path=L.PlotXAxisPath(value=f"{PATH}.depth_mm[:]", enabled=True),
             x_axis_label="depth (mm)",
             y_axis_label="tip deflection (mm)",
             is_synced=False,  # its x is depth, not the time the other plot shares

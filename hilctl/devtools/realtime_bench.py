@@ -180,6 +180,9 @@ def _run(
             late_ticks=result["late_ticks"],
             overruns=result["overruns"],
             late_frames=result["late_frames"],
+            # the loop's own longest hold-up (a wake-up this late): beside the drive's
+            # silence at a COMM_TIMEOUT, whose stall it was
+            longest_overrun_ms=result["longest_overrun_ms"],
         )
     return out
 
@@ -277,11 +280,11 @@ def _recorded(cfg: HilctlConfig, bus: Any, demod: Any, plan: Any, seconds: float
 #: socket once its queue is full, so the server meets a full TCP window.
 _VIEWER = """
 import asyncio, json, sys, websockets
-async def main(port):
+async def main(port, n_channels):
     ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
                                   max_queue=4)
     ids = set()
-    while len(ids) < 5:
+    while len(ids) < n_channels:
         msg = json.loads(await ws.recv())
         if msg.get("op") == "advertise":
             ids |= {c["id"] for c in msg["channels"]}
@@ -289,7 +292,7 @@ async def main(port):
                               "subscriptions": [{"id": i, "channelId": i} for i in ids]}))
     print("subscribed", flush=True)
     await asyncio.sleep(3600)
-asyncio.run(main(int(sys.argv[1])))
+asyncio.run(main(int(sys.argv[1]), int(sys.argv[2])))
 """
 
 
@@ -298,10 +301,14 @@ def _stalled_viewer(port: int | None) -> Any:
     import subprocess
     import sys
 
+    from hilctl.recording import topics
+
     if port is None:
         return None
     proc = subprocess.Popen(
-        [sys.executable, "-c", _VIEWER, str(port)], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", _VIEWER, str(port), str(len(topics.SCHEMAS) + 1)],
+        stdout=subprocess.PIPE,
+        text=True,
     )
     assert proc.stdout is not None
     proc.stdout.readline()  # "subscribed" (or "" if it failed: the run goes on without it)

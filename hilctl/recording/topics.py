@@ -11,10 +11,17 @@ topic                   encoding       one message per
 ``/hilctl/events``      JSON           state change, fault, stop reason, overrun warning
 ``/needle/shape``       protobuf       ~20 Hz: the estimated needle (foxglove.SceneUpdate,
                                        a line strip in the frame ``needle``, mm)
+``/needle/path``        JSON           ~20 Hz, with the shape: the tip's path so far, every
+                                       0.25 mm of depth: depth, FBG estimate, plan, truth
 ======================  =============  ===================================================
 
 Times: each message's log time is the run's start (wall clock) plus its run time, so that
-the five topics line up on one time axis.
+the six topics line up on one time axis.
+
+``/needle/path`` is the paper's Fig 14 as one message: a plot of its arrays against its
+``depth_mm`` (Lichtblick's and Foxglove's "path (current)" x axis) draws the tip against
+depth up to that moment, from a file as on the live view. (Lichtblick 1.28 draws no
+custom x axis taken from a series of messages when it plays a file.)
 
 The JSON schemas are of the kind Lichtblick and Foxglove read (their ``parseJsonSchema``):
 one type per field, arrays of numbers, integers, strings or objects, never of arrays. A
@@ -34,6 +41,9 @@ CAN_FRAMES = "/can/frames"
 FBG_FRAMES = "/fbg/frames"
 EVENTS = "/hilctl/events"
 SHAPE = "/needle/shape"
+PATH = "/needle/path"
+#: The path's resolution in depth (mm).
+PATH_STEP_MM = 0.25
 #: MCAP chunk size: what a writer killed outright can lose at most (uncompressed bytes).
 CHUNK_BYTES = 256 * 1024
 SHAPE_PERIOD_S = 0.05  # 20 Hz
@@ -86,6 +96,18 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "wavelengths_nm": {"type": "array", "items": _NUMBER},
         },
     },
+    PATH: {
+        "title": "hilctl.NeedlePath",
+        "type": "object",
+        "properties": {
+            "t_s": {"type": "number"},
+            # one value per 0.25 mm of depth reached, the same length in each array
+            "depth_mm": {"type": "array", "items": _NUMBER},
+            "tip_estimate_mm": {"type": "array", "items": _NUMBER},
+            "tip_planned_mm": {"type": "array", "items": _NUMBER},
+            "tip_true_mm": {"type": "array", "items": _NUMBER},  # null in a real run
+        },
+    },
     EVENTS: {
         "title": "hilctl.Event",
         "type": "object",
@@ -95,7 +117,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 
 
 def channels(context: Any) -> dict[str, Any]:
-    """The five channels on a foxglove-sdk context."""
+    """The six channels on a foxglove-sdk context."""
     import foxglove
     from foxglove.channels import SceneUpdateChannel
 

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import orjson
 
+from hilctl.control.recorder import COLUMNS
 from hilctl.recording import topics
 from hilctl.recording.rings import CYCLES, FBG, RX, TX, Cursor, Rings, Sizes
 
@@ -64,8 +65,13 @@ class _Run:
     done: Cursor = field(default_factory=Cursor)
     shape_at_s: float = -math.inf
     flushed_at: float = 0.0
+    # The tip's path, every PATH_STEP_MM of depth: the shape's points (z from the guide, u)
+    # and /needle/path's arrays.
     path_z: list[float] = field(default_factory=list)
     path_u: list[float] = field(default_factory=list)
+    path_depth: list[float] = field(default_factory=list)
+    path_planned: list[float] = field(default_factory=list)
+    path_true: list[float] = field(default_factory=list)
     #: Per CAN ID: its DBC name, length, byte mask and compiled unpack (:func:`_decoder`).
     decoders: dict[int, tuple[str, int, int, Any]] = field(default_factory=dict)
 
@@ -232,8 +238,6 @@ def _drain(run: _Run, view: Live | None) -> None:
     """Everything published since the last call, each column in order. (orjson writes a
     NaN as null, which is what the topics' JSON says of a value the run does not have.)"""
     rings, done = run.rings, run.done
-    from hilctl.control.recorder import COLUMNS
-
     t0_ns, dumps = run.start.t0_ns, orjson.dumps
     n = rings.count(CYCLES)
     log = _logger(run, topics.CYCLE)
@@ -244,10 +248,11 @@ def _drain(run: _Run, view: Live | None) -> None:
         if view is not None:
             view.offer(topics.CYCLE, t_s, payload, t0_ns + int(t_s * 1e9))
         if row[2] == row[2]:  # a tip estimate (not NaN): the cut path grows, the shape is drawn
-            _grow_path(run, row[1], row[2])
+            _grow_path(run, row)
             if t_s - run.shape_at_s >= topics.SHAPE_PERIOD_S:
                 run.shape_at_s = t_s
                 _log(run, view, topics.SHAPE, t_s, _shape(run, t_s))  # every 50 ms: as is
+                _log(run, view, topics.PATH, t_s, _path(run, t_s))
     done.cycles = n
 
     can, block = rings.read(done)
@@ -306,12 +311,32 @@ def _decoder(run: _Run, frame_id: int) -> tuple[str, int, int, Any]:
     return known
 
 
-def _grow_path(run: _Run, depth_mm: float, tip_mm: float) -> None:
-    """The measured cut path (the tip where it passed each depth), every 0.25 mm."""
+#: Where a cycle's row holds what the path takes.
+_DEPTH, _TIP, _TRUE, _PLANNED = (
+    COLUMNS.index(name) for name in ("depth_mm", "tip_estimate_mm", "tip_true_mm", "tip_planned_mm")
+)
+
+
+def _grow_path(run: _Run, row: list[float]) -> None:
+    """The measured cut path (the tip where it passed each depth), every PATH_STEP_MM,
+    with the plan's and the truth's tip there."""
+    depth_mm = row[_DEPTH]
     z = run.start.guide_to_tissue_mm + depth_mm
-    if not run.path_z or z >= run.path_z[-1] + 0.25:
+    if not run.path_z or z >= run.path_z[-1] + topics.PATH_STEP_MM:
         run.path_z.append(z)
-        run.path_u.append(tip_mm)
+        run.path_u.append(row[_TIP])
+        run.path_depth.append(depth_mm)
+        run.path_planned.append(row[_PLANNED])
+        run.path_true.append(row[_TRUE])
+
+
+def _path(run: _Run, t_s: float) -> bytes:
+    """/needle/path: the path so far (orjson writes a NaN, a truth a real run lacks, as
+    null)."""
+    return orjson.dumps(
+        {"t_s": t_s, "depth_mm": run.path_depth, "tip_estimate_mm": run.path_u,
+         "tip_planned_mm": run.path_planned, "tip_true_mm": run.path_true}
+    )  # fmt: skip
 
 
 def _shape(run: _Run, t_s: float) -> Any:
