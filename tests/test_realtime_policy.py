@@ -20,20 +20,21 @@ def test_lateness_is_counted_and_warned_about_at_most_once_a_second() -> None:
     late = Overruns()
     late.woke(0, 0.0002)  # on time: nothing
     assert late.warning(0.0) is None
-    late.woke(3, 0.0042)  # three periods skipped, 4.2 ms late
+    late.woke(3, 0.0042, 0.0003)  # three periods skipped, 4.2 ms late, 0.3 ms of CPU
     late.late_frames += 3
     first = late.warning(10.0)
     assert first == {
         "overruns": 1, "late_frames": 3, "new_overruns": 1, "new_late_frames": 3,
         "longest_ms": 4.2,
     }  # fmt: skip
-    late.woke(1, 0.0015)
+    late.woke(1, 0.0015, 0.0015)  # shorter: the longest stays the first
     assert late.warning(10.5) is None  # news, but within the second
     second = late.warning(11.0)
     assert second is not None and second["new_overruns"] == 1 and second["overruns"] == 2
     assert late.warning(13.0) is None  # no news: no warning
     assert late.as_dict() == {
         "overruns": 2, "late_ticks": 4, "late_frames": 3, "longest_overrun_ms": 4.2,
+        "longest_overrun_cpu_ms": 0.3,
     }  # fmt: skip
 
 
@@ -92,6 +93,10 @@ def test_a_pause_within_the_budget_is_an_overrun_not_a_stop(short_cfg: HilctlCon
     out, events = _run_with_pause(short_cfg, 0.012, loop_too=True)
     assert out["state"] == "done", out["stop_reason"]
     assert out["overruns"] >= 1 and out["late_ticks"] >= 10, out
+    # The loop's thread slept through it (as a held-up thread would): the longest overrun
+    # says it was not the loop's own work.
+    assert out["longest_overrun_ms"] >= 10.0
+    assert out["longest_overrun_cpu_ms"] < 0.5 * out["longest_overrun_ms"], out
     warnings = [f for name, f in events if name == "overrun"]
     assert any(w["overruns"] >= 1 and w["longest_ms"] >= 10.0 for w in warnings), warnings
     assert all(b["new_overruns"] + b["new_late_frames"] > 0 for b in warnings)  # news only

@@ -61,14 +61,21 @@ class Overruns:
     late_ticks: int = 0  # the periods those skipped
     late_frames: int = 0  # FBG frames that waited behind a newer one (not acted on)
     longest_ms: float = 0.0  # the longest lateness of a wake-up
+    #: The loop thread's CPU time from the wake-up before the longest overrun to it: near
+    #: the overrun's length if the loop's own work made it late, near nothing if the
+    #: thread was held off its core (a stall of the host, or preemption).
+    longest_cpu_ms: float = 0.0
     _warned: tuple[int, int] = (0, 0)
     _warned_at: float = -math.inf
 
-    def woke(self, skipped_ticks: int, late_s: float) -> None:
+    def woke(self, skipped_ticks: int, late_s: float, cpu_s: float = 0.0) -> None:
+        """A wake-up ``late_s`` after its tick was due, ``skipped_ticks`` periods late;
+        ``cpu_s``: the thread's CPU time since the wake-up before."""
         if skipped_ticks > 0:
             self.overruns += 1
             self.late_ticks += skipped_ticks
-            self.longest_ms = max(self.longest_ms, late_s * 1e3)
+            if late_s * 1e3 > self.longest_ms:
+                self.longest_ms, self.longest_cpu_ms = late_s * 1e3, cpu_s * 1e3
 
     def warning(self, now: float) -> dict[str, object] | None:
         """The warning's fields if there is news and none was given in the last second."""
@@ -91,6 +98,7 @@ class Overruns:
             "late_ticks": self.late_ticks,
             "late_frames": self.late_frames,
             "longest_overrun_ms": round(self.longest_ms, 3),
+            "longest_overrun_cpu_ms": round(self.longest_cpu_ms, 3),
         }
 
 
@@ -163,6 +171,7 @@ def run_insertion(
             loop.internal_error("fresh track", err)
         t_run = time.monotonic()
         next_tick = t_run + period
+        cpu_before = time.thread_time()
         stopped_at: float | None = None
         polled = 0
         while True:
@@ -175,9 +184,10 @@ def run_insertion(
                 # are handled and checked after them, so that a pause of this process (frames
                 # waiting in the socket meanwhile) is not taken for silence of the end
                 # effector.
-                now = time.monotonic()
+                now, cpu = time.monotonic(), time.thread_time()
                 elapsed = int((now - t_run) / period)
-                lateness.woke(elapsed - loop.ticks - 1, now - next_tick)
+                lateness.woke(elapsed - loop.ticks - 1, now - next_tick, cpu - cpu_before)
+                cpu_before = cpu
                 loop.set_clock(elapsed - 1)
                 frames = []
                 if demod_fd is not None and (demod_fd < 0 or demod_fd in ready):

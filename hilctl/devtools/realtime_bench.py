@@ -183,6 +183,7 @@ def _run(
             # the loop's own longest hold-up (a wake-up this late): beside the drive's
             # silence at a COMM_TIMEOUT, whose stall it was
             longest_overrun_ms=result["longest_overrun_ms"],
+            longest_overrun_cpu_ms=result["longest_overrun_cpu_ms"],
         )
     return out
 
