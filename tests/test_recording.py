@@ -125,7 +125,7 @@ def test_a_session_run_is_recorded_in_one_mcap_file(tmp_path: Path) -> None:
     rows = np.genfromtxt(run / "cycles.csv", delimiter=",", names=True)
     assert counts[topics.CYCLE] == rows.size == meta["rows"]
     assert 10 <= counts[topics.SHAPE] <= 40  # 1.6 s of insertion at ~20 Hz
-    assert counts[topics.PATH] == counts[topics.SHAPE]
+    assert 6 <= counts[topics.PATH] <= 11  # at 5 Hz, and the last at the end
     assert counts[topics.FBG_FRAMES] >= rows.size
 
     # The cycles are cycles.csv's rows, column for column.

@@ -11,7 +11,7 @@ topic                   encoding       one message per
 ``/hilctl/events``      JSON           state change, fault, stop reason, overrun warning
 ``/needle/shape``       protobuf       ~20 Hz: the estimated needle (foxglove.SceneUpdate,
                                        a line strip in the frame ``needle``, mm)
-``/needle/path``        JSON           ~20 Hz, with the shape: the tip's path so far, every
+``/needle/path``        JSON           5 Hz, and at the end: the tip's path so far, every
                                        0.25 mm of depth: depth, FBG estimate, plan, truth
 ======================  =============  ===================================================
 
@@ -42,8 +42,11 @@ FBG_FRAMES = "/fbg/frames"
 EVENTS = "/hilctl/events"
 SHAPE = "/needle/shape"
 PATH = "/needle/path"
-#: The path's resolution in depth (mm).
+#: The path's resolution in depth (mm), and how often it is written: each message holds
+#: the whole path so far (~20 KB at 80 mm), so at 5 Hz rather than the shape's 20 Hz
+#: (~0.3 MB in an 80 mm run's file, not ~1.1 MB).
 PATH_STEP_MM = 0.25
+PATH_PERIOD_S = 0.2
 #: MCAP chunk size: what a writer killed outright can lose at most (uncompressed bytes).
 CHUNK_BYTES = 256 * 1024
 SHAPE_PERIOD_S = 0.05  # 20 Hz

@@ -72,6 +72,9 @@ class _Run:
     path_depth: list[float] = field(default_factory=list)
     path_planned: list[float] = field(default_factory=list)
     path_true: list[float] = field(default_factory=list)
+    path_at_s: float = -math.inf  # when /needle/path was last logged
+    path_logged: int = 0  # ... with how many points
+    last_t_s: float = 0.0  # the run time of the last cycle drained
     #: Per CAN ID: its DBC name, length, byte mask and compiled unpack (:func:`_decoder`).
     decoders: dict[int, tuple[str, int, int, Any]] = field(default_factory=dict)
 
@@ -252,7 +255,11 @@ def _drain(run: _Run, view: Live | None) -> None:
             if t_s - run.shape_at_s >= topics.SHAPE_PERIOD_S:
                 run.shape_at_s = t_s
                 _log(run, view, topics.SHAPE, t_s, _shape(run, t_s))  # every 50 ms: as is
-                _log(run, view, topics.PATH, t_s, _path(run, t_s))
+            if t_s - run.path_at_s >= topics.PATH_PERIOD_S:
+                run.path_at_s = t_s
+                _log_path(run, view, t_s)
+    if n > done.cycles:
+        run.last_t_s = float(rings.cycles[n - 1, 0])
     done.cycles = n
 
     can, block = rings.read(done)
@@ -330,13 +337,15 @@ def _grow_path(run: _Run, row: list[float]) -> None:
         run.path_true.append(row[_TRUE])
 
 
-def _path(run: _Run, t_s: float) -> bytes:
+def _log_path(run: _Run, view: Live | None, t_s: float) -> None:
     """/needle/path: the path so far (orjson writes a NaN, a truth a real run lacks, as
     null)."""
-    return orjson.dumps(
+    payload = orjson.dumps(
         {"t_s": t_s, "depth_mm": run.path_depth, "tip_estimate_mm": run.path_u,
          "tip_planned_mm": run.path_planned, "tip_true_mm": run.path_true}
     )  # fmt: skip
+    _log(run, view, topics.PATH, t_s, payload)
+    run.path_logged = len(run.path_depth)
 
 
 def _shape(run: _Run, t_s: float) -> Any:
@@ -349,6 +358,8 @@ def _shape(run: _Run, t_s: float) -> Any:
 
 
 def _finish(run: _Run, view: Live | None) -> None:
+    if len(run.path_depth) > run.path_logged:  # the path's last points, at the last cycle
+        _log_path(run, view, run.last_t_s)
     for column, name in ((TX, "can tx"), (RX, "can rx"), (FBG, "fbg")):
         refused = run.rings.refused(column)
         if refused:
