@@ -217,43 +217,54 @@ def test_session_status_follow_is_a_live_panel_and_ctrl_c_ends_it(tmp_path: Path
         )
         assert request(sock, {"cmd": "submit", "session": str(session)})["ok"]
         _wait(sock, lambda s: (s.get("run_now") or {}).get("cycles", 0) > 100, 60.0)
-        pid, fd = pty.fork()
-        if pid == 0:  # the child: the command, on the pty
-            os.execv(sys.executable, [sys.executable, "-m", "hilctl", "session", "status",
-                                      "--follow", "--socket", sock])  # fmt: skip
-        screen = b""
-        end = time.monotonic() + 30
-        while time.monotonic() < end and not (b"depth" in screen and b"mm" in screen
-                                              and screen.count(b"hilctl") >= 3):  # fmt: skip
-            if select.select([fd], [], [], 0.5)[0]:
-                try:
-                    screen += os.read(fd, 65536)
-                except OSError:
-                    break
-        text = screen.decode(errors="replace")
-        for label in ("state", "depth", "tip estimate", "F*", "measured force", "late frames",
-                      "last fault", "live view", "ws://127.0.0.1:"):  # fmt: skip
-            assert label in text, text[-2000:]
-        os.write(fd, b"\x03")  # Ctrl-C, through the terminal
-        # ...which, like a terminal, goes on showing what the panel writes until it ends: a
-        # pty nobody reads fills, and the panel's writer blocks (a hang of this test on
-        # 2026-12-17, the panel stuck in its last write).
-        status, end = None, time.monotonic() + 30
-        while status is None and time.monotonic() < end:
-            if select.select([fd], [], [], 0.2)[0]:
-                with contextlib.suppress(OSError):
-                    os.read(fd, 65536)
-            done, code = os.waitpid(pid, os.WNOHANG)
-            status = code if done else None
-        if status is None:
-            os.kill(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
-        assert status is not None, "Ctrl-C did not end session status --follow in 30 s"
-        assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, status
-        os.close(fd)
+        # Ctrl-C at several moments of the panel's refresh: raised as KeyboardInterrupt into
+        # rich's Live, one in some tens left Live's lock held and the panel hung (twice on
+        # 2026-12-17); it must end every time.
+        for delay_s in (0.0, 0.03, 0.07, 0.12, 0.21):
+            _follow_then_ctrl_c(sock, delay_s)
     finally:
         daemon.send_signal(signal.SIGTERM)
         daemon.wait(60)
+
+
+def _follow_then_ctrl_c(sock: str, delay_s: float) -> None:
+    """``session status --follow`` on a pty: its panel shows, Ctrl-C ``delay_s`` later
+    ends it with status 0 within 30 s."""
+    pid, fd = pty.fork()
+    if pid == 0:  # the child: the command, on the pty
+        os.execv(sys.executable, [sys.executable, "-m", "hilctl", "session", "status",
+                                  "--follow", "--socket", sock])  # fmt: skip
+    screen = b""
+    end = time.monotonic() + 30
+    while time.monotonic() < end and not (b"depth" in screen and b"mm" in screen
+                                          and screen.count(b"hilctl") >= 3):  # fmt: skip
+        if select.select([fd], [], [], 0.5)[0]:
+            try:
+                screen += os.read(fd, 65536)
+            except OSError:
+                break
+    text = screen.decode(errors="replace")
+    for label in ("state", "depth", "tip estimate", "F*", "measured force", "late frames",
+                  "last fault", "live view", "ws://127.0.0.1:"):  # fmt: skip
+        assert label in text, text[-2000:]
+    time.sleep(delay_s)
+    os.write(fd, b"\x03")  # Ctrl-C, through the terminal
+    # ...which, like a terminal, goes on showing what the panel writes until it ends: a
+    # pty nobody reads fills, and the panel's writer blocks (a hang of this test on
+    # 2026-12-17, the panel stuck in its last write).
+    status, end = None, time.monotonic() + 30
+    while status is None and time.monotonic() < end:
+        if select.select([fd], [], [], 0.2)[0]:
+            with contextlib.suppress(OSError):
+                os.read(fd, 65536)
+        done, code = os.waitpid(pid, os.WNOHANG)
+        status = code if done else None
+    if status is None:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+    os.close(fd)
+    assert status is not None, f"Ctrl-C {delay_s} s in did not end the panel in 30 s"
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, status
 
 
 def test_a_live_port_taken_is_one_line_and_no_live_view(capfd: pytest.CaptureFixture[str]) -> None:
@@ -272,3 +283,39 @@ def test_a_live_port_taken_is_one_line_and_no_live_view(capfd: pytest.CaptureFix
     err = capfd.readouterr().err
     assert "Traceback" not in err
     assert len([ln for ln in err.splitlines() if "hilctl recorder" in ln]) == 1
+
+
+def test_ctrl_c_never_raises_into_the_follow_panels_refresh(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The follow panel's Ctrl-C is a flag read between refreshes: a SIGINT that comes while
+    rich's Live holds its lock lets the refresh finish (a KeyboardInterrupt raised there
+    could leave the lock held, and the panel's exit then waited for good). Ctrl-C lands
+    here in the middle of the third refresh, inside Live's lock."""
+    import rich.live
+
+    from hilctl.cli import service
+    from hilctl.service import control_socket
+
+    calls = {"requests": 0, "refreshes_begun": 0, "refreshes_done": 0}
+
+    def fake_request(sock: str, req: dict[str, Any], timeout_s: float = 2.0) -> dict[str, Any]:
+        calls["requests"] += 1
+        return {"state": "running", "run_now": {"depth_mm": 1.0 * calls["requests"]}}
+
+    update = rich.live.Live.update
+
+    def update_with_ctrl_c(self: Any, renderable: Any, *, refresh: bool = False) -> None:
+        with self._lock:
+            calls["refreshes_begun"] += 1
+            if calls["refreshes_begun"] == 3:
+                os.kill(os.getpid(), signal.SIGINT)
+                sum(range(100_000))  # bytecodes enough for a pending handler to run
+            update(self, renderable, refresh=refresh)
+            calls["refreshes_done"] += 1
+
+    monkeypatch.setattr(control_socket, "request", fake_request)
+    monkeypatch.setattr(rich.live.Live, "update", update_with_ctrl_c)
+    assert service.follow("/nonexistent.sock") == 0
+    assert calls["refreshes_begun"] == calls["refreshes_done"] == 3, calls
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # given back

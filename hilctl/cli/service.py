@@ -46,8 +46,14 @@ def follow(sock: str) -> int:
     """``session status --follow``: the daemon's status as a live panel, refreshed at
     :data:`FOLLOW_HZ` through the control socket (the daemon answers from its socket thread,
     reading what the loop last recorded: the loop itself is asked nothing). Ctrl-C ends it
-    (status 0); a daemon that goes away ends it with one line (status 1)."""
-    import time
+    (status 0); a daemon that goes away ends it with one line (status 1).
+
+    Ctrl-C sets a flag that the loop reads between refreshes; it never raises
+    KeyboardInterrupt into rich's Live. Raised inside Live's lock, that left the lock held,
+    and the panel's exit then waited for good on its own refresh thread (a hang seen
+    twice on 2026-12-17)."""
+    import signal
+    import threading
 
     from rich.console import Console
     from rich.live import Live
@@ -55,20 +61,25 @@ def follow(sock: str) -> int:
     from hilctl.errors import HilctlError
     from hilctl.service.control_socket import request
 
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
     console = Console()
     try:
         with Live(console=console, refresh_per_second=FOLLOW_HZ, transient=False) as live:
-            while True:
+            while not stop.is_set():
                 try:
                     status = request(sock, {"cmd": "status"}, timeout_s=2.0)
                 except (HilctlError, OSError) as err:
+                    if stop.is_set():  # Ctrl-C cut the request short
+                        break
                     live.stop()
                     print(f"hilctl: error: {sock}: {err}", file=sys.stderr)
                     return 1
                 live.update(status_panel(status))
-                time.sleep(1.0 / FOLLOW_HZ)
-    except KeyboardInterrupt:
-        return 0
+                stop.wait(1.0 / FOLLOW_HZ)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    return 0
 
 
 def status_panel(status: dict[str, object]) -> Panel:
