@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import example, given
+from hypothesis import strategies as st
 
 from firmware_sim.needle_fe import FENeedle, LayeredTissue
 from hilctl.core.needle import (
@@ -283,3 +285,25 @@ def test_layered_tissue_stiffness() -> None:
     het = LayeredTissue(40.0, ((math.inf, 0.05),), heterogeneity=0.3, seed=3)
     k = het(np.linspace(40.0, 120.0, 801))
     assert k.min() > 0.0 and 0.2 < (k.max() - k.min()) / 0.05 < 1.2
+
+
+_DEPTH = st.floats(0.0, 100.0, allow_nan=False)
+
+
+@given(
+    force=st.floats(-8.0, 8.0, allow_nan=False),
+    start=_DEPTH,
+    stop=_DEPTH,
+    depths=st.lists(_DEPTH, min_size=1, max_size=40).map(sorted),
+)
+@example(force=-4.0, start=5.6, stop=60.0, depths=[0.0, 0.5, 5.5, 6.0, 59.5, 60.0, 60.5, 80.0])
+@example(force=2.0, start=10.0, stop=10.0, depths=[9.0, 10.0, 10.0, 10.0, 11.0])  # spans of 0
+def test_the_means_over_a_grid_are_each_steps_mean(
+    force: float, start: float, stop: float, depths: list[float]
+) -> None:
+    """``ForceProfile.means_over`` (the model runs' forces at once) gives, step for step,
+    exactly what ``mean_over`` gives, including a step of no length (the force at its end)."""
+    profile = ForceProfile(force, start, stop)
+    got = profile.means_over(np.array(depths))
+    want = [profile.mean_over(a, b) for a, b in itertools.pairwise(depths)]
+    assert got.tolist() == want

@@ -15,7 +15,6 @@ without cancellation, which is exact in floating point up to n = 30 (β ≈ 92) 
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass
 
@@ -444,6 +443,18 @@ class ForceProfile:
         overlap = min(to_depth_mm, self.stop_depth_mm) - max(from_depth_mm, self.start_depth_mm)
         return self.force_n * max(overlap, 0.0) / span
 
+    def means_over(self, depths_mm: FloatArray) -> FloatArray:
+        """:meth:`mean_over` of each step between consecutive ``depths_mm``, at once
+        (a replan's model runs took ~30 % of their time in that loop of Python calls)."""
+        d = np.asarray(depths_mm, dtype=np.float64)
+        start, end = d[:-1], d[1:]
+        span = end - start
+        overlap = np.minimum(end, self.stop_depth_mm) - np.maximum(start, self.start_depth_mm)
+        inside = (self.start_depth_mm <= end) & (end <= self.stop_depth_mm)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mean = self.force_n * np.maximum(overlap, 0.0) / span
+        return np.where(span > 0.0, mean, np.where(inside, self.force_n, 0.0))
+
 
 @dataclass
 class Insertion:
@@ -479,7 +490,7 @@ def insert_from(
     span = to_depth_mm - from_depth_mm
     n = max(1, math.ceil(span / step_mm - 1e-9)) if span > 0 else 0
     depths = from_depth_mm + span * np.arange(n + 1) / max(n, 1)
-    forces = np.array([profile.mean_over(a, b) for a, b in itertools.pairwise(depths)])
+    forces = profile.means_over(depths)
     tips = np.empty(n + 1)
     tips[0] = cut.last[1]
     tips[1:], _ = model.run_steps(cut, depths[1:], forces)
@@ -501,8 +512,7 @@ def insert(
     l0 = model.params.guide_to_tissue_mm
     depths = depth_grid(depth_mm, step_mm)
     cut = CutPath(l0, 0.0, capacity=depths.size + 2)
-    starts = np.concatenate([[0.0], depths[:-1]])
-    forces = np.array([profile.mean_over(a, b) for a, b in zip(starts, depths, strict=True)])
+    forces = profile.means_over(np.concatenate([[0.0], depths]))
     tips, g = model.run_steps(cut, depths, forces)
     return Insertion(depths, tips, forces, g, l0 + depth_mm, cut)
 
