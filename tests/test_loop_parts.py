@@ -196,6 +196,34 @@ def test_replans_are_due_every_replan_mm_and_never_two_at_once(short_cfg: Hilctl
     assert pipe.replan_at == pytest.approx(every + 0.1 + every)
 
 
+def test_a_real_time_replan_in_parts_gives_the_whole_runs_force_over_more_cycles() -> None:
+    """``replan_steps_per_cycle`` (real time): a replan's model runs are cut into parts of
+    that many model steps, a cycle each; the force, the tissue estimate and the predicted
+    final tip are those of the replan made in whole runs, bit for bit. (The tissue's online
+    estimate, one step of its own, is off here: it needs the recorded forces.)"""
+    cfg = with_overrides(HilctlConfig(), identify={"enabled": False})
+    plan = nominal_plan(cfg)
+    out = []
+    for part in (0, 24, 5):
+        pipe = Pipeline(cfg, plan)
+        pipe.replan_steps_per_cycle = part
+        rec = Recorder(100)
+        pipe.first_replan(rec)
+        for d in np.arange(0.05, 20.0, 0.05):  # a bent needle's cut path, to 20 mm
+            pipe.cut.append(pipe.l0 + float(d), -0.01 * float(d) ** 1.5)
+        assert pipe.start_replan(20.0, rec)
+        steps = 0
+        while pipe._job is not None:
+            pipe.step_replan()
+            steps += 1
+        r = pipe.replanner
+        out.append((steps, r.force_n, r.predicted_final_mm, r.tissue_estimate))
+    (whole, *_), (in_24, *_), (in_5, *_) = out
+    assert whole < in_24 < in_5  # 120 steps of 0.5 mm a run: 5 parts of 24, 24 of 5
+    assert out[0][1:] == out[1][1:] == out[2][1:]
+    assert out[0][1] != 0.0
+
+
 def test_the_tip_estimate_grows_the_cut_path_at_its_spacing(short_cfg: HilctlConfig) -> None:
     pipe = Pipeline(short_cfg, nominal_plan(short_cfg))
     lam0 = np.asarray(pipe.layout.center_wavelengths_nm, dtype=np.float64)

@@ -72,6 +72,9 @@ class Pipeline:
         self.replanner = Replanner(cfg, self.model, self.l0)
         self.replan_at = 0.0
         self._job: Iterator[None] | None = None
+        #: A replan's model steps per cycle (0: a whole model run; real time sets it, see
+        #: Replanner.job).
+        self.replan_steps_per_cycle = 0
         self._force_ref = 0.0
 
     def frame_fault(self, wavelengths_nm: np.ndarray) -> str:
@@ -121,7 +124,7 @@ class Pipeline:
         if self.paper or self._job is not None or depth_mm < self.replan_at:
             return False
         self.replan_at = depth_mm + self.cfg.loop.replan_mm
-        self._job = self.replanner.job(depth_mm, self.cut, recorder)
+        self._job = self.replanner.job(depth_mm, self.cut, recorder, self.replan_steps_per_cycle)
         return True
 
     def reference(self, depth_mm: float, elapsed_s: float) -> Reference:

@@ -51,6 +51,11 @@ from hilctl.io.demodulators import Demodulator
 POLL_TICKS = 10
 #: At most one overrun warning per this many seconds.
 WARN_PERIOD_S = 1.0
+#: A replan's model steps per cycle in real time (hilctl.control.replanner.Replanner.job):
+#: a 0.5 mm model step is ~4 µs warm, so a cycle's share stays near 0.1 ms where a whole
+#: model run was 0.3–1.1 ms, and its frame's successor no longer waits behind it. A replan
+#: then takes ~4× its cycles (~40 at 20 mm: 10 ms, 0.05 mm of depth at 5 mm/s).
+REPLAN_STEPS_PER_CYCLE = 24
 
 
 @dataclass
@@ -144,6 +149,8 @@ def run_insertion(
     loop.configure()
     if loop.state == LoopState.SAFE_STOP:
         return run_figures(loop, 0.0)
+    if loop.pipeline is not None:
+        loop.pipeline.replan_steps_per_cycle = REPLAN_STEPS_PER_CYCLE
     # A source without a descriptor (-1) is read every time; a lost demodulator's (None) is
     # no longer waited on (select() refuses a closed descriptor).
     bus_fd = bus.fileno()

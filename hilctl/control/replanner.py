@@ -13,7 +13,7 @@ import numpy as np
 from hilctl.config import HilctlConfig
 from hilctl.control.recorder import Recorder
 from hilctl.core.identify import TissueEstimate, TissueIdentifier
-from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from
+from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from_in_parts
 from hilctl.core.replan import GoalWeights, Objective, goals, segment_edges, segment_forces
 
 
@@ -38,7 +38,9 @@ class Replanner:
         self.predicted_final_mm = float("nan")  # by the last replan that ran to its end
         self.predicted_at_mm = float("nan")  # the depth it ran at
 
-    def job(self, d: float, cut_now: CutPath, recorder: Recorder) -> Iterator[None]:
+    def job(
+        self, d: float, cut_now: CutPath, recorder: Recorder, steps_per_part: int = 0
+    ) -> Iterator[None]:
         """Replan from the state measured at depth ``d``: the force from here to d_l2,
         piecewise constant on ``replan_segment_mm`` segments, minimising the tip error at
         the remaining seeds and the final depth (the final tip weighted
@@ -49,7 +51,10 @@ class Replanner:
 
         A generator that yields after each model run: the loop advances it once per cycle
         after the cycle's command is sent, so that a replan (up to ~13 runs of ~0.1–0.7 ms)
-        never delays a command. The new force applies from the cycle that finishes it."""
+        never delays a command. The new force applies from the cycle that finishes it.
+        ``steps_per_part`` > 0 (real time): it also yields within a model run, after each
+        that many model steps, so that the next cycle's frame never waits behind a whole
+        run (0.3–1.1 ms here, and two to three times that in a real-time cycle)."""
         cfg = self.cfg
         lp = cfg.loop
         self.replans += 1
@@ -79,12 +84,17 @@ class Replanner:
             cfg.seeds.lateral_mm,
             cfg.plan.desired_offset_mm,
         )
-        base = insert_from(model, cut, d, final, step, ForceProfile(0.0, d, stop), at)
+        part = steps_per_part
+        base = yield from insert_from_in_parts(
+            model, cut, d, final, step, ForceProfile(0.0, d, stop), at, part
+        )
         yield
         edges = segment_edges(d, stop, lp.replan_segment_mm)
         slopes = np.empty((at.size, len(edges) - 1))
         for j, (a, b) in enumerate(itertools.pairwise(edges)):
-            slopes[:, j] = insert_from(model, cut, d, final, step, ForceProfile(1.0, a, b), at)
+            slopes[:, j] = yield from insert_from_in_parts(
+                model, cut, d, final, step, ForceProfile(1.0, a, b), at, part
+            )
             slopes[:, j] -= base
             yield
         try:

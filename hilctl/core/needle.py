@@ -16,6 +16,7 @@ without cancellation, which is exact in floating point up to n = 30 (β ≈ 92) 
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
 from dataclasses import dataclass
 
 import numpy as np
@@ -486,6 +487,31 @@ def insert_from(
     """Continue an insertion from a measured state: the cut path so far (not modified) and
     the depth reached; returns the tip deflection at ``at_depths_mm`` (interpolated between
     steps; depths before ``from_depth_mm`` give the cut path's last tip)."""
+    parts = insert_from_in_parts(
+        model, cut_path, from_depth_mm, to_depth_mm, step_mm, profile, at_depths_mm, 0
+    )
+    while True:
+        try:
+            next(parts)
+        except StopIteration as done:
+            tips: FloatArray = done.value
+            return tips
+
+
+def insert_from_in_parts(
+    model: RitzModel,
+    cut_path: CutPath,
+    from_depth_mm: float,
+    to_depth_mm: float,
+    step_mm: float,
+    profile: ForceProfile,
+    at_depths_mm: FloatArray,
+    steps_per_part: int,
+) -> Generator[None, None, FloatArray]:
+    """:func:`insert_from`, ``steps_per_part`` model steps at a time (0: all at once), with
+    a yield between parts; its value is the same tips. Each step solves from the cut path
+    alone, so the parts give what one run gives, bit for bit. A real-time replan spreads a
+    model run over cycles this way, so that no cycle's frame waits behind a whole run."""
     cut = cut_path.copy()
     span = to_depth_mm - from_depth_mm
     n = max(1, math.ceil(span / step_mm - 1e-9)) if span > 0 else 0
@@ -493,7 +519,12 @@ def insert_from(
     forces = profile.means_over(depths)
     tips = np.empty(n + 1)
     tips[0] = cut.last[1]
-    tips[1:], _ = model.run_steps(cut, depths[1:], forces)
+    part = steps_per_part if steps_per_part > 0 else max(n, 1)
+    for a in range(1, n + 1, part):
+        b = min(a + part, n + 1)
+        tips[a:b], _ = model.run_steps(cut, depths[a:b], forces[a - 1 : b - 1])
+        if b <= n:
+            yield
     return np.asarray(np.interp(at_depths_mm, depths, tips))
 
 
