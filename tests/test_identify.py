@@ -154,15 +154,15 @@ def test_a_failed_model_run_gives_no_force_and_no_exception(monkeypatch) -> None
         plan={"force_stop_depth_mm": 6.0},
     )
     keep: dict = {}
-    real = replanner_module.insert_from
+    real = replanner_module.insert_from_in_parts
     calls = {"n": 0}
 
     def failing(*args, **kwargs):  # type: ignore[no-untyped-def]
         calls["n"] += 1
-        out = real(*args, **kwargs)
+        out = yield from real(*args, **kwargs)
         return out * np.nan if calls["n"] > 3 else out  # after the first replan's 3 runs
 
-    monkeypatch.setattr(replanner_module, "insert_from", failing)
+    monkeypatch.setattr(replanner_module, "insert_from_in_parts", failing)
     out = simulate(cfg, "rl-apid", seed=0, keep=keep)
     loop = keep["loop"]
     assert out["state"] == "done" and loop.pipeline.replanner.failed > 0

@@ -85,9 +85,9 @@ PARTS: dict[str, tuple[Any, str, int, Callable[..., bool]]] = {
     "estimator": (TipEstimator, "tip_weights", AFTER_CALLS, lambda *a, **k: True),
     # F* and its removal rules (the replan strategy takes the replan's force as F*).
     "reverse model": (RemovalRules, "apply", AFTER_CALLS, lambda *a, **k: True),
-    # The replan's model runs: the replanner module's insert_from (the first replan after the
-    # activation, at 2 mm).
-    "replan": (replanner_module, "insert_from", 1, lambda *a, **k: True),
+    # The replan's model runs: the replanner module's insert_from_in_parts (the first replan
+    # after the activation, at 2 mm).
+    "replan": (replanner_module, "insert_from_in_parts", 1, lambda *a, **k: True),
     "identification": (TissueIdentifier, "add_window", 1, lambda *a, **k: True),
     "controller": (RlApid, "update", AFTER_CALLS, lambda *a, **k: True),
     "encoder": (Codec, "encode", AFTER_CALLS, _enabled_drive_command),
