@@ -49,9 +49,10 @@ def follow(sock: str) -> int:
     (status 0); a daemon that goes away ends it with one line (status 1).
 
     Ctrl-C sets a flag that the loop reads between refreshes; it never raises
-    KeyboardInterrupt into rich's Live. Raised inside Live's lock, that left the lock held,
-    and the panel's exit then waited for good on its own refresh thread (a hang seen
-    twice on 2026-12-17)."""
+    KeyboardInterrupt into rich's Live. Raised at any instruction, inside Live's lock
+    among them, it left the panel's exit waiting for good on its own refresh thread, as
+    far as two hangs on 2026-12-17 showed (py-spy: the main thread waiting for Live's
+    lock)."""
     import signal
     import threading
 

@@ -446,7 +446,8 @@ class ForceProfile:
 
     def means_over(self, depths_mm: FloatArray) -> FloatArray:
         """:meth:`mean_over` of each step between consecutive ``depths_mm``, at once
-        (a replan's model runs took ~30 % of their time in that loop of Python calls)."""
+        (a Python call per step was ~110 µs of a 120-step model run at 20 mm, 15–25 % of
+        a replan's step)."""
         d = np.asarray(depths_mm, dtype=np.float64)
         start, end = d[:-1], d[1:]
         span = end - start
