@@ -338,7 +338,7 @@ class RitzModel:
     ) -> tuple[FloatArray, FloatArray]:
         """Insert through ``depths_mm`` (increasing) with ``forces_n`` during each step,
         appending each tip to ``cut_path``; returns (tips, the final g). One compiled call:
-        :func:`insert` and :func:`insert_from` step here."""
+        :func:`insert` and :func:`insert_from_in_parts` step here."""
         p = self.params
         need = len(cut_path) + depths_mm.size
         if need > cut_path._z.size:
@@ -476,29 +476,6 @@ def depth_grid(depth_mm: float, step_mm: float) -> FloatArray:
     return np.asarray(np.linspace(0.0, depth_mm, n + 1)[1:])
 
 
-def insert_from(
-    model: RitzModel,
-    cut_path: CutPath,
-    from_depth_mm: float,
-    to_depth_mm: float,
-    step_mm: float,
-    profile: ForceProfile,
-    at_depths_mm: FloatArray,
-) -> FloatArray:
-    """Continue an insertion from a measured state: the cut path so far (not modified) and
-    the depth reached; returns the tip deflection at ``at_depths_mm`` (interpolated between
-    steps; depths before ``from_depth_mm`` give the cut path's last tip)."""
-    parts = insert_from_in_parts(
-        model, cut_path, from_depth_mm, to_depth_mm, step_mm, profile, at_depths_mm, 0
-    )
-    while True:
-        try:
-            next(parts)
-        except StopIteration as done:
-            tips: FloatArray = done.value
-            return tips
-
-
 def insert_from_in_parts(
     model: RitzModel,
     cut_path: CutPath,
@@ -509,10 +486,15 @@ def insert_from_in_parts(
     at_depths_mm: FloatArray,
     steps_per_part: int,
 ) -> Generator[None, None, FloatArray]:
-    """:func:`insert_from`, ``steps_per_part`` model steps at a time (0: all at once), with
-    a yield between parts; its value is the same tips. Each step solves from the cut path
-    alone, so the parts give what one run gives, bit for bit. A real-time replan spreads a
-    model run over cycles this way, so that no cycle's frame waits behind a whole run."""
+    """Continue an insertion from a measured state: the cut path so far (not modified) and
+    the depth reached; its value (``yield from``) is the tip deflection at
+    ``at_depths_mm`` (interpolated between steps; depths before ``from_depth_mm`` give the
+    cut path's last tip).
+
+    ``steps_per_part`` model steps at a time (0: all at once), with a yield between parts.
+    Each step solves from the cut path alone, so the parts give what one run gives, bit
+    for bit. A real-time replan spreads a model run over cycles this way, so that no
+    cycle's frame waits behind a whole run."""
     cut = cut_path.copy()
     span = to_depth_mm - from_depth_mm
     n = max(1, math.ceil(span / step_mm - 1e-9)) if span > 0 else 0
