@@ -12,6 +12,7 @@ import pytest
 from hilctl.config import load_config
 from hilctl.core.identify import IdentifySettings, TissueIdentifier
 from hilctl.core.needle import CutPath, NeedleParams, RitzModel
+from hilctl.core.parts import whole
 from hilctl.errors import ConfigError
 from hilctl.experiments.simulate import simulate, with_overrides
 
@@ -40,7 +41,7 @@ def _feed(ident: TissueIdentifier, cut: CutPath, depth: np.ndarray, force: np.nd
     for d in np.arange(1.0, depth[-1] + 1e-9, 1.0):
         n = int(np.searchsorted(cut.z_mm, L0 + d + 1e-9))
         upto = int(np.searchsorted(depth, d, side="right"))
-        ident.add_window(cut.truncated(n), L0, depth[:upto], force[:upto])
+        whole(ident.add_window(cut.truncated(n), L0, depth[:upto], force[:upto]))
 
 
 def test_recovers_the_bevel_force_of_a_plant_that_the_model_can_represent() -> None:
@@ -76,7 +77,7 @@ def test_nothing_to_fit_leaves_the_prior() -> None:
     for z in np.arange(0.25, 4.0, 0.25):
         cut.append(L0 + z, 0.01 * z)
     depth = np.arange(0.0, 4.0, 0.05)
-    est = ident.add_window(cut, L0, depth, np.zeros_like(depth))
+    est = whole(ident.add_window(cut, L0, depth, np.zeros_like(depth)))
     assert (est.stiffness_n_per_mm2, est.cutting_force_n, est.windows) == (0.05, 0.3, 0)
 
 

@@ -18,7 +18,7 @@ from hilctl.control.controllers import make_controller
 from hilctl.control.events import Events
 from hilctl.control.loop import supervisor_limits
 from hilctl.control.pipeline import Pipeline
-from hilctl.control.recorder import Recorder, SeedTally
+from hilctl.control.recorder import COLUMNS, Recorder, SeedTally
 from hilctl.control.status import EndEffectorStatus
 from hilctl.core.supervisor import Inputs
 from hilctl.experiments.simulate import nominal_plan, with_overrides
@@ -196,21 +196,31 @@ def test_replans_are_due_every_replan_mm_and_never_two_at_once(short_cfg: Hilctl
     assert pipe.replan_at == pytest.approx(every + 0.1 + every)
 
 
-def test_a_real_time_replan_in_parts_gives_the_whole_runs_force_over_more_cycles() -> None:
+@pytest.mark.parametrize("identify", [False, True])
+def test_a_real_time_replan_in_parts_gives_the_whole_runs_force_over_more_cycles(
+    identify: bool,
+) -> None:
     """``replan_steps_per_cycle`` (real time): a replan's model runs are cut into parts of
-    that many model steps, a cycle each; the force, the tissue estimate and the predicted
-    final tip are those of the replan made in whole runs, bit for bit. (The tissue's online
-    estimate, one step of its own, is off here: it needs the recorded forces.)"""
-    cfg = with_overrides(HilctlConfig(), identify={"enabled": False})
+    that many model steps, a cycle each, and so are the tissue estimate's window (a cycle
+    per model run) and the least squares (a cycle for BVLS when a bound binds); the force,
+    the tissue estimate and the predicted final tip are those of the replan made whole, bit
+    for bit. With the estimate, the cycles so far are the recorded forces: a square wave."""
+    cfg = with_overrides(
+        HilctlConfig(), identify={"enabled": identify, "stiffness_factors": [0.8, 1.0, 1.25]}
+    )
     plan = nominal_plan(cfg)
     out = []
     for part in (0, 24, 5):
         pipe = Pipeline(cfg, plan)
         pipe.replan_steps_per_cycle = part
-        rec = Recorder(100)
+        rec = Recorder(1000)
         pipe.first_replan(rec)
         for d in np.arange(0.05, 20.0, 0.05):  # a bent needle's cut path, to 20 mm
             pipe.cut.append(pipe.l0 + float(d), -0.01 * float(d) ** 1.5)
+            row = np.full(len(COLUMNS), np.nan)
+            row[COLUMNS.index("depth_mm")] = d
+            row[COLUMNS.index("force_measured_n")] = 2.0 if int(d) % 2 else -2.0
+            rec.add(tuple(row))
         assert pipe.start_replan(20.0, rec)
         steps = 0
         while pipe._job is not None:
@@ -219,9 +229,12 @@ def test_a_real_time_replan_in_parts_gives_the_whole_runs_force_over_more_cycles
         r = pipe.replanner
         out.append((steps, r.force_n, r.predicted_final_mm, r.tissue_estimate))
     (whole, *_), (in_24, *_), (in_5, *_) = out
-    assert whole < in_24 < in_5  # 120 steps of 0.5 mm a run: 5 parts of 24, 24 of 5
+    # 120 steps of 0.5 mm a run: 5 parts of 24, 24 of 5; the window's 6 runs (3 K × 2)
+    # a cycle each in parts only
+    assert whole < in_24 < in_5
     assert out[0][1:] == out[1][1:] == out[2][1:]
     assert out[0][1] != 0.0
+    assert (out[0][3].windows == 1) == identify
 
 
 def test_the_tip_estimate_grows_the_cut_path_at_its_spacing(short_cfg: HilctlConfig) -> None:

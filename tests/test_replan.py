@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.optimize import lsq_linear
 
+from hilctl.core.parts import whole
 from hilctl.core.replan import (
     GoalWeights,
     Objective,
@@ -75,7 +77,8 @@ def test_unbounded_it_is_the_normal_equations_solution(
     lhs = slopes.T @ np.diag(w**2) @ slopes + lam2 * np.eye(segments) + mu2 * d.T @ d
     rhs = slopes.T @ (w**2 * (target - base)) + mu2 * force_now * e0
     closed = np.linalg.solve(lhs, rhs)
-    got = segment_forces(base, slopes, Objective(w, target, lam2, mu2, force_now), limit_n=1e9)
+    objective = Objective(w, target, lam2, mu2, force_now)
+    got = whole(segment_forces(base, slopes, objective, limit_n=1e9))
     np.testing.assert_allclose(got, closed, rtol=1e-6, atol=1e-8)
 
 
@@ -83,9 +86,9 @@ def test_a_binding_bound_clips_a_single_segment() -> None:
     """One segment, one goal: the optimum is a scalar; bounded, it is that scalar clipped."""
     base, slope = np.array([2.0]), np.array([[0.5]])
     objective = Objective(np.ones(1), 0.0, 1e-6, 0.0, 0.0)
-    free = segment_forces(base, slope, objective, limit_n=100.0)
+    free = whole(segment_forces(base, slope, objective, limit_n=100.0))
     assert free[0] == pytest.approx(-2.0 / 0.5, rel=1e-4)
-    clipped = segment_forces(base, slope, objective, limit_n=3.0)
+    clipped = whole(segment_forces(base, slope, objective, limit_n=3.0))
     assert clipped[0] == pytest.approx(-3.0)
 
 
@@ -99,4 +102,38 @@ def test_the_system_has_a_row_per_term() -> None:
 def test_non_finite_model_runs_are_refused() -> None:
     with pytest.raises(ValueError, match="not finite"):
         objective = Objective(np.ones(1), 0.0, 1.0, 1.0, 0.0)
-        segment_forces(np.array([np.nan]), np.ones((1, 1)), objective, 4.0)
+        whole(segment_forces(np.array([np.nan]), np.ones((1, 1)), objective, 4.0))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    goals=st.integers(1, 6),
+    segments=st.integers(1, 12),
+    limit=st.floats(0.05, 20.0),
+    force_now=st.floats(-3.0, 3.0),
+)
+def test_the_forces_are_lsq_linears_bit_for_bit_in_one_part_or_two(
+    seed: int, goals: int, segments: int, limit: float, force_now: float
+) -> None:
+    """The unconstrained solve first, BVLS only if a bound binds: the same array as one
+    call of scipy's lsq_linear (BVLS) on the same system, bit for bit, and one yield
+    exactly when a bound binds (its own real-time cycle)."""
+    rng = np.random.default_rng(seed)
+    base = rng.normal(0.0, 1.0, goals)
+    slopes = rng.normal(0.0, 0.3, (goals, segments))
+    objective = Objective(rng.uniform(0.5, 10.0, goals), 0.1, 0.01, 0.1, force_now)
+    a, b = least_squares_system(base, slopes, objective)
+    ref = lsq_linear(a, b, bounds=(-limit, limit), method="bvls")
+    parts = segment_forces(base, slopes, objective, limit)
+    yields = 0
+    while True:
+        try:
+            next(parts)
+            yields += 1
+        except StopIteration as done:
+            got = done.value
+            break
+    assert got.tobytes() == np.asarray(ref.x).tobytes()
+    # lsq_linear's status 3: "the unconstrained solution is optimal"
+    assert yields == (0 if ref.status == 3 else 1)

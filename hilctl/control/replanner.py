@@ -14,6 +14,7 @@ from hilctl.config import HilctlConfig
 from hilctl.control.recorder import Recorder
 from hilctl.core.identify import TissueEstimate, TissueIdentifier
 from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from_in_parts
+from hilctl.core.parts import in_cycles
 from hilctl.core.replan import GoalWeights, Objective, goals, segment_edges, segment_forces
 
 
@@ -54,18 +55,24 @@ class Replanner:
         never delays a command. The new force applies from the cycle that finishes it.
         ``steps_per_part`` > 0 (real time): it also yields within a model run, after each
         that many model steps, so that the next cycle's frame never waits behind a whole
-        run (0.3–1.1 ms here, and two to three times that in a real-time cycle)."""
+        run (0.3–1.1 ms here, and two to three times that in a real-time cycle); the tissue
+        estimate's window then takes a cycle per model run, and the least squares one for
+        its unconstrained solve and, if a bound binds, one for BVLS (each 1–3 ms in a
+        real-time cycle whole). Lockstep (0) yields where it always did, so that its rows
+        stay those of the code before."""
         cfg = self.cfg
         lp = cfg.loop
         self.replans += 1
         stop = cfg.plan.force_stop_depth_mm
         cut = cut_now.copy()  # the state at d; the loop's path grows meanwhile
         model = self.model
+        spread = steps_per_part > 0
         if self.identifier is not None and d < stop:
             rec = recorder
-            est = self.identifier.add_window(
+            window = self.identifier.add_window(
                 cut, self.l0, rec.column("depth_mm"), rec.column("force_measured_n")
             )
+            est = yield from in_cycles(window, spread)
             model.set_tissue(est.stiffness_n_per_mm2, est.cutting_force_n)
             self.tissue_estimate = est
             yield
@@ -106,7 +113,7 @@ class Replanner:
                 force_now_n=self.force_n,
             )
             limit = lp.replan_force_fraction * cfg.plan.max_force_n
-            forces = segment_forces(base, slopes, objective, limit)
+            forces = yield from in_cycles(segment_forces(base, slopes, objective, limit), spread)
         except ValueError:
             # A model that has failed (a singular system): no force, as the removal rule
             # does for a non-finite F*.

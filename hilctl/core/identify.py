@@ -23,6 +23,7 @@ Cost per window: 2 × len(grid) runs of W / step steps (a few hundred µs at the
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,11 +83,16 @@ class TissueIdentifier:
         l0_mm: float,
         depth_mm: FloatArray,
         force_n: FloatArray,
-    ) -> TissueEstimate:
+    ) -> Generator[None, None, TissueEstimate]:
         """Add the window that ends at the newest point of the measured cut path ``cut``;
         ``depth_mm`` and ``force_n`` are the cycles so far (depth not decreasing), for the
-        mean force of each step. Returns the new estimate (the old one if there was no
-        window to add)."""
+        mean force of each step. Its value (``yield from``, or :func:`hilctl.core.parts.whole`)
+        is the new estimate (the old one if there was no window to add).
+
+        In parts (:mod:`hilctl.core.parts`): it yields after the window's preparation and
+        after each model run; the model keeps its own tissue across the yields (each run
+        sets the grid's, and the caller's is put back before the next part runs anything
+        else of the model)."""
         s = self.s
         z, u = cut.z_mm, cut.u_mm
         b = float(z[-1]) - l0_mm
@@ -109,17 +115,19 @@ class TissueIdentifier:
         model = self.model
         saved = model.stiffness_n_per_mm2, model.cutting_force_n
         new = np.empty_like(self._sums)
-        try:
-            for j, k in enumerate(self.stiffness):
-                model.set_tissue(k, 0.0)
-                r0, _ = model.run_steps(head.copy(), ends, forces)
-                model.set_tissue(k, 1.0)
-                r1, _ = model.run_steps(head.copy(), ends, forces)
-                e = measured - r0
-                t = r1 - r0
-                new[j] = (e @ e, e @ t, t @ t)
-        finally:
-            model.set_tissue(*saved)
+        yield
+        for j, k in enumerate(self.stiffness):
+            runs = []
+            for fc in (0.0, 1.0):
+                try:
+                    model.set_tissue(k, fc)
+                    runs.append(model.run_steps(head.copy(), ends, forces)[0])
+                finally:
+                    model.set_tissue(*saved)
+                yield
+            e = measured - runs[0]
+            t = runs[1] - runs[0]
+            new[j] = (e @ e, e @ t, t @ t)
         if not np.isfinite(new).all():  # a failed model run: the window is left out
             return self.estimate
         self._sums *= math.exp(-(b - self._last_end_mm) / s.memory_mm)

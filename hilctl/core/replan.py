@@ -23,6 +23,7 @@ segments and from the force applied now.
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,12 +110,22 @@ def least_squares_system(
 
 def segment_forces(
     base_mm: FloatArray, slopes_mm_per_n: FloatArray, objective: Objective, limit_n: float
-) -> FloatArray:
-    """The segment forces (N) minimising the objective within ±``limit_n``.
+) -> Generator[None, None, FloatArray]:
+    """The segment forces (N) minimising the objective within ±``limit_n``: the value of a
+    computation in parts (:mod:`hilctl.core.parts`).
 
     ``base_mm`` (G,) and ``slopes_mm_per_n`` (G, M) from the model runs. Raises ValueError
-    for non-finite inputs (the caller removes the force instead)."""
+    for non-finite inputs (the caller removes the force instead).
+
+    First the unconstrained least squares, ``np.linalg.lstsq`` as ``lsq_linear`` calls it:
+    within the bounds it is the optimum (the problem is convex), and ``lsq_linear`` would
+    return that same array. Only if a bound binds, after a yield, ``lsq_linear``'s BVLS
+    (~0.3 ms warm, 1–3 ms in a real-time cycle: a cycle of its own)."""
     if not (np.isfinite(base_mm).all() and np.isfinite(slopes_mm_per_n).all()):
         raise ValueError("model runs are not finite")
     a_mat, rhs = least_squares_system(base_mm, slopes_mm_per_n, objective)
+    free = np.linalg.lstsq(a_mat, rhs, rcond=-1)[0]
+    if np.all((free >= -limit_n) & (free <= limit_n)):  # scipy's own test (in_bounds)
+        return np.asarray(free)
+    yield
     return np.asarray(lsq_linear(a_mat, rhs, bounds=(-limit_n, limit_n), method="bvls").x)
