@@ -77,6 +77,32 @@ def _lichtblick_refuses(schema: dict[str, Any], at: str = "") -> list[str]:
     return why
 
 
+_JSON_TYPES: dict[str, tuple[type, ...]] = {
+    "number": (int, float),
+    "integer": (int,),
+    "string": (str,),
+    "array": (list,),
+    "object": (dict,),
+}
+
+
+def _conforms(message: dict[str, Any], schema: dict[str, Any]) -> list[str]:
+    """What of a decoded JSON message its schema does not say: a field it does not list, a
+    value of another type (null is a number's gap), a string outside its enum."""
+    why = []
+    for name, value in message.items():
+        field = schema["properties"].get(name)
+        if field is None:
+            why.append(f"{name}: not in the schema")
+        elif value is None and field["type"] == "number":
+            continue
+        elif isinstance(value, bool) or not isinstance(value, _JSON_TYPES[field["type"]]):
+            why.append(f"{name}: {value!r} is no {field['type']}")
+        elif "enum" in field and value not in field["enum"]:
+            why.append(f"{name}: {value!r} not in {field['enum']}")
+    return why
+
+
 def test_the_rules_of_lichtblicks_schema_reader_refuse_what_it_refuses() -> None:
     """The check below, on the three schemas Lichtblick 1.28 refused in a run.mcap of
     2026-12-16 (its alerts: "Unsupported type [...] for time_s", for signals, and
@@ -187,8 +213,8 @@ def test_a_session_run_is_recorded_in_one_mcap_file(tmp_path: Path) -> None:
     assert set(schemas) == TOPICS - {topics.SHAPE}
     for topic, schema in schemas.items():
         assert _lichtblick_refuses(schema) == [], topic
-        for message in _messages(mcap, topic)[:50]:  # an event has its own fields besides
-            assert set(message) <= set(schema["properties"]) or topic == topics.EVENTS
+        for message in _messages(mcap, topic)[:50]:
+            assert _conforms(message, schema) == [], (topic, message)
     fbg = _messages(mcap, topics.FBG_FRAMES)[0]
     assert len(fbg["wavelengths_nm"]) == fbg["fibres"] * fbg["gratings"] == 18
     assert all(isinstance(v, float) for v in fbg["wavelengths_nm"])
@@ -459,6 +485,65 @@ def test_a_recording_that_fails_mid_run_stops_and_the_run_goes_on(
     assert out["state"] == "done" and out["depth_final_mm"] == pytest.approx(3.0)
     assert said["complete"] is False and "injected into add_cycles" in said["note"]
     assert calls["n"] == 3  # no batch handed over after the failure
+
+
+def test_every_event_is_what_the_events_schema_says(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each kind of event, through the code that makes it, into a file: a run's
+    activation and end, then (the loop kept) a stop, a CAN fault, an internal error and an
+    overrun warning, and the recorder's note of a column too small for the run's frames.
+    Each message carries only its schema's fields, of its schema's types."""
+    import hilctl.recording as recording
+    from hilctl.config import HilctlConfig
+    from hilctl.control.realtime import Overruns
+    from hilctl.experiments.simulate import nominal_plan, simulate, with_overrides
+    from hilctl.recording import Recording, recorder
+    from hilctl.recording.rings import Sizes
+
+    def few_can_frames(cycles: int, columns: int, can: int, fbg: int, values: int) -> Sizes:
+        return Sizes(cycles, columns, 40, fbg, values)
+
+    monkeypatch.setattr(recording, "Sizes", few_can_frames)
+    cfg = with_overrides(HilctlConfig(), insertion={"depth_mm": 2.0})
+    plan = nominal_plan(cfg)
+    rec = Recording.start(recorder(), tmp_path, cfg, plan, {"seed": "1"})
+    keep: dict[str, Any] = {"attach": rec.attach}
+    out = simulate(cfg, "rl-apid", seed=1, plan=plan, can_trace=rec, keep=keep)
+    assert out["state"] == "done"
+    events = keep["loop"].events
+    keep["loop"].safe_stop("a test's stop")
+    events.can_fault("crc", "DriveStatus: bad CRC")
+    events.sink = lambda name, fields: None  # internal_error goes to the sink and the tap
+    events.internal_error("controller", "ValueError: a test's", ValueError("a test's"))
+    lateness = Overruns()
+    lateness.woke(3, 0.0031, 0.0002)
+    warning = lateness.warning(1.0)
+    assert warning is not None
+    events.emit("overrun", warning)
+    rec.close()
+    recorder().close()  # its file finished
+
+    mcap = tmp_path / "run.mcap"
+    got = _messages(mcap, topics.EVENTS)
+    kinds = [e["event"] for e in got]
+    assert kinds[:2] == ["activated", "done"]
+    assert set(kinds) == set(topics.EVENT_NAMES) - {"fbg_frames_without_wavelengths"}
+    with mcap.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    (schema,) = [
+        json.loads(summary.schemas[c.schema_id].data)
+        for c in summary.channels.values()
+        if c.topic == topics.EVENTS
+    ]
+    assert _lichtblick_refuses(schema) == []
+    for message in got:
+        assert _conforms(message, schema) == [], message
+        assert set(message) > {"t_s", "event"} or message["event"] == "activated"
+    full = [e for e in got if e["event"] == "recording_full"]
+    assert {e["column"] for e in full} == {"can tx", "can rx"}
+    assert all(e["refused"] > 0 and e["t_s"] >= got[1]["t_s"] for e in full)
 
 
 def test_each_can_frame_is_written_with_cantools_signals_or_none() -> None:

@@ -54,6 +54,38 @@ SHAPE_FRAME = "needle"
 
 _NUMBER = {"type": "number"}
 
+#: The events (``/hilctl/events``): the loop's (hilctl.control.loop, .events, .realtime)
+#: and the recorder's own two notes at a file's end.
+EVENT_NAMES = (
+    "activated",
+    "done",
+    "safe_stop",
+    "overrun",
+    "can_fault",
+    "internal_error",
+    "recording_full",
+    "fbg_frames_without_wavelengths",
+)
+#: Every field an event carries besides ``t_s`` and ``event``, with its one JSON type (as
+#: Lichtblick's schema reader wants: one type per field, whichever event carries it).
+EVENT_FIELDS: dict[str, str] = {
+    "depth_mm": "number",  # done, safe_stop: the depth reached
+    "reason": "string",  # safe_stop: why (spec §9's stop reasons)
+    "overruns": "integer",  # overrun: the counts so far, the new ones since the last warning
+    "late_frames": "integer",
+    "new_overruns": "integer",
+    "new_late_frames": "integer",
+    "longest_ms": "number",  # overrun: the longest lateness of a wake-up so far
+    "kind": "string",  # can_fault: what the codec refused (crc, counter, range, ...)
+    "detail": "string",
+    "part": "string",  # internal_error: the loop's part, the error, its traceback
+    "error": "string",
+    "traceback": "string",
+    "column": "string",  # recording_full: the recording's column that filled ...
+    "refused": "integer",  # ... and the frames it refused
+    "count": "integer",  # fbg_frames_without_wavelengths
+}
+
 
 @functools.cache
 def signal_names() -> tuple[str, ...]:
@@ -114,7 +146,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     EVENTS: {
         "title": "hilctl.Event",
         "type": "object",
-        "properties": {"t_s": {"type": "number"}, "event": {"type": "string"}},
+        "properties": {
+            "t_s": {"type": "number"},
+            "event": {"type": "string", "enum": list(EVENT_NAMES)},
+            **{name: {"type": kind} for name, kind in EVENT_FIELDS.items()},
+        },
     },
 }
 

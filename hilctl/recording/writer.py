@@ -360,14 +360,15 @@ def _shape(run: _Run, t_s: float) -> Any:
 def _finish(run: _Run, view: Live | None) -> None:
     if len(run.path_depth) > run.path_logged:  # the path's last points, at the last cycle
         _log_path(run, view, run.last_t_s)
+    t_s = run.last_t_s  # the recorder's own notes, at the run's end
     for column, name in ((TX, "can tx"), (RX, "can rx"), (FBG, "fbg")):
         refused = run.rings.refused(column)
         if refused:
-            full = {"event": "recording_full", "column": name, "refused": refused}
-            _log(run, view, topics.EVENTS, 0.0, orjson.dumps(full))
+            full = {"t_s": t_s, "event": "recording_full", "column": name, "refused": refused}
+            _log(run, view, topics.EVENTS, t_s, orjson.dumps(full))
     if malformed := run.rings.malformed():
-        said = {"event": "fbg_frames_without_wavelengths", "count": malformed}
-        _log(run, view, topics.EVENTS, 0.0, orjson.dumps(said))
+        said = {"t_s": t_s, "event": "fbg_frames_without_wavelengths", "count": malformed}
+        _log(run, view, topics.EVENTS, t_s, orjson.dumps(said))
     run.writer.close()
     run.rings.close()
     Path(run.start.path).touch()  # its mtime: when it was complete
