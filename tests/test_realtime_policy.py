@@ -102,6 +102,77 @@ def test_a_pause_within_the_budget_is_an_overrun_not_a_stop(short_cfg: HilctlCon
     assert all(b["new_overruns"] + b["new_late_frames"] > 0 for b in warnings)  # news only
 
 
+class _Hung(BaseException):
+    """Raised by the test's alarm: the loop never came back (not an Exception, so that no
+    guard of the loop takes it for its own error)."""
+
+
+class _Babbling:
+    """The bus with a babbling node on it: whenever the bus has run dry, one more frame the
+    loop does not act on (a Sync), so that a drain never finds it empty."""
+
+    def __init__(self, bus: Any) -> None:
+        from hilctl.io.can_protocol import Codec
+
+        self.bus, self.babbled = bus, 0
+        self.sync_id = Codec.load().message("Sync").frame_id
+
+    def recv(self, timeout: float | None = None) -> Any:
+        import can
+
+        frame = self.bus.recv(0.0)
+        if frame is None:
+            self.babbled += 1
+            return can.Message(arbitration_id=self.sync_id, data=b"", is_extended_id=False)
+        return frame
+
+    def send(self, msg: Any, timeout: float | None = None) -> None:
+        self.bus.send(msg, timeout)
+
+    def fileno(self) -> int:
+        return int(self.bus.fileno())
+
+
+@pytest.mark.slow
+def test_a_bus_that_never_runs_dry_never_holds_up_the_cycle(short_cfg: HilctlConfig) -> None:
+    """A babbling node (or a host too slow to keep up with the bus): each wake-up takes a
+    bounded number of frames off the bus, so the statuses are still read, the commands
+    still go out and the run ends as it should. A drain until the bus is empty never came
+    back (the alarm ends the test)."""
+    from hilctl.control.realtime import run_insertion
+    from hilctl.devtools.realtime_bench import _bench_config
+    from hilctl.experiments.fwsim_process import FirmwareSim
+    from hilctl.experiments.simulate import nominal_plan
+    from hilctl.io.bus import make_bus
+    from hilctl.io.demodulators import make_demodulator
+
+    cfg = _bench_config(short_cfg, 3.0)
+    cfg = cfg.model_copy(update={"end_effector": {**cfg.end_effector, "watchdog_ms": 60.0}})
+
+    def hung(signum: int, frame: Any) -> None:
+        raise _Hung
+
+    previous = signal.signal(signal.SIGALRM, hung)
+    with FirmwareSim(cfg, "realtime") as sim:
+        bus, demod = make_bus(cfg.can), make_demodulator(cfg)
+        demod.open()
+        babbling = _Babbling(bus)
+        signal.alarm(40)
+        try:
+            out = run_insertion(cfg, babbling, demod, "rl-apid", nominal_plan(cfg))  # type: ignore[arg-type]
+        except _Hung:
+            pytest.fail("the loop never came back from the bus")
+        finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, previous)
+            demod.close()
+            bus.shutdown()
+    assert out["state"] == "done", out["stop_reason"]
+    assert out["depth_final_mm"] == pytest.approx(cfg.insertion.depth_mm, abs=0.1)
+    assert babbling.babbled > 1000
+    assert sim.report.get("watchdog_trips") == 0
+
+
 @pytest.mark.slow
 def test_a_silence_beyond_the_budget_stops_safely(short_cfg: HilctlConfig) -> None:
     """The end effector silent for 80 ms while the loop runs: its budget (20 ms) stops it,

@@ -25,6 +25,7 @@ record → one model run of a running replan → the seeds passed.
 from __future__ import annotations
 
 import enum
+import itertools
 import math
 from collections.abc import Callable
 
@@ -169,9 +170,12 @@ class ControlLoop:
         self._stop_or_note(reason, stop_in=_BEFORE_DONE)
 
     # ------------------------------------------------------------------ inputs
-    def on_bus(self) -> None:
-        """Drain the bus: statuses update the state, bad frames are counted."""
-        while True:
+    def on_bus(self, most: int = 0) -> None:
+        """Drain the bus: statuses update the state, bad frames are counted. ``most`` > 0:
+        at most that many frames (real time: the rest wait for the next wake-up, so that a
+        bus that does not run dry never holds up the next cycle); 0: every frame waiting
+        (lockstep: a tick's frames are all there)."""
+        for _ in itertools.count() if most <= 0 else range(most):
             try:
                 frame = self.bus.recv(0.0)
             except (can.CanError, OSError) as err:

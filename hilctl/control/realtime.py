@@ -20,6 +20,10 @@ effector's watchdogs are the hard stop: a pause longer than its ``watchdog_ms`` 
 and the loop stops on the fault the drive then reports. The counts are in the run's figures
 (``overruns``, ``late_frames``, ``late_ticks``) and live in :class:`Overruns`.
 
+Each wake-up takes at most :data:`BUS_FRAMES_PER_WAKE` frames off the bus: a bus that
+does not run dry (a babbling node, a host too slow to keep up) delays the statuses, never
+the next cycle's command.
+
 Every wait is ``select()``: epoll (``selectors.DefaultSelector``) rounds a sub-millisecond
 timeout up to a whole millisecond, which would make the 1 ms tick late by up to a period.
 """
@@ -56,6 +60,13 @@ WARN_PERIOD_S = 1.0
 #: model run was 0.3–1.1 ms, and its frame's successor no longer waits behind it. A replan
 #: then takes ~4× its cycles (~40 at 20 mm: 10 ms, 0.05 mm of depth at 5 mm/s).
 REPLAN_STEPS_PER_CYCLE = 24
+#: At most this many CAN frames are taken off the bus per wake-up (~3 arrive a
+#: millisecond: DriveStatus, StageStatus, the loop's own DriveCommand looped back). The rest
+#: wait for the next wake-up, which comes at once while the socket is readable. An
+#: unbounded drain never returned while frames came faster than it took them: a babbling
+#: node, or a host so slow that each frame cost ~0.4 ms (seen here: a 36 ms drain of 96
+#: frames, no command meanwhile, the drive's watchdog tripped).
+BUS_FRAMES_PER_WAKE = 8
 
 
 @dataclass
@@ -159,6 +170,9 @@ def run_insertion(
     period = 1.0 / cfg.drive.tick_hz
     # Everything alive now out of the cyclic collector's way: a full collection over a big
     # heap (numba, cantools, pytest...) is tens of ms, longer than the drive's watchdog.
+    # Given back after the run unless it was frozen already (the daemon freezes its own at
+    # start, the bench before each run).
+    frozen_before = gc.get_freeze_count() > 0
     gc.collect()
     gc.freeze()
     t0 = time.monotonic()
@@ -213,7 +227,7 @@ def run_insertion(
                     lateness.late_frames += len(frames) - 1
                     loop.on_fbg(frames[-1])
                 if bus_fd < 0 or bus_fd in ready:
-                    loop.on_bus()
+                    loop.on_bus(BUS_FRAMES_PER_WAKE)
                 if elapsed > loop.ticks:
                     loop.on_tick()
                 next_tick = t_run + (elapsed + 1) * period
@@ -244,6 +258,9 @@ def run_insertion(
     except BaseException:  # KeyboardInterrupt, SystemExit: stop safely, then unwind
         loop.safe_stop("interrupted")
         raise
+    finally:
+        if not frozen_before:
+            gc.unfreeze()
     out = run_figures(loop, time.monotonic() - t0)
     out.update(lateness.as_dict())
     return out
@@ -270,7 +287,7 @@ def _fresh_track(
         if why:
             return why
         select.select(fds, [], [], 0.01)
-        loop.on_bus()
+        loop.on_bus(BUS_FRAMES_PER_WAKE)
         try:
             demod.read_available()  # frames before the run are not control input
         except DeviceLostError as err:

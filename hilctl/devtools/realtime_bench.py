@@ -116,7 +116,7 @@ def _run(
     cfg: HilctlConfig, seconds: float, fifo: bool, null: bool, recording: bool = False
 ) -> dict[str, Any]:
     from hilctl.experiments.fwsim_process import FirmwareSim
-    from hilctl.experiments.simulate import nominal_plan
+    from hilctl.experiments.simulate import nominal_plan, objects_before_the_run_frozen
     from hilctl.io.bus import make_bus
     from hilctl.io.demodulators import make_demodulator
 
@@ -132,17 +132,19 @@ def _run(
             demod = make_demodulator(cfg)
             demod.open()
             gc.collect()
-            gc.freeze()
-            r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
-            if plan is None:
-                result = null_controller(cfg, bus, demod, seconds)
-            elif not recording:
-                from hilctl.control.realtime import run_insertion
+            with objects_before_the_run_frozen():  # both controllers alike
+                r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
+                if plan is None:
+                    result = null_controller(cfg, bus, demod, seconds)
+                elif not recording:
+                    from hilctl.control.realtime import run_insertion
 
-                result = run_insertion(cfg, bus, demod, "rl-apid", plan, max_seconds=seconds + 15)
-            else:
-                result = _recorded(cfg, bus, demod, plan, seconds)
-            r1, t1 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
+                    result = run_insertion(
+                        cfg, bus, demod, "rl-apid", plan, max_seconds=seconds + 15
+                    )
+                else:
+                    result = _recorded(cfg, bus, demod, plan, seconds)
+                r1, t1 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
             demod.close()
             bus.shutdown()
         finally:
