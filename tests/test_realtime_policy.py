@@ -224,3 +224,11 @@ def test_the_realtime_bench_says_how_much_of_its_floor_is_firmware_sims(
         assert 0.0 <= r["fwsim_answer_wait_us_p50"] <= r["latency_us_p50"], r
     for q in ("p50", "p99"):
         assert 0.0 < out[f"null_fwsim_share_{q}"] < 1.0, out
+    # the floor's own movement: the two null runs' difference
+    a, b = out["runs"][0], out["runs"][2]
+    assert out["null_missed_spread_pct"] == pytest.approx(
+        100.0 * abs(a["missed_cycles"] - b["missed_cycles"]) / out["null_frames"]
+    )
+    assert out["null_latency_us_max_spread"] == pytest.approx(
+        abs(a["latency_us_max"] - b["latency_us_max"])
+    )

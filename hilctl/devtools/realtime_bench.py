@@ -38,7 +38,9 @@ def bench_realtime(
 ) -> dict[str, Any]:
     """Null, hilctl, null: the top level is hilctl's run (spec §7's keys), beside the null
     runs' mean (``null_*``), the difference (``overhead_us_*``) and the longest pause of the
-    host that the null runs saw (``host_stall_ms_max``), and the bench's own cost: the part
+    host that the null runs saw (``host_stall_ms_max``), how much the two null runs differ
+    (``null_missed_spread_pct``, ``null_latency_us_max_spread``: the floor's own movement
+    within the invocation, beside the criteria's margins), and the bench's own cost: the part
     of the null latency that the commands waited at firmware_sim's end
     (``null_fwsim_answer_wait_us_*``, and its share ``null_fwsim_share_*``). SCHED_FIFO for
     both processes where the config asks for it (``[daemon] realtime_priority``, as the
@@ -70,6 +72,13 @@ def bench_realtime(
     out["missed_over_null_pct"] = (
         100.0 * (out["missed_cycles"] - out["null_missed_cycles"]) / max(out["frames"], 1)
     )
+    # How far the floor moves within the invocation: the two null runs' difference, in the
+    # units of the criteria (missed cycles as % of the frames; the maximum latency).
+    a, b = nulls
+    out["null_missed_spread_pct"] = (
+        100.0 * abs(a["missed_cycles"] - b["missed_cycles"]) / max(out["null_frames"], 1)
+    )
+    out["null_latency_us_max_spread"] = abs(float(a["latency_us_max"]) - float(b["latency_us_max"]))
     if recording:
         rec = _run(cfg, seconds, fifo, null=False, recording=True)
         runs.append(rec)
