@@ -78,9 +78,8 @@ EVENT_FIELDS: dict[str, str] = {
     "longest_ms": "number",  # overrun: the longest lateness of a wake-up so far
     "kind": "string",  # can_fault: what the codec refused (crc, counter, range, ...)
     "detail": "string",
-    "part": "string",  # internal_error: the loop's part, the error, its traceback
-    "error": "string",
-    "traceback": "string",
+    "part": "string",  # internal_error: the loop's part and the error (the traceback goes
+    "error": "string",  # to the daemon's log, not into the file)
     "column": "string",  # recording_full: the recording's column that filled ...
     "refused": "integer",  # ... and the frames it refused
     "count": "integer",  # fbg_frames_without_wavelengths
