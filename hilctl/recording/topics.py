@@ -70,7 +70,7 @@ EVENT_NAMES = (
 #: Lichtblick's schema reader wants: one type per field, whichever event carries it).
 EVENT_FIELDS: dict[str, str] = {
     "depth_mm": "number",  # done, safe_stop: the depth reached
-    "reason": "string",  # safe_stop: why (spec §9's stop reasons)
+    "reason": "string",  # safe_stop: why (spec §6's stops)
     "overruns": "integer",  # overrun: the counts so far, the new ones since the last warning
     "late_frames": "integer",
     "new_overruns": "integer",
