@@ -54,9 +54,17 @@ def _run_with_pause(
 
     # The end effector's watchdog is not what these tests try (tests/test_faults.py does, at
     # its default): at 20 ms, a 12 ms pause left 8 ms for this VM's own stalls, which are
-    # up to several ms at any time, and one stopped the run in CI (COMM_TIMEOUT).
+    # up to several ms at any time, and one stopped the run in CI (COMM_TIMEOUT). Nor is
+    # hilctl's drive-status silence rule ([can] status_timeout_ms, 20 ms: the same 8 ms;
+    # it stopped 2 of 15 runs of the first test here): the budget under test is the FBG
+    # silence's, [loop] overrun_budget_ms.
     cfg = _bench_config(short_cfg, 3.0)
-    cfg = cfg.model_copy(update={"end_effector": {**cfg.end_effector, "watchdog_ms": 60.0}})
+    cfg = cfg.model_copy(
+        update={
+            "end_effector": {**cfg.end_effector, "watchdog_ms": 60.0},
+            "can": cfg.can.model_copy(update={"status_timeout_ms": 60.0}),
+        }
+    )
     events: list[tuple[str, dict[str, Any]]] = []
     calls = {"n": 0}
     with FirmwareSim(cfg, "realtime") as sim:
