@@ -38,6 +38,14 @@ def test_lateness_is_counted_and_warned_about_at_most_once_a_second() -> None:
     }  # fmt: skip
 
 
+#: The FBG silence budget the pause tests run at, and their pauses: one within it (more than
+#: the 10 cycles that used to stop a run, with 25 ms to spare for this VM's own stalls) and
+#: one beyond it.
+BUDGET_MS = 50.0
+WITHIN_S = 0.025
+BEYOND_S = 0.1
+
+
 def _run_with_pause(
     short_cfg: HilctlConfig, pause_s: float, loop_too: bool
 ) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any]]]]:
@@ -52,17 +60,18 @@ def _run_with_pause(
     from hilctl.io.bus import make_bus
     from hilctl.io.demodulators import make_demodulator
 
-    # The end effector's watchdog is not what these tests try (tests/test_faults.py does, at
-    # its default): at 20 ms, a 12 ms pause left 8 ms for this VM's own stalls, which are
-    # up to several ms at any time, and one stopped the run in CI (COMM_TIMEOUT). Nor is
-    # hilctl's drive-status silence rule ([can] status_timeout_ms, 20 ms: the same 8 ms;
-    # it stopped 2 of 15 runs of the first test here): the budget under test is the FBG
-    # silence's, [loop] overrun_budget_ms.
+    # What these tests try is the rule, a budget in milliseconds rather than a count of
+    # cycles, at a budget of BUDGET_MS: at the default 20 ms, a 12 ms pause left 8 ms for
+    # this VM's own stalls, which are up to several ms at any time, and they stopped 3 of
+    # ~40 runs here (the FBG silence, or hilctl's drive-status silence). Nor are the end
+    # effector's watchdog and hilctl's drive-status rule what they try (tests/test_faults.py
+    # does, at their defaults): both 60 ms.
     cfg = _bench_config(short_cfg, 3.0)
     cfg = cfg.model_copy(
         update={
             "end_effector": {**cfg.end_effector, "watchdog_ms": 60.0},
             "can": cfg.can.model_copy(update={"status_timeout_ms": 60.0}),
+            "loop": cfg.loop.model_copy(update={"overrun_budget_ms": BUDGET_MS}),
         }
     )
     events: list[tuple[str, dict[str, Any]]] = []
@@ -89,24 +98,24 @@ def _run_with_pause(
         finally:
             demod.close()
             bus.shutdown()
-    assert calls["n"] > 150, "the pause did not happen"
+    assert calls["n"] > 150, f"the pause did not happen: {out['state']}, {out['stop_reason']!r}"
     return out, events
 
 
 @pytest.mark.slow
 def test_a_pause_within_the_budget_is_an_overrun_not_a_stop(short_cfg: HilctlConfig) -> None:
-    """Both processes paused 12 ms (a stall of the host): more than the 10 cycles that used to
-    stop the run, less than the 20 ms budget. The run goes on to its end, the lapse counted
+    """Both processes paused 25 ms (a stall of the host): more than the 10 cycles that used to
+    stop the run, less than the 50 ms budget. The run goes on to its end, the lapse counted
     and warned about."""
-    out, events = _run_with_pause(short_cfg, 0.012, loop_too=True)
+    out, events = _run_with_pause(short_cfg, WITHIN_S, loop_too=True)
     assert out["state"] == "done", out["stop_reason"]
-    assert out["overruns"] >= 1 and out["late_ticks"] >= 10, out
+    assert out["overruns"] >= 1 and out["late_ticks"] >= 20, out
     # The loop's thread slept through it (as a held-up thread would): the longest overrun
     # says it was not the loop's own work.
-    assert out["longest_overrun_ms"] >= 10.0
+    assert out["longest_overrun_ms"] >= 20.0
     assert out["longest_overrun_cpu_ms"] < 0.5 * out["longest_overrun_ms"], out
     warnings = [f for name, f in events if name == "overrun"]
-    assert any(w["overruns"] >= 1 and w["longest_ms"] >= 10.0 for w in warnings), warnings
+    assert any(w["overruns"] >= 1 and w["longest_ms"] >= 20.0 for w in warnings), warnings
     assert all(b["new_overruns"] + b["new_late_frames"] > 0 for b in warnings)  # news only
 
 
@@ -183,9 +192,9 @@ def test_a_bus_that_never_runs_dry_never_holds_up_the_cycle(short_cfg: HilctlCon
 
 @pytest.mark.slow
 def test_a_silence_beyond_the_budget_stops_safely(short_cfg: HilctlConfig) -> None:
-    """The end effector silent for 80 ms while the loop runs: its budget (20 ms) stops it,
+    """The end effector silent for 100 ms while the loop runs: its budget (50 ms) stops it,
     on the FBG frames or the drive status missing, whichever it notices first."""
-    out, _ = _run_with_pause(short_cfg, 0.08, loop_too=False)
+    out, _ = _run_with_pause(short_cfg, BEYOND_S, loop_too=False)
     assert out["state"] == "safe_stop"
     reason = out["stop_reason"]
     assert "no FBG frame" in reason or "no drive status" in reason or "COMM_TIMEOUT" in reason
@@ -193,9 +202,9 @@ def test_a_silence_beyond_the_budget_stops_safely(short_cfg: HilctlConfig) -> No
 
 @pytest.mark.slow
 def test_an_end_effector_silent_within_the_budget_is_no_stop(short_cfg: HilctlConfig) -> None:
-    """The end effector silent for 12 ms while the loop runs on time: more than the 10
-    cycles that used to stop the run, less than the 20 ms budget."""
-    out, _ = _run_with_pause(short_cfg, 0.012, loop_too=False)
+    """The end effector silent for 25 ms while the loop runs on time: more than the 10
+    cycles that used to stop the run, less than the 50 ms budget."""
+    out, _ = _run_with_pause(short_cfg, WITHIN_S, loop_too=False)
     assert out["state"] == "done", out["stop_reason"]
 
 
