@@ -33,6 +33,7 @@ from hilctl.control.recorder import Recorder
 from hilctl.control.replanner import Replanner
 from hilctl.core.fbg import CurvatureDecoder, TipEstimator, checked_tip, frame_fault
 from hilctl.core.needle import CutPath, ForceProfile, RitzModel, insert_from_in_parts
+from hilctl.core.parts import whole
 from hilctl.core.pid import ForceController
 from hilctl.core.planner import Plan
 from hilctl.core.reverse import RemovalRules, ReverseModel
@@ -186,9 +187,9 @@ class Pipeline:
             self.estimator.tip_x(self.l0 + d, kx, 0.0)
         self.model.reverse_to(self.l0 + 1.0, self.cut, 0.0)
         stop = cfg.plan.force_stop_depth_mm
-        whole_run = insert_from_in_parts(
-            self.model, self.cut, 0.0, 1.0, 0.5, ForceProfile(0.0, 0.0, stop), lam0[0], 0
+        whole(
+            insert_from_in_parts(
+                self.model, self.cut, 0.0, 1.0, 0.5, ForceProfile(0.0, 0.0, stop), lam0[0], 0
+            )
         )
-        for _ in whole_run:  # one part: it runs to its end
-            pass
         controller.update(0.0, 0.0)
