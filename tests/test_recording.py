@@ -492,7 +492,8 @@ def test_every_event_is_what_the_events_schema_says(
 ) -> None:
     """Each kind of event, through the code that makes it, into a file: a run's
     activation and end, then (the loop kept) a stop, a CAN fault, an internal error and an
-    overrun warning, and the recorder's note of a column too small for the run's frames.
+    overrun warning, and the recorder's notes of a column too small for the run's frames and
+    of an FBG frame of the wrong shape.
     Each message carries only its schema's fields, of its schema's types."""
     import hilctl.recording as recording
     from hilctl.config import HilctlConfig
@@ -521,6 +522,9 @@ def test_every_event_is_what_the_events_schema_says(
     warning = lateness.warning(1.0)
     assert warning is not None
     events.emit("overrun", warning)
+    from hilctl.core.frames import WavelengthFrame
+
+    keep["loop"].fbg_tap(WavelengthFrame(10**6, 0, np.zeros((3, 5))))  # not the layout's shape
     rec.close()
     recorder().close()  # its file finished
 
@@ -528,7 +532,7 @@ def test_every_event_is_what_the_events_schema_says(
     got = _messages(mcap, topics.EVENTS)
     kinds = [e["event"] for e in got]
     assert kinds[:2] == ["activated", "done"]
-    assert set(kinds) == set(topics.EVENT_NAMES) - {"fbg_frames_without_wavelengths"}
+    assert set(kinds) == set(topics.EVENT_NAMES)
     with mcap.open("rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
