@@ -320,7 +320,7 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted() -> None:
             WavelengthFrame(3, 1, np.ones((3, 6))),
             WavelengthFrame(4, 2, np.ones((3, 6))),  # no room
         ]
-        rings.add_cycles([(0.001, 0, 0, 4)], [], [], fbg, 1)
+        rings.add_cycles([0.001], [(0, 0, 4)], [], [], fbg, 1)
         cursor = Cursor()
         _, kept = rings.read(cursor)
         assert (rings.count(FBG), rings.refused(FBG), rings.malformed()) == (3, 1, 2)
@@ -328,12 +328,12 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted() -> None:
         assert np.isnan(kept["wl"][:2]).all() and kept["wl"][2].tolist() == [1.0] * 18
         assert rings.count(CYCLES) == 1
         frames = [can.Message(arbitration_id=0x100 + k, data=bytes([k] * 8)) for k in range(3)]
-        rings.add_cycles([(0.002, 3, 0, 0)], frames, [], [], 2)  # one too many
+        rings.add_cycles([0.002], [(3, 0, 0)], frames, [], [], 2)  # one too many
         got, _ = rings.read(cursor)
         assert (rings.count(TX), rings.refused(TX), rings.count(RX)) == (2, 1, 0)
         assert got["id"].tolist() == [0x100, 0x101] and got["tx"].tolist() == [1, 1]
         assert got["t"].tolist() == [0.002, 0.002] and rings.count(CYCLES) == 2
-        rings.add_cycles([(0.003, 0, 0, 1)], [], [], fbg[3:], 3)  # still no room
+        rings.add_cycles([0.003], [(0, 0, 1)], [], [], fbg[3:], 3)  # still no room
         got, kept = rings.read(cursor)
         assert len(got) == len(kept) == 0 and rings.refused(FBG) == 2
     finally:
@@ -355,7 +355,7 @@ def test_a_frame_whose_wavelengths_are_not_in_order_in_memory_is_kept_whole() ->
             WavelengthFrame(2, 0, np.ascontiguousarray(wl.T).T),  # (3, 6), not C order
             WavelengthFrame(3, 0, np.asfortranarray(wl)),
         ]
-        rings.add_cycles([(0.001, 0, 0, 3)], [], [], fbg, 1)
+        rings.add_cycles([0.001], [(0, 0, 3)], [], [], fbg, 1)
         _, kept = rings.read(Cursor())
         assert [k.tolist() for k in kept["wl"]] == [wl.ravel().tolist()] * 3
         assert rings.malformed() == 0
@@ -376,7 +376,7 @@ def test_a_payload_longer_than_classic_cans_is_kept_cut_to_8_bytes_with_its_leng
             can.Message(arbitration_id=0x101, data=bytes(range(12)), is_fd=True),
             can.Message(arbitration_id=0x102, data=bytes(300)),
         ]
-        rings.add_cycles([(0.001, 0, 3, 0)], [], frames, [], 1)
+        rings.add_cycles([0.001], [(0, 3, 0)], [], frames, [], 1)
         got, _ = rings.read(Cursor())
         assert got["len"].tolist() == [8, 12, 255] and got["tx"].tolist() == [0, 0, 0]
         assert [bytes(d).ljust(8, b"\0") for d in got["data"]] == [
@@ -406,7 +406,7 @@ def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came(
         got_can, got_fbg = [], []
         cycle = 0
         for batch, cycles in enumerate(splits):
-            tx, rx, fbg, marks = [], [], [], []
+            tx, rx, fbg, marks, times = [], [], [], [], []
             for _ in range(cycles):
                 cycle += 1
                 t = cycle / 1000
@@ -418,8 +418,9 @@ def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came(
                     expected_can.append((t, 0x110, bytes([9, cycle, 0]), 3, 0))
                 fbg.append(WavelengthFrame(cycle, 10 * cycle, np.full((3, 6), float(cycle))))
                 expected_fbg.append((t, cycle, 10 * cycle))
-                marks.append((t, len(tx), len(rx), len(fbg)))
-            rings.add_cycles(marks, tx, rx, fbg, cycle)
+                times.append(t)
+                marks.append((len(tx), len(rx), len(fbg)))
+            rings.add_cycles(times, marks, tx, rx, fbg, cycle)
             if batch % 2:  # the reader reads after some batches only
                 got, kept = rings.read(cursor)
                 got_can += got.tolist()
@@ -577,7 +578,7 @@ def test_each_can_frame_is_written_with_cantools_signals_or_none() -> None:
     )
     rings = Rings(Sizes(cycles=4, columns=12, can=8, fbg=1, fbg_values=18))
     try:
-        rings.add_cycles([(0.001, 4, 0, 0)], frames, [], [], 1)
+        rings.add_cycles([0.001], [(4, 0, 0)], frames, [], [], 1)
         start = SimpleNamespace(t0_ns=0, fbg_shape=(3, 6), guide_to_tissue_mm=40.0)
         channels = dict.fromkeys(TOPICS, sink)
         writer = SimpleNamespace(flush=lambda: None)

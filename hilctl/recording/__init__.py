@@ -32,6 +32,8 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from hilctl.recording.rings import Rings, Sizes
 from hilctl.recording.writer import RunStart
 
@@ -266,11 +268,10 @@ class Recording:
         n = min(n, len(self.rings.cycles))  # beyond: rows the Recorder keeps to itself
         if not self.note:
             try:
-                times = self.rings.cycles[n - k : n, 0].tolist() if k else []
-                rows = [(t, *m) for t, m in zip(times, marks, strict=False)]
+                times = self.rings.cycles[max(n - k, 0) : n, 0]
                 if t_end is not None:
-                    rows.append((t_end, *marks[-1]))
-                self.rings.add_cycles(rows, self._sent, self._received, self._frames, n)
+                    times = np.append(times, t_end)
+                self.rings.add_cycles(times, marks, self._sent, self._received, self._frames, n)
             except Exception as err:  # a recording never stops a run: it stops, and says so
                 self.note = f"the recording stopped at cycle {n}: {type(err).__name__}: {err}"
                 self._loop.events.internal_error("recording (frames)", self.note, err)

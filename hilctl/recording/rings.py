@@ -8,7 +8,7 @@ reader, which is all this needs). A column that fills up stops taking records an
 what it refused; its capacity is the run's worst case, so that it does not happen.
 
 Columns, each a plain array of one type (so that the run fills it with one copy of bytes
-that C-level ``map``, ``bytes.join`` and ``struct`` made, not numpy's indexing):
+that comprehensions, ``bytes.join`` and ``struct`` made, not numpy's indexing):
 
 - ``cycles``: the Recorder's rows (:data:`hilctl.control.recorder.COLUMNS`): the Recorder
   writes them here directly;
@@ -29,6 +29,7 @@ import operator
 import os
 import struct
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from itertools import chain
 from pathlib import Path
@@ -46,10 +47,8 @@ _HEADER = 16
 #: The records :meth:`Rings.read` gives.
 CAN_DTYPE = np.dtype([("t", "<f8"), ("id", "<i8"), ("data", "S8"), ("len", "<i8"), ("tx", "<i8")])
 
-_DATA, _ID = operator.attrgetter("data"), operator.attrgetter("arbitration_id")
 _WAVELENGTHS, _SEQUENCE = operator.attrgetter("wavelengths_nm"), operator.attrgetter("sequence")
 _STAMP = operator.attrgetter("timestamp_ns")
-_DTYPE, _SIZE = operator.attrgetter("dtype"), operator.attrgetter("size")
 _FLOAT64 = np.dtype(np.float64)
 
 
@@ -120,7 +119,6 @@ class Rings:
         at = 8 * _HEADER
         self.cycles = np.ndarray((s.cycles, s.columns), np.float64, buffer=self._map, offset=at)
         at += 8 * s.cycles * s.columns
-        self._marks_at = at
         self.marks = np.ndarray((s.marks, 4), np.float64, buffer=self._map, offset=at)
         at += 8 * 4 * s.marks
         self._columns: dict[int, _Column] = {}
@@ -138,13 +136,15 @@ class Rings:
                 at += n * size
         if create:
             self._map[: 8 * _HEADER] = bytes(8 * _HEADER)
+        self._capacity = {MARKS: s.marks, TX: s.can, RX: s.can, FBG: s.fbg}
         self._n = [0] * _HEADER  # the run's side: what each column holds
         self._given = [0] * _HEADER  # ... and how many frames it was given (held or refused)
 
     # ------------------------------------------------------------------ the run's side
     def add_cycles(
         self,
-        marks: list[tuple[float, int, int, int]],
+        times: Sequence[float] | np.ndarray,
+        marks: list[tuple[int, int, int]],
         sent: list[Any],
         received: list[Any],
         frames: list[Any],
@@ -153,41 +153,40 @@ class Rings:
         """A batch of cycles' records, then the counts (cycles last: ``n``).
 
         ``sent``, ``received``: the python-can messages sent and received since the last
-        batch; ``frames``: the FBG frames given. ``marks``, one per cycle: its run time and
-        how many of each list had arrived by its end (any after the last mark belong to the
-        last cycle). A record a column cannot hold (it is full) is refused and counted, an
-        FBG frame whose wavelengths are not the layout's doubles (a bad frame, which the
-        loop counts as such) kept without them and counted: never an exception in the
-        loop's cycle.
+        batch; ``frames``: the FBG frames given. ``times`` and ``marks``, one per cycle: its
+        run time, and how many of each list had arrived by its end (any after the last mark
+        belong to the last cycle). A record a column cannot hold (it is full) is refused and
+        counted, an FBG frame whose wavelengths are not the layout's doubles (a bad frame,
+        which the loop counts as such) kept without them and counted: never an exception in
+        the loop's cycle.
 
-        A column at a time, over the batch, with C-level ``map``, ``bytes.join`` and
-        ``struct`` into the map: in the loop's cycle every Python statement costs 2–3× what
-        it costs warm, and numpy's indexing here, one batch in 128 cycles, cost the cycles
-        after it ~6 % of a lockstep insertion."""
-        if marks:
-            t_end = marks[-1][0]
-            base_tx, base_rx, base_fbg = self._given[TX], self._given[RX], self._given[FBG]
+        A column at a time, over the batch, with comprehensions, ``bytes.join`` and
+        ``struct`` into the map (in the loop's cycle every Python statement costs 2–3× what
+        it costs warm); the marks as one ``struct`` of their counts, put in place with
+        three slice assignments."""
+        k = min(len(times), len(marks))
+        if k:
+            base = self._given[TX], self._given[RX], self._given[FBG]
             self._add_can(TX, sent)
             self._add_can(RX, received)
             self._add_fbg(frames)
-            rows = [(t, base_tx + a, base_rx + b, base_fbg + c) for t, a, b, c in marks]
-            rows[-1] = (t_end, self._given[TX], self._given[RX], self._given[FBG])
-            packed = struct.pack(f"<{4 * len(rows)}d", *chain.from_iterable(rows))
-            self._put(MARKS, self._marks_at, 32, packed)
+            i, room = self._room(MARKS, k)
+            if room:
+                counts = struct.pack(f"<{3 * room}q", *chain.from_iterable(marks[:room]))
+                rows = self.marks[i : i + room]
+                rows[:, 0] = times[:room]
+                rows[:, 1:] = np.frombuffer(counts, np.int64).reshape(room, 3)
+                rows[:, 1:] += base
+                if room == k:  # the frames after the last mark are its cycle's
+                    rows[-1, 1:] = self._given[TX], self._given[RX], self._given[FBG]
+                self._n[MARKS] = self._hdr[MARKS] = i + room
         self._hdr[CYCLES] = n
-
-    def _put(self, column: int, at: int, size: int, data: bytes) -> None:
-        """``data`` (records of ``size`` bytes) appended to the column at ``at``, as many
-        as there is room for."""
-        i, room = self._room(column, len(data) // size)
-        self._map[at + size * i : at + size * (i + room)] = data[: size * room]
-        self._n[column] = self._hdr[column] = i + room
 
     def _room(self, column: int, k: int) -> tuple[int, int]:
         """Where ``k`` new records of the column go, and how many of them it has room for
         (the rest refused and counted)."""
-        s, i = self.sizes, self._n[column]
-        room = max(0, min(k, {MARKS: s.marks, TX: s.can, RX: s.can, FBG: s.fbg}[column] - i))
+        i = self._n[column]
+        room = max(0, min(k, self._capacity[column] - i))
         if room < k:
             self._hdr[_REFUSED + column] += k - room
         return i, room
@@ -197,19 +196,22 @@ class Rings:
         i, room = self._room(column, len(msgs))
         if not room:
             return
-        msgs = msgs[:room]
-        datas = list(map(_DATA, msgs))
+        if room < len(msgs):
+            msgs = msgs[:room]
+        # Comprehensions, not map(attrgetter): python 3.11 specialises their attribute
+        # loads (a can.Message has slots), at half the cost.
+        datas = [m.data for m in msgs]
+        blob = b"".join(datas)
         try:
             lengths = bytes(map(len, datas))
         except ValueError:  # a payload of over 255 bytes (not CAN's)
             lengths = b""
-        blob = b"".join(datas)
-        if len(blob) != 8 * room or not lengths or max(lengths) > 8:
+        if len(blob) != 8 * room or lengths.count(8) != room:
             # zero-padded or cut to the record's 8 bytes (its length says how many count)
             blob = b"".join(bytes(d[:8]).ljust(8, b"\0") for d in datas)
             lengths = bytes(min(len(d), 255) for d in datas)
         at = self._columns[column].at
-        ids = struct.pack(f"<{room}q", *map(_ID, msgs))
+        ids = struct.pack(f"<{room}q", *[m.arbitration_id for m in msgs])
         self._map[at["id"] + 8 * i : at["id"] + 8 * (i + room)] = ids
         self._map[at["data"] + 8 * i : at["data"] + 8 * (i + room)] = blob
         self._map[at["len"] + i : at["len"] + i + room] = lengths
@@ -220,22 +222,26 @@ class Rings:
         i, room = self._room(FBG, len(frames))
         if not room:
             return
-        frames = frames[:room]
-        wls = list(map(_WAVELENGTHS, frames))
+        if room < len(frames):
+            frames = frames[:room]
         size = self.sizes.fbg_values
+        try:  # WavelengthFrames (NamedTuples): their three columns in one C call
+            seqs, stamps, wls = zip(*frames, strict=True)
+        except (TypeError, ValueError):
+            seqs = tuple(map(_SEQUENCE, frames))
+            stamps = tuple(map(_STAMP, frames))
+            wls = tuple(map(_WAVELENGTHS, frames))
         try:  # every frame the layout's doubles, in order in memory: one join
-            good = set(map(_DTYPE, wls)) == {_FLOAT64} and set(map(_SIZE, wls)) == {size}
+            good = {w.dtype for w in wls} == {_FLOAT64} and {w.size for w in wls} == {size}
             blob = b"".join(wls) if good else b""
         except (AttributeError, TypeError, BufferError):
             blob = b""
         if len(blob) != 8 * size * room:
             blob = b"".join(map(self._wavelength_bytes, wls))
         at = self._columns[FBG].at
-        self._map[at["seq"] + 8 * i : at["seq"] + 8 * (i + room)] = struct.pack(
-            f"<{room}q", *map(_SEQUENCE, frames)
-        )
+        self._map[at["seq"] + 8 * i : at["seq"] + 8 * (i + room)] = struct.pack(f"<{room}q", *seqs)
         self._map[at["stamp"] + 8 * i : at["stamp"] + 8 * (i + room)] = struct.pack(
-            f"<{room}q", *map(_STAMP, frames)
+            f"<{room}q", *stamps
         )
         self._map[at["wl"] + 8 * size * i : at["wl"] + 8 * size * (i + room)] = blob
         self._n[FBG] = self._hdr[FBG] = i + room
