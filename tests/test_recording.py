@@ -341,6 +341,32 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted() -> None:
         rings.unlink()
 
 
+def test_marks_the_column_cannot_hold_are_refused_and_counted_and_the_rest_kept() -> None:
+    """More cycles than the marks column holds (the Recorder grew past the run's worst
+    case): the marks that fit are kept, each at its time and with its counts, the rest
+    refused and counted, and the frames of the cycles kept all have a cycle."""
+    from hilctl.recording.rings import MARKS, TX, Cursor, Rings, Sizes
+
+    rings = Rings(Sizes(cycles=1, columns=12, can=16, fbg=1, fbg_values=18))  # 3 marks
+    try:
+        frames = [can.Message(arbitration_id=0x80, data=bytes([k + 1] * 8)) for k in range(5)]
+        times = [0.001 * (k + 1) for k in range(5)]
+        rings.add_cycles(times, [(k + 1, 0, 0) for k in range(5)], frames, [], [], 1)
+        assert (rings.count(MARKS), rings.refused(MARKS)) == (3, 2)
+        assert rings.marks[:3].tolist() == [
+            [0.001, 1.0, 0.0, 0.0],
+            [0.002, 2.0, 0.0, 0.0],
+            [0.003, 3.0, 0.0, 0.0],
+        ]
+        got, _ = rings.read(Cursor())
+        assert rings.count(TX) == 5
+        assert got["t"].tolist() == [0.001, 0.002, 0.003]  # the frames of the kept marks
+        assert [bytes(d)[:1] for d in got["data"]] == [b"\x01", b"\x02", b"\x03"]
+    finally:
+        rings.close()
+        rings.unlink()
+
+
 def test_a_frame_whose_wavelengths_are_not_in_order_in_memory_is_kept_whole() -> None:
     """Wavelengths that are a view (a transpose, Fortran order) cannot be joined as bytes:
     they are copied in C order, with every other frame of the batch as it was."""
