@@ -46,6 +46,21 @@ WITHIN_S = 0.025
 BEYOND_S = 0.1
 
 
+def _stall_tolerant(cfg: HilctlConfig, budget_ms: float) -> HilctlConfig:
+    """``cfg`` with the drive's watchdog and hilctl's drive-status silence rule at 60 ms and
+    the FBG silence budget at ``budget_ms``: the tests that use it try something else than
+    those rules (tests/test_faults.py tries them at their defaults), and at 20 ms this VM's
+    own stalls, up to several ms at any time and more in its slow spells, stop a run now
+    and then."""
+    return cfg.model_copy(
+        update={
+            "end_effector": {**cfg.end_effector, "watchdog_ms": 60.0},
+            "can": cfg.can.model_copy(update={"status_timeout_ms": 60.0}),
+            "loop": cfg.loop.model_copy(update={"overrun_budget_ms": budget_ms}),
+        }
+    )
+
+
 def _run_with_pause(
     short_cfg: HilctlConfig, pause_s: float, loop_too: bool
 ) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any]]]]:
@@ -66,14 +81,7 @@ def _run_with_pause(
     # ~40 runs here (the FBG silence, or hilctl's drive-status silence). Nor are the end
     # effector's watchdog and hilctl's drive-status rule what they try (tests/test_faults.py
     # does, at their defaults): both 60 ms.
-    cfg = _bench_config(short_cfg, 3.0)
-    cfg = cfg.model_copy(
-        update={
-            "end_effector": {**cfg.end_effector, "watchdog_ms": 60.0},
-            "can": cfg.can.model_copy(update={"status_timeout_ms": 60.0}),
-            "loop": cfg.loop.model_copy(update={"overrun_budget_ms": BUDGET_MS}),
-        }
-    )
+    cfg = _stall_tolerant(_bench_config(short_cfg, 3.0), BUDGET_MS)
     events: list[tuple[str, dict[str, Any]]] = []
     calls = {"n": 0}
     with FirmwareSim(cfg, "realtime") as sim:
@@ -163,8 +171,10 @@ def test_a_bus_that_never_runs_dry_never_holds_up_the_cycle(short_cfg: HilctlCon
     from hilctl.io.bus import make_bus
     from hilctl.io.demodulators import make_demodulator
 
-    cfg = _bench_config(short_cfg, 3.0)
-    cfg = cfg.model_copy(update={"end_effector": {**cfg.end_effector, "watchdog_ms": 60.0}})
+    # What this tries is that the loop comes back from the bus, not the 20 ms silence
+    # rules: in CI a 20 ms drive-status silence stopped it once (2026-12-17), a stall of
+    # the VM, as in the pause tests.
+    cfg = _stall_tolerant(_bench_config(short_cfg, 3.0), 60.0)
 
     def hung(signum: int, frame: Any) -> None:
         raise _Hung
