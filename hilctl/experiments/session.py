@@ -15,11 +15,12 @@ A session file (TOML, validated like every config; keys in :class:`SessionFile`)
 
 Each run writes, under ``OUT/<name>-<UTC timestamp>/<group>-<rep>/``: ``cycles.csv`` (one row
 per cycle, units in the column names: pandas ``read_csv`` and MATLAB ``readtable`` read it
-as it is), ``can.asc`` (the CAN trace through python-can's ASCWriter), ``config.json`` (the
-resolved config) and ``meta.json`` (package version, git revision, seed, controller, the
-run's figures and faults). A run that did not finish keeps an ``INCOMPLETE`` file with the
-reason; what was recorded up to the stop is on disk either way. SIGINT or SIGTERM stops the
-current run safely and ends the session (exit status 130).
+as it is), ``can.asc`` (the CAN trace: python-can's ASCWriter, its lines made in batches,
+:mod:`hilctl.io.asc_trace`), ``config.json`` (the resolved config) and ``meta.json``
+(package version, git revision, seed, controller, the run's figures and faults). A run that
+did not finish keeps an ``INCOMPLETE`` file with the reason; what was recorded up to the
+stop is on disk either way. SIGINT or SIGTERM stops the current run safely and ends the
+session (exit status 130).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from hilctl.control.recorder import COLUMNS
 from hilctl.errors import ConfigError, HilctlError, SessionInterrupted
 from hilctl.experiments.simulate import nominal_plan, simulate
 from hilctl.experiments.stopping import on_stop_signals
+from hilctl.io.asc_trace import AscTrace
 
 INCOMPLETE = "INCOMPLETE"
 
@@ -371,7 +373,7 @@ def _one_run(
     (run_dir / INCOMPLETE).write_text("running\n", encoding="utf-8")
     (run_dir / "config.json").write_text(json.dumps(resolved_dump(cfg), indent=1), encoding="utf-8")
     keep: dict[str, Any] = {}
-    writer = can.ASCWriter(str(run_dir / "can.asc"))
+    writer = AscTrace(str(run_dir / "can.asc"))
     identity = {
         "hilctl_version": __version__, "git_revision": revision, "seed": str(seed),
         "session": run_dir.parent.name, "run": run_dir.name, "group": group.name,

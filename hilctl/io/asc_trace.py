@@ -1,0 +1,104 @@
+"""A run's CAN trace as an ASC file (``can.asc``): python-can's :class:`can.ASCWriter`, its
+lines made in batches.
+
+``ASCWriter.on_message_received`` formats each frame through two ``str.format`` calls and
+writes it: ~8 µs a frame here, ~80 000 frames an 80 mm lockstep insertion, a sixth of a
+session run's time (py-spy, 2026-12-17). :class:`AscTrace` is an ``ASCWriter`` that keeps a
+classical data frame until :data:`BATCH_FRAMES` have come and then writes their lines at
+once, each line made of the same two templates (``FORMAT_EVENT``, ``FORMAT_MESSAGE``) with
+what they share looked up once: the text of a frame's channel, ID, direction and DLC, and of
+its time. ~1.8 µs a frame. Anything else (the first frame, which writes the header; error,
+remote and FD frames; a frame without a time) flushes the batch and goes through
+``ASCWriter`` as it is, so the file is the one ``ASCWriter`` writes, byte for byte
+(tests/test_asc_trace.py holds the two equal on arbitrary frames; python-can stays the
+reference). If python-can's templates ever change
+shape, every frame takes ``ASCWriter``'s own path.
+
+What a crash of the run's process loses: the frames of the batch not yet written, at most
+:data:`BATCH_FRAMES`, besides what the file's buffer held (ASCWriter's too).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import can
+from can.util import channel2int
+
+#: Frames held before their lines are written: 64 (16 lockstep ticks of four frames, ~16 ms
+#: of a real-time run, whose trace is written on the loop's thread). Their lines take
+#: ~0.12 ms, in one cycle; 512 would save 0.1 µs a frame and take ~0.9 ms (measured here).
+BATCH_FRAMES = 64
+
+
+class AscTrace(can.ASCWriter):
+    """``can.ASCWriter(path)`` with its lines made in batches (see the module doc). A
+    python-can Listener; :meth:`stop` writes what is held and closes the file."""
+
+    def __init__(self, file: Any, channel: int = 1, **kwargs: Any) -> None:
+        super().__init__(file, channel=channel, **kwargs)
+        self._held: list[can.Message] = []
+        #: (channel, ID, extended, Rx, DLC) → the line's middle: "1  100  …  Tx   d 8 ".
+        self._heads: dict[tuple[Any, int, bool, bool, int], str] = {}
+        self._batched = self.FORMAT_EVENT.endswith("{message}\n") and self.FORMAT_MESSAGE.endswith(
+            " {data}"
+        )
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if (
+            self._batched
+            and self.header_written
+            and msg.timestamp is not None
+            and not (msg.is_error_frame or msg.is_remote_frame or msg.is_fd)
+        ):
+            held = self._held
+            held.append(msg)
+            if len(held) >= BATCH_FRAMES:
+                self.flush_held()
+            return
+        self.flush_held()  # what came before goes first
+        super().on_message_received(msg)
+
+    def flush_held(self) -> None:
+        """Write the lines of the frames held (in the order they came)."""
+        held = self._held
+        if not held:
+            return
+        heads, started, event = self._heads, self.started, self.FORMAT_EVENT
+        lines = []
+        last_t: float | None = None
+        stamp = ""
+        for msg in held:
+            key = (msg.channel, msg.arbitration_id, msg.is_extended_id, msg.is_rx, msg.dlc)
+            head = heads.get(key)
+            if head is None:
+                head = heads[key] = self._head(msg)
+            t = msg.timestamp
+            if t != last_t:  # ASCWriter.log_event's relative time, one text per time
+                last_t = t
+                # event.format(message="") is the line up to its message: the time's text
+                stamp = event.format(timestamp=t - started if t >= started else t, message="")
+                stamp = stamp[:-1]
+            lines.append(f"{stamp}{head}{msg.data.hex(' ').upper()}\n")
+        held.clear()
+        self.file.write("".join(lines))
+
+    def _head(self, msg: can.Message) -> str:
+        """A classical data frame's line between its time and its data, as
+        ``ASCWriter.on_message_received`` makes it (its data left empty)."""
+        channel = channel2int(msg.channel)
+        channel = self.channel if channel is None else channel + 1
+        arb_id = f"{msg.arbitration_id:X}" + ("x" if msg.is_extended_id else "")
+        text: str = self.FORMAT_MESSAGE.format(
+            channel=channel,
+            id=arb_id,
+            dir="Rx" if msg.is_rx else "Tx",
+            dtype=f"d {msg.dlc:x}",
+            data="",
+        )
+        return text
+
+    def stop(self) -> None:
+        if not self.file.closed:
+            self.flush_held()
+        super().stop()
