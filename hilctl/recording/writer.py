@@ -15,6 +15,7 @@ streaming reader opens.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import os
 import sys
@@ -195,8 +196,6 @@ def _open(start: RunStart) -> _Run:
     import foxglove
     from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
-    from hilctl.io.can_protocol import Codec
-
     context = foxglove.Context()
     writer = foxglove.open_mcap(
         start.path,
@@ -215,9 +214,18 @@ def _open(start: RunStart) -> _Run:
         writer.write_metadata(name, values)
     rings = Rings(start.sizes, path=start.rings_path)
     rings.unlink()  # mapped now: the file can go (the run has its own mapping)
-    run = _Run(start, rings, writer, topics.channels(context), Codec.load(strict=False), context)
+    run = _Run(start, rings, writer, topics.channels(context), _codec(), context)
     run.flushed_at = time.monotonic()
     return run
+
+
+@functools.cache
+def _codec() -> Any:
+    """The shipped DBC's codec, built once per process (~0.1 s: cantools parses the DBC,
+    each message's layout is compiled); the recorder only reads its layouts."""
+    from hilctl.io.can_protocol import Codec
+
+    return Codec.load(strict=False)
 
 
 def _log(run: _Run, view: Live | None, topic: str, t_s: float, payload: Any) -> None:
