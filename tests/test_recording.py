@@ -33,6 +33,22 @@ TOPICS = {
 }  # fmt: skip
 
 
+def _given_as(form: str, msgs: list[can.Message]) -> Any:
+    """CAN frames as a run hands them to the columns: python-can messages (a trace's), or
+    taken as they passed (the lockstep buses' taps, :class:`TakenFrames`)."""
+    from hilctl.recording.rings import TakenFrames
+
+    if form == "messages":
+        return msgs
+    taken = TakenFrames()
+    for msg in msgs:
+        taken.take(msg)
+    return taken
+
+
+FORMS = ["messages", "taken"]
+
+
 def _session(tmp_path: Path, depth_mm: float, speed_mm_s: float = 5.0) -> Path:
     (tmp_path / "scenario.toml").write_text(
         f"[insertion]\ndepth_mm = {depth_mm}\nspeed_mm_s = {speed_mm_s}\n"
@@ -308,7 +324,8 @@ def test_a_recorder_that_dies_mid_run_costs_the_file_not_the_run(
     assert "recorder process" in meta["recording"]["note"]
 
 
-def test_a_frame_the_columns_cannot_hold_is_refused_and_counted() -> None:
+@pytest.mark.parametrize("form", FORMS)
+def test_a_frame_the_columns_cannot_hold_is_refused_and_counted(form: str) -> None:
     from hilctl.core.frames import WavelengthFrame
     from hilctl.recording.rings import CYCLES, FBG, RX, TX, Cursor, Rings, Sizes
 
@@ -328,7 +345,7 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted() -> None:
         assert np.isnan(kept["wl"][:2]).all() and kept["wl"][2].tolist() == [1.0] * 18
         assert rings.count(CYCLES) == 1
         frames = [can.Message(arbitration_id=0x100 + k, data=bytes([k] * 8)) for k in range(3)]
-        rings.add_cycles([0.002], [(3, 0, 0)], frames, [], [], 2)  # one too many
+        rings.add_cycles([0.002], [(3, 0, 0)], _given_as(form, frames), [], [], 2)  # one too many
         got, _ = rings.read(cursor)
         assert (rings.count(TX), rings.refused(TX), rings.count(RX)) == (2, 1, 0)
         assert got["id"].tolist() == [0x100, 0x101] and got["tx"].tolist() == [1, 1]
@@ -341,7 +358,10 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted() -> None:
         rings.unlink()
 
 
-def test_marks_the_column_cannot_hold_are_refused_and_counted_and_the_rest_kept() -> None:
+@pytest.mark.parametrize("form", FORMS)
+def test_marks_the_column_cannot_hold_are_refused_and_counted_and_the_rest_kept(
+    form: str,
+) -> None:
     """More cycles than the marks column holds (the Recorder grew past the run's worst
     case): the marks that fit are kept, each at its time and with its counts, the rest
     refused and counted, and the frames of the cycles kept all have a cycle."""
@@ -351,7 +371,8 @@ def test_marks_the_column_cannot_hold_are_refused_and_counted_and_the_rest_kept(
     try:
         frames = [can.Message(arbitration_id=0x80, data=bytes([k + 1] * 8)) for k in range(5)]
         times = [0.001 * (k + 1) for k in range(5)]
-        rings.add_cycles(times, [(k + 1, 0, 0) for k in range(5)], frames, [], [], 1)
+        marks = [(k + 1, 0, 0) for k in range(5)]
+        rings.add_cycles(times, marks, _given_as(form, frames), [], [], 1)
         assert (rings.count(MARKS), rings.refused(MARKS)) == (3, 2)
         assert rings.marks[:3].tolist() == [
             [0.001, 1.0, 0.0, 0.0],
@@ -390,7 +411,10 @@ def test_a_frame_whose_wavelengths_are_not_in_order_in_memory_is_kept_whole() ->
         rings.unlink()
 
 
-def test_a_payload_longer_than_classic_cans_is_kept_cut_to_8_bytes_with_its_length() -> None:
+@pytest.mark.parametrize("form", FORMS)
+def test_a_payload_longer_than_classic_cans_is_kept_cut_to_8_bytes_with_its_length(
+    form: str,
+) -> None:
     """A CAN FD frame (12 bytes) or a python-can Message with any longer payload (300) on the
     bus: its first 8 bytes kept, its length said (at most 255), the other frames whole."""
     from hilctl.recording.rings import Cursor, Rings, Sizes
@@ -402,7 +426,7 @@ def test_a_payload_longer_than_classic_cans_is_kept_cut_to_8_bytes_with_its_leng
             can.Message(arbitration_id=0x101, data=bytes(range(12)), is_fd=True),
             can.Message(arbitration_id=0x102, data=bytes(300)),
         ]
-        rings.add_cycles([0.001], [(0, 3, 0)], [], frames, [], 1)
+        rings.add_cycles([0.001], [(0, 3, 0)], [], _given_as(form, frames), [], 1)
         got, _ = rings.read(Cursor())
         assert got["len"].tolist() == [8, 12, 255] and got["tx"].tolist() == [0, 0, 0]
         assert [bytes(d).ljust(8, b"\0") for d in got["data"]] == [
@@ -415,10 +439,11 @@ def test_a_payload_longer_than_classic_cans_is_kept_cut_to_8_bytes_with_its_leng
         rings.unlink()
 
 
-@example(splits=[0, 0, 0, 0, 0])
-@given(st.lists(st.integers(0, 3), min_size=1, max_size=12))
+@example(splits=[0, 0, 0, 0, 0], form="messages")
+@example(splits=[3, 1, 2], form="taken")
+@given(st.lists(st.integers(0, 3), min_size=1, max_size=12), st.sampled_from(FORMS))
 def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came(
-    splits: list[int],
+    splits: list[int], form: str
 ) -> None:
     """Frames given over batches of any size (a batch per entry of ``splits``: its cycles)
     read back each at its cycle's time, sent before received within a cycle, every byte
@@ -446,7 +471,7 @@ def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came(
                 expected_fbg.append((t, cycle, 10 * cycle))
                 times.append(t)
                 marks.append((len(tx), len(rx), len(fbg)))
-            rings.add_cycles(times, marks, tx, rx, fbg, cycle)
+            rings.add_cycles(times, marks, _given_as(form, tx), _given_as(form, rx), fbg, cycle)
             if batch % 2:  # the reader reads after some batches only
                 got, kept = rings.read(cursor)
                 got_can += got.tolist()
@@ -463,6 +488,38 @@ def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came(
     finally:
         rings.close()
         rings.unlink()
+
+
+def test_a_lockstep_bus_takes_each_frame_as_it_passes_and_holds_none() -> None:
+    """The lockstep buses' inline tap (a recorded run's) takes what TakenFrames.take takes,
+    and keeps no reference to the frame: once the peer has read it, it is gone."""
+    from hilctl.io.lockstep_bus import lockstep_pair
+    from hilctl.recording.rings import TakenFrames
+
+    a, b = lockstep_pair()
+    a.tap, expected = TakenFrames(), TakenFrames()
+    msgs = [
+        can.Message(arbitration_id=0x100, data=bytes(range(8))),
+        can.Message(arbitration_id=0x101, data=b"\x01\x02\x03"),
+        can.Message(arbitration_id=0x102, data=bytes(12), is_fd=True),
+    ]
+    try:
+        for msg in msgs:
+            before = sys.getrefcount(msg)
+            a.send(msg)
+            assert b.recv(0.0) is msg
+            assert sys.getrefcount(msg) == before  # no reference kept by the tap
+            expected.take(msg)
+    finally:
+        a.shutdown()
+        b.shutdown()
+    assert (a.tap.ids, bytes(a.tap.data), a.tap.lens) == (
+        expected.ids,
+        bytes(expected.data),
+        expected.lens,
+    )
+    assert a.tap.ids == [0x100, 0x101, 0x102] and a.tap.lens == [8, 3, 12]
+    assert a.tap.payloads() == [bytes(range(8)), b"\x01\x02\x03", bytes(12)]
 
 
 def test_a_recorder_that_stops_reading_never_blocks_its_sender() -> None:

@@ -7,7 +7,12 @@ minutes apart do not compare. This tool keeps one warmed worker process per code
 insertion each, in turn, alternating which goes first; each pair is run at the same
 moment, and the ratio of the two is what it prints, with the medians.
 
-Usage: python tools/lockstep_ab.py REV [--pairs 10] [--controller rl-apid]
+With ``--recorded`` each worker runs every seed twice, unrecorded and recorded to a
+``run.mcap`` (``hilctl bench lockstep --recording``'s run), in turn; it prints each code
+base's recording cost (the median of its seeds' recorded/unrecorded − 1) and the ratio of
+the recorded runs.
+
+Usage: python tools/lockstep_ab.py REV [--pairs 10] [--controller rl-apid] [--recorded]
 """
 
 from __future__ import annotations
@@ -36,11 +41,32 @@ for line in sys.stdin:
     print(json.dumps({"wall_s": out["wall_s"]}), flush=True)
 """
 
+#: The worker with ``--recorded``: each seed unrecorded and recorded, in turn.
+RECORDED_WORKER = """
+import json, pathlib, sys, tempfile
+from hilctl.config import HilctlConfig
+from hilctl.devtools.bench import _recorded_run
+from hilctl.experiments.simulate import nominal_plan, simulate
+cfg = HilctlConfig(); plan = nominal_plan(cfg); controller = sys.argv[1]
+tmp = pathlib.Path(tempfile.mkdtemp())
+simulate(cfg, controller, seed=0, plan=plan)
+_recorded_run(cfg, controller, 0, plan, tmp / "warm")
+print("ready", flush=True)
+for k, line in enumerate(sys.stdin):
+    seed, walls = int(line), {}
+    for kind in ("plain", "recorded") if k % 2 == 0 else ("recorded", "plain"):
+        if kind == "plain":
+            walls[kind] = simulate(cfg, controller, seed=seed, plan=plan)["wall_s"]
+        else:
+            walls[kind] = _recorded_run(cfg, controller, seed, plan, tmp / f"r{k}")[0]
+    print(json.dumps({"wall_s": walls["recorded"], "plain_s": walls["plain"]}), flush=True)
+"""
 
-def _worker(root: Path, controller: str) -> subprocess.Popen[str]:
+
+def _worker(root: Path, controller: str, recorded: bool) -> subprocess.Popen[str]:
     env = dict(os.environ, PYTHONPATH=str(root))
     proc = subprocess.Popen(
-        [sys.executable, "-c", WORKER, controller],
+        [sys.executable, "-c", RECORDED_WORKER if recorded else WORKER, controller],
         cwd=root, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert proc.stdout is not None
@@ -49,11 +75,12 @@ def _worker(root: Path, controller: str) -> subprocess.Popen[str]:
     return proc
 
 
-def _run(proc: subprocess.Popen[str], seed: int) -> float:
+def _run(proc: subprocess.Popen[str], seed: int) -> dict[str, float]:
     assert proc.stdin is not None and proc.stdout is not None
     proc.stdin.write(f"{seed}\n")
     proc.stdin.flush()
-    return float(json.loads(proc.stdout.readline())["wall_s"])
+    out: dict[str, float] = json.loads(proc.stdout.readline())
+    return out
 
 
 def main() -> int:
@@ -61,6 +88,7 @@ def main() -> int:
     ap.add_argument("rev", help="the other revision (a commit, a tag, a branch)")
     ap.add_argument("--pairs", type=int, default=10)
     ap.add_argument("--controller", default="rl-apid")
+    ap.add_argument("--recorded", action="store_true", help="recorded runs, and their cost")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         other = Path(tmp) / "other"
@@ -70,12 +98,18 @@ def main() -> int:
         )
         try:
             roots = {"other": other, "this": ROOT}
-            procs = {name: _worker(root, args.controller) for name, root in roots.items()}
+            procs = {
+                name: _worker(root, args.controller, args.recorded) for name, root in roots.items()
+            }
             walls: dict[str, list[float]] = {"other": [], "this": []}
+            cost: dict[str, list[float]] = {"other": [], "this": []}
             for i in range(args.pairs):
                 seed = 1 + i % 5
                 for name in ("this", "other") if i % 2 else ("other", "this"):
-                    walls[name].append(_run(procs[name], seed))
+                    out = _run(procs[name], seed)
+                    walls[name].append(out["wall_s"])
+                    if "plain_s" in out:
+                        cost[name].append(100.0 * (out["wall_s"] / out["plain_s"] - 1.0))
                 print(
                     f"seed {seed}: {args.rev} {walls['other'][-1]:.3f} s, "
                     f"this tree {walls['this'][-1]:.3f} s, "
@@ -90,6 +124,12 @@ def main() -> int:
                 f"{statistics.median(walls['this']):.3f} s, median ratio "
                 f"{statistics.median(ratios):.3f}"
             )
+            if args.recorded:
+                print(
+                    f"recording cost (median of the seeds' pairs): {args.rev} "
+                    f"{statistics.median(cost['other']):.1f} %, this tree "
+                    f"{statistics.median(cost['this']):.1f} %"
+                )
         finally:
             subprocess.run(
                 ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(other)], check=False

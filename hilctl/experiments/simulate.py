@@ -97,7 +97,7 @@ def simulate(
         if "attach" in keep:  # the run's recording (hilctl.recording)
             keep["attach"](loop)
     if isinstance(can_trace, Recording):  # the recording alone: its own taps, no listener
-        ctl_bus.trace, sim_bus.trace = can_trace.can_tx, can_trace.can_rx
+        ctl_bus.tap, sim_bus.tap = can_trace.sent, can_trace.received
     elif can_trace is not None:
 
         def traced(is_rx: bool) -> Callable[[Any], None]:

@@ -25,12 +25,22 @@ class LockstepBus(can.BusABC):
         self._open = True
         #: Called with every frame sent on this bus (a CAN trace), if set.
         self.trace: Callable[[can.Message], None] | None = None
+        #: Or, for a run's recording, where each frame's ID, payload and length go as it is
+        #: sent (``ids`` and ``lens`` lists, ``data`` a bytearray: a
+        #: :class:`hilctl.recording.rings.TakenFrames`), taken here without a call.
+        self.tap: Any = None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if not self._open or self.peer is None or not self.peer._open:
             raise can.CanOperationError("lockstep bus is closed")
         if self.trace is not None:
             self.trace(msg)
+        tap = self.tap
+        if tap is not None:
+            data = msg.data
+            tap.ids.append(msg.arbitration_id)
+            tap.data += data
+            tap.lens.append(len(data))
         self.peer._rx.append(msg)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from hilctl.recording.rings import Rings, Sizes
+from hilctl.recording.rings import Rings, Sizes, TakenFrames
 from hilctl.recording.writer import RunStart
 
 #: How long the recorder may take to take a run (s; its first start imports foxglove).
@@ -171,12 +171,11 @@ class Recording:
         self.clock: Callable[[], float] = lambda: 0.0
         self._loop: Any = _NoLoop()
         self._period = 1.0
-        # The frames since the last cycle, as python-can gave them; the lockstep buses append
-        # to these directly (a C call per frame), the rest through can().
-        self._sent: list[Any] = []
-        self._received: list[Any] = []
-        self.can_tx = self._sent.append
-        self.can_rx = self._received.append
+        # The frames since the last batch, taken as they passed (their IDs, payloads and
+        # lengths, no frame object held): the lockstep buses fill these inline
+        # (LockstepBus.tap), the rest through can().
+        self.sent = TakenFrames()
+        self.received = TakenFrames()
         self._frames: list[Any] = []  # the FBG frames since the last cycle, likewise
         # The cycles since the last batch: how many frames of each list had come by each.
         self._marks: list[tuple[int, int, int]] = []
@@ -244,7 +243,10 @@ class Recording:
     # ------------------------------------------------------------------ taps (the run's path)
     def can(self, msg: Any) -> None:
         """A frame of the run's CAN trace (``msg.is_rx`` says its direction)."""
-        (self._received if msg.is_rx else self._sent).append(msg)
+        taken, data = self.received if msg.is_rx else self.sent, msg.data
+        taken.ids.append(msg.arbitration_id)  # TakenFrames.take, inline: one call a frame
+        taken.data += data
+        taken.lens.append(len(data))
 
     on_message_received = can  # a python-can Listener's method: the recording as a CAN trace
 
@@ -257,7 +259,7 @@ class Recording:
         """A cycle's row is written (Recorder.add): the frames so far are its, and when the
         batch is full they go into the shared file and the counts are published. (All
         this runs in the loop's cycle: two statements.)"""
-        self._marks.append((len(self._sent), len(self._received), len(self._frames)))
+        self._marks.append((len(self.sent.ids), len(self.received.ids), len(self._frames)))
         if n >= self._flush_at:
             self._publish(n)
 
@@ -271,12 +273,12 @@ class Recording:
                 times = self.rings.cycles[max(n - k, 0) : n, 0]
                 if t_end is not None:
                     times = np.append(times, t_end)
-                self.rings.add_cycles(times, marks, self._sent, self._received, self._frames, n)
+                self.rings.add_cycles(times, marks, self.sent, self.received, self._frames, n)
             except Exception as err:  # a recording never stops a run: it stops, and says so
                 self.note = f"the recording stopped at cycle {n}: {type(err).__name__}: {err}"
                 self._loop.events.internal_error("recording (frames)", self.note, err)
-        self._sent.clear()
-        self._received.clear()
+        self.sent.clear()
+        self.received.clear()
         self._frames.clear()
         marks.clear()
         # The next batch: BATCH_S of cycles at the rate this one came, at most BATCH_CYCLES.
@@ -296,7 +298,7 @@ class Recording:
         the recorder told to finish the file. Returns what meta.json says of it."""
         if self._recorder is not None:
             # The batch so far, and the frames after the last cycle, at the time now.
-            self._marks.append((len(self._sent), len(self._received), len(self._frames)))
+            self._marks.append((len(self.sent.ids), len(self.received.ids), len(self._frames)))
             self._publish(self._recorder.n, t_end=self.clock())
             self._recorder.unshare()
         sent = self.process.send(("end", self.run))

@@ -52,6 +52,44 @@ _STAMP = operator.attrgetter("timestamp_ns")
 _FLOAT64 = np.dtype(np.float64)
 
 
+class TakenFrames:
+    """CAN frames as they pass, by column: their IDs, their payloads end to end and their
+    lengths. The lockstep buses fill it inline in their ``send`` (three appends, no call),
+    so that no python-can frame is held for a batch: a run that keeps ~600 frame objects
+    alive for 128 cycles runs ~5 % slower than one that lets them go (the frames and their
+    payloads no longer fit the caches). :meth:`take` does the same for a frame from
+    anywhere else."""
+
+    __slots__ = ("data", "ids", "lens")
+
+    def __init__(self) -> None:
+        self.ids: list[int] = []
+        self.data = bytearray()
+        self.lens: list[int] = []
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def take(self, msg: Any) -> None:
+        data = msg.data
+        self.ids.append(msg.arbitration_id)
+        self.data += data
+        self.lens.append(len(data))
+
+    def clear(self) -> None:
+        self.ids.clear()
+        self.lens.clear()
+        del self.data[:]
+
+    def payloads(self) -> list[bytes]:
+        """Each frame's payload (the slow path: some frame is not 8 bytes)."""
+        out, at = [], 0
+        for n in self.lens:
+            out.append(bytes(self.data[at : at + n]))
+            at += n
+        return out
+
+
 @dataclass(frozen=True)
 class Sizes:
     cycles: int
@@ -145,20 +183,20 @@ class Rings:
         self,
         times: Sequence[float] | np.ndarray,
         marks: list[tuple[int, int, int]],
-        sent: list[Any],
-        received: list[Any],
+        sent: list[Any] | TakenFrames,
+        received: list[Any] | TakenFrames,
         frames: list[Any],
         n: int,
     ) -> None:
         """A batch of cycles' records, then the counts (cycles last: ``n``).
 
-        ``sent``, ``received``: the python-can messages sent and received since the last
-        batch; ``frames``: the FBG frames given. ``times`` and ``marks``, one per cycle: its
-        run time, and how many of each list had arrived by its end (any after the last mark
-        belong to the last cycle). A record a column cannot hold (it is full) is refused and
-        counted, an FBG frame whose wavelengths are not the layout's doubles (a bad frame,
-        which the loop counts as such) kept without them and counted: never an exception in
-        the loop's cycle.
+        ``sent``, ``received``: the CAN frames sent and received since the last batch, as
+        python-can messages or as :class:`TakenFrames`; ``frames``: the FBG frames given.
+        ``times`` and ``marks``, one per cycle: its run time, and how many of each list had
+        arrived by its end (any after the last mark belong to the last cycle). A record a
+        column cannot hold (it is full) is refused and counted, an FBG frame whose
+        wavelengths are not the layout's doubles (a bad frame, which the loop counts as
+        such) kept without them and counted: never an exception in the loop's cycle.
 
         A column at a time, over the batch, with comprehensions, ``bytes.join`` and
         ``struct`` into the map (in the loop's cycle every Python statement costs 2–3× what
@@ -191,27 +229,37 @@ class Rings:
             self._hdr[_REFUSED + column] += k - room
         return i, room
 
-    def _add_can(self, column: int, msgs: list[Any]) -> None:
+    def _add_can(self, column: int, msgs: list[Any] | TakenFrames) -> None:
         self._given[column] += len(msgs)
         i, room = self._room(column, len(msgs))
         if not room:
             return
-        if room < len(msgs):
-            msgs = msgs[:room]
-        # Comprehensions, not map(attrgetter): python 3.11 specialises their attribute
-        # loads (a can.Message has slots), at half the cost.
-        datas = [m.data for m in msgs]
-        blob = b"".join(datas)
-        try:
-            lengths = bytes(map(len, datas))
-        except ValueError:  # a payload of over 255 bytes (not CAN's)
-            lengths = b""
-        if len(blob) != 8 * room or lengths.count(8) != room:
+        frame_ids: list[int] | Any
+        if isinstance(msgs, TakenFrames):  # taken as they passed: columns already
+            frame_ids, lens = msgs.ids[:room], msgs.lens[:room]
+            whole = len(msgs.data) == 8 * len(msgs) and lens.count(8) == room
+            blob: bytes | bytearray = msgs.data[: 8 * room] if whole else b""
+            datas: list[Any] = [] if whole else msgs.payloads()[:room]
+        else:
+            if room < len(msgs):
+                msgs = msgs[:room]
+            # Comprehensions, not map(attrgetter): python 3.11 specialises their attribute
+            # loads (a can.Message has slots), at half the cost.
+            frame_ids = [m.arbitration_id for m in msgs]
+            datas = [m.data for m in msgs]
+            blob = b"".join(datas)
+            try:
+                whole = len(blob) == 8 * room and bytes(map(len, datas)).count(8) == room
+            except ValueError:  # a payload of over 255 bytes (not CAN's)
+                whole = False
+        if whole:
+            lengths = bytes([8]) * room
+        else:
             # zero-padded or cut to the record's 8 bytes (its length says how many count)
             blob = b"".join(bytes(d[:8]).ljust(8, b"\0") for d in datas)
             lengths = bytes(min(len(d), 255) for d in datas)
         at = self._columns[column].at
-        ids = struct.pack(f"<{room}q", *[m.arbitration_id for m in msgs])
+        ids = struct.pack(f"<{room}q", *frame_ids)
         self._map[at["id"] + 8 * i : at["id"] + 8 * (i + room)] = ids
         self._map[at["data"] + 8 * i : at["data"] + 8 * (i + room)] = blob
         self._map[at["len"] + i : at["len"] + i + room] = lengths
