@@ -52,8 +52,8 @@ def run(variant: str, cfg: HilctlConfig, plan: Any, seed: int, run_dir: Path) ->
     if variant == "let_go":
 
         def let_go(n: int) -> None:
-            rec._sent.clear()
-            rec._received.clear()
+            rec.sent.clear()
+            rec.received.clear()
             rec._frames.clear()
 
         rec.publish_cycles = let_go  # type: ignore[method-assign]
