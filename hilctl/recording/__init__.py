@@ -176,7 +176,7 @@ class Recording:
         # (LockstepBus.tap), the rest through can().
         self.sent = TakenFrames()
         self.received = TakenFrames()
-        self._frames: list[Any] = []  # the FBG frames since the last cycle, likewise
+        self._frames: list[Any] = []  # the FBG frames since the last batch, held (one a cycle)
         # The cycles since the last batch: how many frames of each list had come by each.
         self._marks: list[tuple[int, int, int]] = []
         self._flush_at = 1  # the row count that ends this batch
