@@ -522,6 +522,34 @@ def test_a_lockstep_bus_takes_each_frame_as_it_passes_and_holds_none() -> None:
     assert a.tap.payloads() == [bytes(range(8)), b"\x01\x02\x03", bytes(12)]
 
 
+def test_a_payload_that_is_no_byte_buffer_never_raises_into_the_run() -> None:
+    """A frame whose payload was set by hand to a list of ints, or to None: the bus's tap
+    and the trace's tap take its bytes (or none) and raise nothing into the sender, and the
+    columns stay in step (one ID, one length, its bytes, per frame)."""
+    from hilctl.io.lockstep_bus import lockstep_pair
+    from hilctl.recording import Recording
+    from hilctl.recording.rings import TakenFrames
+
+    odd = [can.Message(arbitration_id=0x100, data=b"\x01") for _ in range(3)]
+    odd[1].data, odd[2].data = [7, 8], None  # type: ignore[assignment]
+    a, b = lockstep_pair()
+    a.tap = TakenFrames()
+    try:
+        for msg in odd:
+            a.send(msg)
+    finally:
+        a.shutdown()
+        b.shutdown()
+    rec = Recording.__new__(Recording)
+    rec.sent, rec.received = TakenFrames(), TakenFrames()
+    for msg in odd:
+        msg.is_rx = True
+        rec.can(msg)
+    for taken in (a.tap, rec.received):
+        assert taken.ids == [0x100] * 3 and taken.lens == [1, 2, 0]
+        assert taken.payloads() == [b"\x01", b"\x07\x08", b""]
+
+
 def test_a_recorder_that_stops_reading_never_blocks_its_sender() -> None:
     """A stalled recorder (SIGSTOP) makes sends fail at once: the loop that sends an event
     is never held up."""

@@ -38,8 +38,11 @@ class LockstepBus(can.BusABC):
         tap = self.tap
         if tap is not None:
             data = msg.data
+            try:
+                tap.data += data
+            except TypeError:  # not a byte buffer: the recording takes what it can
+                data = tap.add_odd(data)
             tap.ids.append(msg.arbitration_id)
-            tap.data += data
             tap.lens.append(len(data))
         self.peer._rx.append(msg)
 

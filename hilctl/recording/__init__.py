@@ -244,8 +244,11 @@ class Recording:
     def can(self, msg: Any) -> None:
         """A frame of the run's CAN trace (``msg.is_rx`` says its direction)."""
         taken, data = self.received if msg.is_rx else self.sent, msg.data
-        taken.ids.append(msg.arbitration_id)  # TakenFrames.take, inline: one call a frame
-        taken.data += data
+        try:  # TakenFrames.take, inline: one call a frame
+            taken.data += data
+        except TypeError:  # not a byte buffer: the recording takes what it can
+            data = taken.add_odd(data)
+        taken.ids.append(msg.arbitration_id)
         taken.lens.append(len(data))
 
     on_message_received = can  # a python-can Listener's method: the recording as a CAN trace

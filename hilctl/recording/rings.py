@@ -72,9 +72,23 @@ class TakenFrames:
 
     def take(self, msg: Any) -> None:
         data = msg.data
+        try:
+            self.data += data
+        except TypeError:
+            data = self.add_odd(data)
         self.ids.append(msg.arbitration_id)
-        self.data += data
         self.lens.append(len(data))
+
+    def add_odd(self, data: Any) -> bytes:
+        """A payload that is no byte buffer (a list of ints, None: set by hand on a frame,
+        never by python-can): its bytes if it has them, else none, so that a recording never
+        raises into the run that sends the frame. Returns what was taken."""
+        try:
+            payload = bytes(data)
+        except (TypeError, ValueError):
+            payload = b""
+        self.data += payload
+        return payload
 
     def clear(self) -> None:
         self.ids.clear()
