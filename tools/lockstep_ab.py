@@ -43,14 +43,21 @@ for line in sys.stdin:
 
 #: The worker with ``--recorded``: each seed unrecorded and recorded, in turn.
 RECORDED_WORKER = """
-import json, pathlib, sys, tempfile
+import json, pathlib, shutil, sys
 from hilctl.config import HilctlConfig
 from hilctl.devtools.bench import _recorded_run
 from hilctl.experiments.simulate import nominal_plan, simulate
 cfg = HilctlConfig(); plan = nominal_plan(cfg); controller = sys.argv[1]
-tmp = pathlib.Path(tempfile.mkdtemp())
+tmp = pathlib.Path(sys.argv[2])  # the driver's temporary directory: it goes with it
+
+def recorded(seed, name):
+    run_dir = tmp / name
+    wall = _recorded_run(cfg, controller, seed, plan, run_dir)[0]  # its file finished
+    shutil.rmtree(run_dir)  # ~12 MB a run
+    return wall
+
 simulate(cfg, controller, seed=0, plan=plan)
-_recorded_run(cfg, controller, 0, plan, tmp / "warm")
+recorded(0, "warm")
 print("ready", flush=True)
 for k, line in enumerate(sys.stdin):
     seed, walls = int(line), {}
@@ -58,15 +65,20 @@ for k, line in enumerate(sys.stdin):
         if kind == "plain":
             walls[kind] = simulate(cfg, controller, seed=seed, plan=plan)["wall_s"]
         else:
-            walls[kind] = _recorded_run(cfg, controller, seed, plan, tmp / f"r{k}")[0]
+            walls[kind] = recorded(seed, f"r{k}")
     print(json.dumps({"wall_s": walls["recorded"], "plain_s": walls["plain"]}), flush=True)
 """
 
 
-def _worker(root: Path, controller: str, recorded: bool) -> subprocess.Popen[str]:
+def _worker(root: Path, controller: str, scratch: Path | None) -> subprocess.Popen[str]:
+    """A warmed worker on ``root``'s code; ``scratch``: the recorded worker, its runs'
+    files under that directory."""
     env = dict(os.environ, PYTHONPATH=str(root))
+    script = [WORKER, controller]
+    if scratch is not None:
+        script = [RECORDED_WORKER, controller, str(scratch)]
     proc = subprocess.Popen(
-        [sys.executable, "-c", RECORDED_WORKER if recorded else WORKER, controller],
+        [sys.executable, "-c", *script],
         cwd=root, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert proc.stdout is not None
@@ -98,9 +110,12 @@ def main() -> int:
         )
         try:
             roots = {"other": other, "this": ROOT}
-            procs = {
-                name: _worker(root, args.controller, args.recorded) for name, root in roots.items()
-            }
+            procs = {}
+            for name, root in roots.items():
+                scratch = Path(tmp) / f"runs-{name}" if args.recorded else None
+                if scratch is not None:
+                    scratch.mkdir()
+                procs[name] = _worker(root, args.controller, scratch)
             walls: dict[str, list[float]] = {"other": [], "this": []}
             cost: dict[str, list[float]] = {"other": [], "this": []}
             for i in range(args.pairs):
