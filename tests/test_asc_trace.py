@@ -139,3 +139,30 @@ def test_an_error_frame_is_written_after_the_frames_held_before_it(tmp_path: Pat
     lines = path.read_text(encoding="utf-8").splitlines()
     body = [ln for ln in lines if "110" in ln or "ErrorFrame" in ln]
     assert [ln.split()[-1] for ln in body] == ["00", "01", "02", "03", "ErrorFrame"]
+
+
+def test_templates_of_another_shape_take_ascwriters_own_path(tmp_path: Path) -> None:
+    """A python-can whose line templates end otherwise (here: a trailing comment): nothing
+    is batched, and the file is still the one ASCWriter writes."""
+    event = "{timestamp: 9.6f} {message} // hilctl\n"
+
+    class Ref(can.ASCWriter):
+        FORMAT_EVENT = event
+
+    class Ours(AscTrace):
+        FORMAT_EVENT = event
+
+    msgs = [
+        can.Message(timestamp=k * 1e-3, arbitration_id=0x100, data=bytes([k]), is_extended_id=False)
+        for k in range(5)
+    ]
+    ref, ours = Ref(str(tmp_path / "ref.asc")), Ours(str(tmp_path / "ours.asc"))
+    for msg in msgs:
+        ref.on_message_received(msg)
+        ours.on_message_received(msg)
+        assert not ours._held
+    ref.stop()
+    ours.stop()
+    lines = (tmp_path / "ours.asc").read_text(encoding="utf-8").splitlines()
+    assert lines[1:] == (tmp_path / "ref.asc").read_text(encoding="utf-8").splitlines()[1:]
+    assert sum("// hilctl" in ln for ln in lines) == len(msgs) + 1  # and "Start of measurement"
