@@ -2,16 +2,16 @@
 lines made in batches.
 
 ``ASCWriter.on_message_received`` formats each frame through two ``str.format`` calls and
-writes it: ~8 µs a frame here, ~80 000 frames an 80 mm lockstep insertion, a sixth of a
-session run's time (py-spy, 2026-12-17). :class:`AscTrace` is an ``ASCWriter`` that keeps a
-classical data frame until :data:`BATCH_FRAMES` have come and then writes their lines at
-once, each line made of the same two templates (``FORMAT_EVENT``, ``FORMAT_MESSAGE``) with
-what they share looked up once: the text of a frame's channel, ID, direction and DLC, and of
-its time. ~1.8 µs a frame. Anything else (the first frame, which writes the header; error,
-remote and FD frames; a frame without a time) flushes the batch and goes through
-``ASCWriter`` as it is, so the file is the one ``ASCWriter`` writes, byte for byte
-(tests/test_asc_trace.py holds the two equal on arbitrary frames; python-can stays the
-reference). If python-can's templates ever change
+writes it: 4–8 µs a frame here (the VM's speed moves), ~80 000 frames an 80 mm lockstep
+insertion, a sixth of a session run's time (py-spy, 2026-12-17). :class:`AscTrace` is an
+``ASCWriter`` that keeps a classical data frame until :data:`BATCH_FRAMES` have come and
+then writes their lines at once, each line made of the same two templates
+(``FORMAT_EVENT``, ``FORMAT_MESSAGE``) with what they share looked up once: the text of a
+frame's channel, ID, direction and DLC, and of its time. 1–2 µs a frame. Anything else (the
+first frame, which writes the header; error, remote and FD frames; a frame without a time)
+flushes the batch and goes through ``ASCWriter`` as it is, so the file is the one
+``ASCWriter`` writes, byte for byte (tests/test_asc_trace.py holds the two equal on
+arbitrary frames; python-can stays the reference). If python-can's templates ever change
 shape, every frame takes ``ASCWriter``'s own path.
 
 What a crash of the run's process loses: the frames of the batch not yet written, at most

@@ -221,7 +221,7 @@ def _open(start: RunStart) -> _Run:
 
 @functools.cache
 def _codec() -> Any:
-    """The shipped DBC's codec, built once per process (~0.1 s: cantools parses the DBC,
+    """The shipped DBC's codec, built once per process (~22 ms: cantools parses the DBC,
     each message's layout is compiled); the recorder only reads its layouts."""
     from hilctl.io.can_protocol import Codec
 
