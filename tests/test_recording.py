@@ -49,19 +49,6 @@ def _given_as(form: str, msgs: list[can.Message]) -> Any:
 FORMS = ["messages", "taken"]
 
 
-def _fbg_as(form: str, frames: list[Any]) -> Any:
-    """FBG frames as a run hands them to the columns: the frames (a test's, a trace's), or
-    taken as the loop was given them (a recorded run's fbg_tap, :class:`TakenFbg`)."""
-    from hilctl.recording.rings import TakenFbg
-
-    if form == "messages":
-        return frames
-    taken = TakenFbg(18)
-    for frame in frames:
-        taken.take(frame)
-    return taken
-
-
 def _session(tmp_path: Path, depth_mm: float, speed_mm_s: float = 5.0) -> Path:
     (tmp_path / "scenario.toml").write_text(
         f"[insertion]\ndepth_mm = {depth_mm}\nspeed_mm_s = {speed_mm_s}\n"
@@ -350,7 +337,7 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted(form: str) -> No
             WavelengthFrame(3, 1, np.ones((3, 6))),
             WavelengthFrame(4, 2, np.ones((3, 6))),  # no room
         ]
-        rings.add_cycles([0.001], [(0, 0, 4)], [], [], _fbg_as(form, fbg), 1)
+        rings.add_cycles([0.001], [(0, 0, 4)], [], [], fbg, 1)
         cursor = Cursor()
         _, kept = rings.read(cursor)
         assert (rings.count(FBG), rings.refused(FBG), rings.malformed()) == (3, 1, 2)
@@ -363,7 +350,7 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted(form: str) -> No
         assert (rings.count(TX), rings.refused(TX), rings.count(RX)) == (2, 1, 0)
         assert got["id"].tolist() == [0x100, 0x101] and got["tx"].tolist() == [1, 1]
         assert got["t"].tolist() == [0.002, 0.002] and rings.count(CYCLES) == 2
-        rings.add_cycles([0.003], [(0, 0, 1)], [], [], _fbg_as(form, fbg[3:]), 3)  # no room
+        rings.add_cycles([0.003], [(0, 0, 1)], [], [], fbg[3:], 3)  # still no room
         got, kept = rings.read(cursor)
         assert len(got) == len(kept) == 0 and rings.refused(FBG) == 2
     finally:
@@ -401,8 +388,7 @@ def test_marks_the_column_cannot_hold_are_refused_and_counted_and_the_rest_kept(
         rings.unlink()
 
 
-@pytest.mark.parametrize("form", FORMS)
-def test_a_frame_whose_wavelengths_are_not_in_order_in_memory_is_kept_whole(form: str) -> None:
+def test_a_frame_whose_wavelengths_are_not_in_order_in_memory_is_kept_whole() -> None:
     """Wavelengths that are a view (a transpose, Fortran order) cannot be joined as bytes:
     they are copied in C order, with every other frame of the batch as it was."""
     from hilctl.core.frames import WavelengthFrame
@@ -416,7 +402,7 @@ def test_a_frame_whose_wavelengths_are_not_in_order_in_memory_is_kept_whole(form
             WavelengthFrame(2, 0, np.ascontiguousarray(wl.T).T),  # (3, 6), not C order
             WavelengthFrame(3, 0, np.asfortranarray(wl)),
         ]
-        rings.add_cycles([0.001], [(0, 0, 3)], [], [], _fbg_as(form, fbg), 1)
+        rings.add_cycles([0.001], [(0, 0, 3)], [], [], fbg, 1)
         _, kept = rings.read(Cursor())
         assert [k.tolist() for k in kept["wl"]] == [wl.ravel().tolist()] * 3
         assert rings.malformed() == 0
@@ -485,9 +471,7 @@ def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came(
                 expected_fbg.append((t, cycle, 10 * cycle))
                 times.append(t)
                 marks.append((len(tx), len(rx), len(fbg)))
-            rings.add_cycles(
-                times, marks, _given_as(form, tx), _given_as(form, rx), _fbg_as(form, fbg), cycle
-            )
+            rings.add_cycles(times, marks, _given_as(form, tx), _given_as(form, rx), fbg, cycle)
             if batch % 2:  # the reader reads after some batches only
                 got, kept = rings.read(cursor)
                 got_can += got.tolist()
@@ -538,65 +522,28 @@ def test_a_lockstep_bus_takes_each_frame_as_it_passes_and_holds_none() -> None:
     assert a.tap.payloads() == [bytes(range(8)), b"\x01\x02\x03", bytes(12)]
 
 
-def test_a_recorded_loop_takes_each_fbg_frame_as_it_comes_and_holds_none(tmp_path: Path) -> None:
-    """The recording's fbg_tap (TakenFbg.take) copies a frame's sequence, stamp and
-    wavelengths and keeps no reference to the frame or its array; the batch stores what it
-    took, a frame of the wrong shape or type as NaN, counted (a list of floats too: numpy
-    reads ``dtype == None`` as float64, and that list once stopped the recording)."""
+def test_wavelengths_that_are_no_array_are_kept_as_nan_and_counted() -> None:
+    """A frame whose wavelengths are a list of the layout's number of floats (or None): kept
+    without them and counted, the batch's other frames whole. (numpy reads ``dtype ==
+    None`` as float64: such a list passed the check, and its missing ``.size`` stopped the
+    recording.)"""
     from hilctl.core.frames import WavelengthFrame
-    from hilctl.recording.rings import Cursor, Rings, Sizes, TakenFbg
+    from hilctl.recording.rings import Cursor, Rings, Sizes
 
-    taken = TakenFbg(18)
-    frames = [
-        WavelengthFrame(7, 70, np.arange(18.0).reshape(3, 6)),
-        WavelengthFrame(8, 80, np.zeros((3, 6), dtype=np.float32)),  # not doubles
-        WavelengthFrame(9, 90, np.arange(18.0).reshape(6, 3).T),  # a view: not C order
-        WavelengthFrame(10, 100, [1.0] * 18),  # no array at all
-    ]
-    for frame in frames:
-        before = sys.getrefcount(frame), sys.getrefcount(frame.wavelengths_nm)
-        taken.take(frame)
-        assert (sys.getrefcount(frame), sys.getrefcount(frame.wavelengths_nm)) == before
-    assert (taken.seqs, taken.stamps, taken.bad, len(taken.data)) == (
-        [7, 8, 9, 10],
-        [70, 80, 90, 100],
-        [1, 3],
-        4 * 18 * 8,
-    )
-    for handed in (taken, frames):  # and the frames themselves, the other path, alike
-        rings = Rings(Sizes(cycles=4, columns=12, can=2, fbg=4, fbg_values=18))
-        try:
-            rings.add_cycles([0.001], [(0, 0, 4)], [], [], handed, 1)
-            _, kept = rings.read(Cursor())
-            assert kept["seq"].tolist() == [7, 8, 9, 10] and rings.malformed() == 2
-            assert kept["wl"][0].tolist() == list(np.arange(18.0))
-            assert kept["wl"][2].tolist() == np.arange(18.0).reshape(6, 3).T.ravel().tolist()
-            assert np.isnan(kept["wl"][[1, 3]]).all()
-        finally:
-            rings.close()
-            rings.unlink()
-    taken.clear()
-    assert (len(taken), len(taken.data), taken.bad) == (0, 0, [])
-
-
-def test_the_layouts_doubles_in_any_order_take_the_fbg_taps_fast_path(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """A frame of the layout's doubles, C or Fortran order, a view or not, is taken
-    without the slow path (``bytearray += array`` would be numpy's addition: an exception
-    each frame, ~4 µs of the loop's cycle)."""
-    from hilctl.core.frames import WavelengthFrame
-    from hilctl.recording.rings import TakenFbg
-
-    def slow(self: Any, wavelengths: Any) -> bytes:
-        raise AssertionError("a frame of the layout's doubles took the slow path")
-
-    monkeypatch.setattr(TakenFbg, "_odd", slow)
-    wl = np.arange(18.0).reshape(3, 6)
-    taken = TakenFbg(18)
-    for w in (wl, np.asfortranarray(wl), np.ascontiguousarray(wl.T).T):
-        taken.take(WavelengthFrame(1, 0, w))
-    assert bytes(taken.data) == wl.tobytes() * 3 and taken.bad == []
+    rings = Rings(Sizes(cycles=4, columns=12, can=2, fbg=3, fbg_values=18))
+    try:
+        fbg = [
+            WavelengthFrame(1, 0, [1.0] * 18),  # type: ignore[arg-type]
+            WavelengthFrame(2, 0, None),  # type: ignore[arg-type]
+            WavelengthFrame(3, 0, np.ones((3, 6))),
+        ]
+        rings.add_cycles([0.001], [(0, 0, 3)], [], [], fbg, 1)
+        _, kept = rings.read(Cursor())
+        assert kept["seq"].tolist() == [1, 2, 3] and rings.malformed() == 2
+        assert np.isnan(kept["wl"][:2]).all() and kept["wl"][2].tolist() == [1.0] * 18
+    finally:
+        rings.close()
+        rings.unlink()
 
 
 def test_a_payload_that_is_no_byte_buffer_never_raises_into_the_run() -> None:

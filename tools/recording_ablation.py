@@ -54,7 +54,7 @@ def run(variant: str, cfg: HilctlConfig, plan: Any, seed: int, run_dir: Path) ->
         def let_go(n: int) -> None:
             rec.sent.clear()
             rec.received.clear()
-            rec.fbg.clear()
+            rec._frames.clear()
 
         rec.publish_cycles = let_go  # type: ignore[method-assign]
 

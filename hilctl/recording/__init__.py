@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from hilctl.recording.rings import Rings, Sizes, TakenFbg, TakenFrames
+from hilctl.recording.rings import Rings, Sizes, TakenFrames
 from hilctl.recording.writer import RunStart
 
 #: How long the recorder may take to take a run (s; its first start imports foxglove).
@@ -176,8 +176,7 @@ class Recording:
         # (LockstepBus.tap), the rest through can().
         self.sent = TakenFrames()
         self.received = TakenFrames()
-        # The FBG frames since the last batch, taken the same way (the loop's fbg_tap).
-        self.fbg = TakenFbg(rings.sizes.fbg_values)
+        self._frames: list[Any] = []  # the FBG frames since the last batch, held (one a cycle)
         # The cycles since the last batch: how many frames of each list had come by each.
         self._marks: list[tuple[int, int, int]] = []
         self._flush_at = 1  # the row count that ends this batch
@@ -238,7 +237,7 @@ class Recording:
         self.clock = lambda: loop.ticks * self._period
         self._recorder = loop.recorder
         loop.recorder.share(self)
-        loop.fbg_tap = self.fbg.take
+        loop.fbg_tap = self._frames.append
         loop.events.tap = self.event
 
     # ------------------------------------------------------------------ taps (the run's path)
@@ -263,7 +262,7 @@ class Recording:
         """A cycle's row is written (Recorder.add): the frames so far are its, and when the
         batch is full they go into the shared file and the counts are published. (All
         this runs in the loop's cycle: two statements.)"""
-        self._marks.append((len(self.sent.ids), len(self.received.ids), len(self.fbg.seqs)))
+        self._marks.append((len(self.sent.ids), len(self.received.ids), len(self._frames)))
         if n >= self._flush_at:
             self._publish(n)
 
@@ -277,13 +276,13 @@ class Recording:
                 times = self.rings.cycles[max(n - k, 0) : n, 0]
                 if t_end is not None:
                     times = np.append(times, t_end)
-                self.rings.add_cycles(times, marks, self.sent, self.received, self.fbg, n)
+                self.rings.add_cycles(times, marks, self.sent, self.received, self._frames, n)
             except Exception as err:  # a recording never stops a run: it stops, and says so
                 self.note = f"the recording stopped at cycle {n}: {type(err).__name__}: {err}"
                 self._loop.events.internal_error("recording (frames)", self.note, err)
         self.sent.clear()
         self.received.clear()
-        self.fbg.clear()
+        self._frames.clear()
         marks.clear()
         # The next batch: BATCH_S of cycles at the rate this one came, at most BATCH_CYCLES.
         now = time.monotonic()
@@ -302,7 +301,7 @@ class Recording:
         the recorder told to finish the file. Returns what meta.json says of it."""
         if self._recorder is not None:
             # The batch so far, and the frames after the last cycle, at the time now.
-            self._marks.append((len(self.sent.ids), len(self.received.ids), len(self.fbg.seqs)))
+            self._marks.append((len(self.sent.ids), len(self.received.ids), len(self._frames)))
             self._publish(self._recorder.n, t_end=self.clock())
             self._recorder.unshare()
         sent = self.process.send(("end", self.run))

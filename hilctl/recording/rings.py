@@ -104,66 +104,6 @@ class TakenFrames:
         return out
 
 
-class TakenFbg:
-    """FBG frames as the loop is given them, by column: their sequences, their stamps, and
-    their wavelengths end to end as the layout's doubles (:meth:`take` is the loop's
-    ``fbg_tap``), so that no frame is held for a batch. A frame whose wavelengths are not
-    the layout's doubles is taken with NaN in their place, and its index kept in ``bad``."""
-
-    __slots__ = ("bad", "data", "seqs", "size", "stamps")
-
-    def __init__(self, size: int) -> None:
-        self.size = size  # doubles a frame (fibres × gratings)
-        self.seqs: list[Any] = []
-        self.stamps: list[Any] = []
-        self.data = bytearray()
-        self.bad: list[int] = []
-
-    def __len__(self) -> int:
-        return len(self.seqs)
-
-    def take(self, frame: Any) -> None:
-        wavelengths = frame.wavelengths_nm
-        try:  # the layout's doubles: their bytes in C order (tobytes: whatever their order)
-            if wavelengths.dtype is not _FLOAT64 or wavelengths.size != self.size:
-                raise TypeError
-            # tobytes, not the array nor its memoryview: ``bytearray += array`` is numpy's
-            # addition (an error, ~4 µs), and ``.data`` costs twice what tobytes does.
-            self.data += wavelengths.tobytes()
-        except (AttributeError, TypeError):
-            self.data += self._odd(wavelengths)
-        self.seqs.append(frame.sequence)
-        self.stamps.append(frame.timestamp_ns)
-
-    def _odd(self, wavelengths: Any) -> bytes:
-        """The layout's number of doubles of a dtype equal to float64 but not numpy's own:
-        their bytes; anything else: NaN, and the frame counted as bad."""
-        if _doubles(wavelengths, self.size):
-            return bytes(np.ascontiguousarray(wavelengths).data)
-        self.bad.append(len(self.seqs))
-        return _nan_bytes(self.size)
-
-    def clear(self) -> None:
-        self.seqs.clear()
-        self.stamps.clear()
-        self.bad.clear()
-        del self.data[:]
-
-
-def _doubles(wavelengths: Any, size: int) -> bool:
-    """An array of ``size`` doubles (a dtype equal to float64: ``dtype == None`` is True,
-    numpy reads None as float64, so an array is checked for first)."""
-    return (
-        isinstance(wavelengths, np.ndarray)
-        and wavelengths.dtype == _FLOAT64
-        and wavelengths.size == size
-    )
-
-
-def _nan_bytes(size: int) -> bytes:
-    return np.full(size, np.nan).tobytes()
-
-
 @dataclass(frozen=True)
 class Sizes:
     cycles: int
@@ -259,14 +199,13 @@ class Rings:
         marks: list[tuple[int, int, int]],
         sent: list[Any] | TakenFrames,
         received: list[Any] | TakenFrames,
-        frames: list[Any] | TakenFbg,
+        frames: list[Any],
         n: int,
     ) -> None:
         """A batch of cycles' records, then the counts (cycles last: ``n``).
 
         ``sent``, ``received``: the CAN frames sent and received since the last batch, as
-        python-can messages or as :class:`TakenFrames`; ``frames``: the FBG frames given,
-        as frames or as :class:`TakenFbg`.
+        python-can messages or as :class:`TakenFrames`; ``frames``: the FBG frames given.
         ``times`` and ``marks``, one per cycle: its run time, and how many of each list had
         arrived by its end (any after the last mark belong to the last cycle). A record a
         column cannot hold (it is full) is refused and counted, an FBG frame whose
@@ -340,32 +279,14 @@ class Rings:
         self._map[at["len"] + i : at["len"] + i + room] = lengths
         self._n[column] = self._hdr[column] = i + room
 
-    def _add_fbg(self, frames: list[Any] | TakenFbg) -> None:
+    def _add_fbg(self, frames: list[Any]) -> None:
         self._given[FBG] += len(frames)
         i, room = self._room(FBG, len(frames))
         if not room:
             return
+        if room < len(frames):
+            frames = frames[:room]
         size = self.sizes.fbg_values
-        at = self._columns[FBG].at
-        seqs: Sequence[Any]
-        stamps: Sequence[Any]
-        if isinstance(frames, TakenFbg):  # taken as they came (Recording: the layout's size)
-            seqs, stamps = frames.seqs[:room], frames.stamps[:room]
-            blob: bytes | bytearray = frames.data[: 8 * size * room]
-            self._hdr[MALFORMED] += sum(1 for k in frames.bad if k < room)
-        else:
-            seqs, stamps, blob = self._fbg_columns(frames[:room] if room < len(frames) else frames)
-        self._map[at["seq"] + 8 * i : at["seq"] + 8 * (i + room)] = struct.pack(f"<{room}q", *seqs)
-        self._map[at["stamp"] + 8 * i : at["stamp"] + 8 * (i + room)] = struct.pack(
-            f"<{room}q", *stamps
-        )
-        self._map[at["wl"] + 8 * size * i : at["wl"] + 8 * size * (i + room)] = blob
-        self._n[FBG] = self._hdr[FBG] = i + room
-
-    def _fbg_columns(self, frames: list[Any]) -> tuple[Sequence[Any], Sequence[Any], bytes]:
-        """A list of frames as their three columns (the slow path of the FBG frames: a
-        trace's or a test's, not a recorded run's)."""
-        room, size = len(frames), self.sizes.fbg_values
         try:  # WavelengthFrames (NamedTuples): their three columns in one C call
             seqs, stamps, wls = zip(*frames, strict=True)
         except (TypeError, ValueError):
@@ -379,14 +300,26 @@ class Rings:
             blob = b""
         if len(blob) != 8 * size * room:
             blob = b"".join(map(self._wavelength_bytes, wls))
-        return seqs, stamps, blob
+        at = self._columns[FBG].at
+        self._map[at["seq"] + 8 * i : at["seq"] + 8 * (i + room)] = struct.pack(f"<{room}q", *seqs)
+        self._map[at["stamp"] + 8 * i : at["stamp"] + 8 * (i + room)] = struct.pack(
+            f"<{room}q", *stamps
+        )
+        self._map[at["wl"] + 8 * size * i : at["wl"] + 8 * size * (i + room)] = blob
+        self._n[FBG] = self._hdr[FBG] = i + room
 
     def _wavelength_bytes(self, wavelengths: Any) -> bytes:
         size = self.sizes.fbg_values
-        if _doubles(wavelengths, size):
+        # An array first: numpy reads ``dtype == None`` as float64 (a list of floats passed
+        # the check, and its missing ``.size`` stopped the recording).
+        if (
+            isinstance(wavelengths, np.ndarray)
+            and wavelengths.dtype == _FLOAT64
+            and wavelengths.size == size
+        ):
             return np.ascontiguousarray(wavelengths).tobytes()
         self._hdr[MALFORMED] += 1
-        return _nan_bytes(size)
+        return np.full(size, np.nan).tobytes()
 
     # ------------------------------------------------------------------ the reader's side
     def read(self, cursor: Cursor) -> tuple[np.ndarray, np.ndarray]:
