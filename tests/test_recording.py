@@ -609,7 +609,7 @@ def test_a_recording_that_fails_mid_run_stops_and_the_run_goes_on(
 
     def failing(self: Rings, *args: Any) -> None:
         calls["n"] += 1
-        if calls["n"] == 3:
+        if calls["n"] == 2:  # the second batch (cycle 513 in lockstep): mid-run
             raise RuntimeError("injected into add_cycles")
         original(self, *args)
 
@@ -620,7 +620,49 @@ def test_a_recording_that_fails_mid_run_stops_and_the_run_goes_on(
     recorder().close()
     assert out["state"] == "done" and out["depth_final_mm"] == pytest.approx(3.0)
     assert said["complete"] is False and "injected into add_cycles" in said["note"]
-    assert calls["n"] == 3  # no batch handed over after the failure
+    assert calls["n"] == 2  # no batch handed over after the failure
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_a_lockstep_run_hands_its_frames_over_in_batches_of_512_cycles(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, lockstep: bool
+) -> None:
+    """On the lockstep buses a batch is LOCKSTEP_BATCH_CYCLES cycles (the first one cycle,
+    the last what is left); on any other bus (the daemon's) BATCH_S of cycles at their
+    rate, at most BATCH_CYCLES: here, a run that says its bus is not a LockstepBus."""
+    from hilctl import recording
+    from hilctl.config import HilctlConfig
+    from hilctl.experiments.simulate import nominal_plan, simulate, with_overrides
+    from hilctl.recording import Recording, recorder
+    from hilctl.recording.rings import Rings
+
+    cfg = with_overrides(HilctlConfig(), insertion={"depth_mm": 8.0})
+    plan = nominal_plan(cfg)
+    sizes: list[int] = []
+    original = Rings.add_cycles
+
+    def counted(self: Rings, times: Any, *args: Any) -> None:
+        sizes.append(len(times))
+        original(self, times, *args)
+
+    monkeypatch.setattr(Rings, "add_cycles", counted)
+    rec = Recording.start(recorder(), tmp_path, cfg, plan, {"seed": "1"})
+
+    def attach(loop: Any) -> None:
+        rec.attach(loop)
+        rec._lockstep = rec._lockstep and lockstep
+
+    out = simulate(cfg, "rl-apid", seed=1, plan=plan, can_trace=rec, keep={"attach": attach})
+    said = rec.close()
+    recorder().close()
+    assert out["state"] == "done" and said["complete"], said
+    rows = int(out["cycles"])
+    assert sum(sizes) >= rows and sizes[0] == 1
+    if lockstep:
+        assert sizes[1:-1] == [recording.LOCKSTEP_BATCH_CYCLES] * (len(sizes) - 2)
+        assert len(sizes) >= 4  # 8 mm: ~1 600 cycles
+    else:
+        assert max(sizes) <= recording.BATCH_CYCLES and len(sizes) > rows // 128
 
 
 def test_every_event_is_what_the_events_schema_says(

@@ -40,11 +40,17 @@ from hilctl.recording.writer import RunStart
 #: How long the recorder may take to take a run (s; its first start imports foxglove).
 START_TIMEOUT_S = 30.0
 #: The run hands its frames over in batches of at most this many cycles, and of no more
-#: than about this much wall time (s): the batch's size follows the cycles' rate (128 in
-#: lockstep, ~20 at 1 kHz). What a crash of the run's own process loses, besides the
+#: than about this much wall time (s): the batch's size follows the cycles' rate (~20 at
+#: 1 kHz, the live view's period). What a crash of the run's own process loses, besides the
 #: recorder's last chunk.
 BATCH_CYCLES = 128
 BATCH_S = 0.02
+#: A run on the lockstep buses (both nodes in this process, faster than real time, no live
+#: view) hands them over every this many cycles instead: ~60 ms of its wall time here,
+#: well inside the recorder's chunk (``writer.FLUSH_S``), which bounds what a crash loses
+#: anyway. 512 cycles take ~0.5 points of a lockstep run less than BATCH_CYCLES' 128
+#: (``tools/recording_share.py``: 3.65 → 3.13 % of the run).
+LOCKSTEP_BATCH_CYCLES = 512
 
 
 class RecorderProcess:
@@ -180,6 +186,7 @@ class Recording:
         # The cycles since the last batch: how many frames of each list had come by each.
         self._marks: list[tuple[int, int, int]] = []
         self._flush_at = 1  # the row count that ends this batch
+        self._lockstep = False  # the loop's bus a LockstepBus: batches of LOCKSTEP_BATCH_CYCLES
         self._batch_started = time.monotonic()
         self._recorder: Any = None
         self.note = ""  # why the recording is not whole ("" if it is)
@@ -233,7 +240,10 @@ class Recording:
     def attach(self, loop: Any) -> None:
         """Record ``loop``: its rows, the FBG frames it is given, its events; times are the
         loop's ticks (run time, in lockstep and in real time alike)."""
+        from hilctl.io.lockstep_bus import LockstepBus
+
         self._loop, self._period = loop, 1.0 / float(loop.cfg.drive.tick_hz)
+        self._lockstep = isinstance(loop.bus, LockstepBus)
         self.clock = lambda: loop.ticks * self._period
         self._recorder = loop.recorder
         loop.recorder.share(self)
@@ -284,10 +294,14 @@ class Recording:
         self.received.clear()
         self._frames.clear()
         marks.clear()
-        # The next batch: BATCH_S of cycles at the rate this one came, at most BATCH_CYCLES.
+        # The next batch: in lockstep LOCKSTEP_BATCH_CYCLES; else BATCH_S of cycles at the
+        # rate this one came, at most BATCH_CYCLES.
         now = time.monotonic()
-        rate = k / max(now - self._batch_started, 1e-6)
-        self._flush_at = n + max(1, min(BATCH_CYCLES, int(rate * BATCH_S)))
+        if self._lockstep:
+            self._flush_at = n + LOCKSTEP_BATCH_CYCLES
+        else:
+            rate = k / max(now - self._batch_started, 1e-6)
+            self._flush_at = n + max(1, min(BATCH_CYCLES, int(rate * BATCH_S)))
         self._batch_started = now
 
     def event(self, name: str, fields: dict[str, object]) -> None:
