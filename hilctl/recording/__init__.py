@@ -48,8 +48,8 @@ BATCH_S = 0.02
 #: A run on the lockstep buses (both nodes in this process, faster than real time, no live
 #: view) hands them over every this many cycles instead: ~60 ms of its wall time here,
 #: well inside the recorder's chunk (``writer.FLUSH_S``), which bounds what a crash loses
-#: anyway. 512 cycles take ~0.5 points of a lockstep run less than BATCH_CYCLES' 128
-#: (``tools/recording_share.py``: 3.65 → 3.13 % of the run).
+#: anyway. Batches of 512 cycles take ~0.4 points of a lockstep run less than batches of
+#: 128 (``tools/recording_share.py``: publish_cycles 1.9 → 1.5 % of the run).
 LOCKSTEP_BATCH_CYCLES = 512
 
 
