@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from hilctl.io.lockstep_bus import LockstepBus
 from hilctl.recording.rings import Rings, Sizes, TakenFrames
 from hilctl.recording.writer import RunStart
 
@@ -240,8 +241,6 @@ class Recording:
     def attach(self, loop: Any) -> None:
         """Record ``loop``: its rows, the FBG frames it is given, its events; times are the
         loop's ticks (run time, in lockstep and in real time alike)."""
-        from hilctl.io.lockstep_bus import LockstepBus
-
         self._loop, self._period = loop, 1.0 / float(loop.cfg.drive.tick_hz)
         self._lockstep = isinstance(loop.bus, LockstepBus)
         self.clock = lambda: loop.ticks * self._period
@@ -253,13 +252,7 @@ class Recording:
     # ------------------------------------------------------------------ taps (the run's path)
     def can(self, msg: Any) -> None:
         """A frame of the run's CAN trace (``msg.is_rx`` says its direction)."""
-        taken, data = self.received if msg.is_rx else self.sent, msg.data
-        try:  # TakenFrames.take, inline: one call a frame
-            taken.data += data
-        except TypeError:  # not a byte buffer: the recording takes what it can
-            data = taken.add_odd(data)
-        taken.ids.append(msg.arbitration_id)
-        taken.lens.append(len(data))
+        (self.received if msg.is_rx else self.sent).take(msg)
 
     on_message_received = can  # a python-can Listener's method: the recording as a CAN trace
 

@@ -58,7 +58,8 @@ class TakenFrames:
     so that no python-can frame is held for a batch: a run that keeps ~600 frame objects
     alive for 128 cycles runs ~5 % slower than one that lets them go (the frames and their
     payloads no longer fit the caches). :meth:`take` does the same for a frame from
-    anywhere else."""
+    anywhere else (a trace's: ``Recording.can``); the buses' copy of it is the one inlined
+    on purpose (through a call, the taps cost what letting the frames go saved)."""
 
     __slots__ = ("data", "ids", "lens")
 
