@@ -813,7 +813,10 @@ def test_the_recording_bench_reports_its_cost_three_ways() -> None:
     assert out["recording_cost_pct_paired_median"] == pytest.approx(np.median(paired), abs=0.06)
     lo, hi = out["recording_cost_pct_paired_ci90"]
     median = out["recording_cost_pct_paired_median"]
-    assert min(paired) - 0.05 <= lo <= median <= hi <= max(paired) + 0.05  # (runs: 0.1 %)
+    # The runs are given to 0.1 % (±0.05), the interval to 0.01 % (±0.005): 3.849 is a run
+    # of 3.8 and an interval's end of 3.85 (a fresh clone's run failed on that).
+    slack = 0.05 + 0.005 + 1e-9
+    assert min(paired) - slack <= lo <= median <= hi <= max(paired) + slack
     assert out["recording_finish_s_median"] >= 0.0
 
 
