@@ -623,13 +623,15 @@ def test_a_recording_that_fails_mid_run_stops_and_the_run_goes_on(
     assert calls["n"] == 2  # no batch handed over after the failure
 
 
-@pytest.mark.parametrize("lockstep", [True, False])
+@pytest.mark.parametrize("kind", ["lockstep", "lockstep, live view", "other bus"])
 def test_a_lockstep_run_hands_its_frames_over_in_batches_of_512_cycles(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, lockstep: bool
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, kind: str
 ) -> None:
-    """On the lockstep buses a batch is LOCKSTEP_BATCH_CYCLES cycles (the first one cycle,
-    the last what is left); on any other bus (the daemon's) BATCH_S of cycles at their
-    rate, at most BATCH_CYCLES: here, a run that says its bus is not a LockstepBus."""
+    """On the lockstep buses, with no live view, a batch is LOCKSTEP_BATCH_CYCLES cycles
+    (the first one cycle, the last what is left). With a live view (the daemon's recorder,
+    a lockstep session included), or on any other bus, BATCH_S of cycles at their rate, at
+    most BATCH_CYCLES. Here: a recorder that says it serves a live view, and a run that
+    says its bus is not a LockstepBus."""
     from hilctl import recording
     from hilctl.config import HilctlConfig
     from hilctl.experiments.simulate import nominal_plan, simulate, with_overrides
@@ -647,10 +649,12 @@ def test_a_lockstep_run_hands_its_frames_over_in_batches_of_512_cycles(
 
     monkeypatch.setattr(Rings, "add_cycles", counted)
     rec = Recording.start(recorder(), tmp_path, cfg, plan, {"seed": "1"})
+    if kind == "lockstep, live view":
+        monkeypatch.setattr(rec.process, "live_port", 8765)
 
     def attach(loop: Any) -> None:
         rec.attach(loop)
-        rec._lockstep = rec._lockstep and lockstep
+        rec._lockstep = rec._lockstep and kind != "other bus"
 
     out = simulate(cfg, "rl-apid", seed=1, plan=plan, can_trace=rec, keep={"attach": attach})
     said = rec.close()
@@ -658,7 +662,7 @@ def test_a_lockstep_run_hands_its_frames_over_in_batches_of_512_cycles(
     assert out["state"] == "done" and said["complete"], said
     rows = int(out["cycles"])
     assert sum(sizes) >= rows and sizes[0] == 1
-    if lockstep:
+    if kind == "lockstep":
         assert sizes[1:-1] == [recording.LOCKSTEP_BATCH_CYCLES] * (len(sizes) - 2)
         assert len(sizes) >= 4  # 8 mm: ~1 600 cycles
     else:

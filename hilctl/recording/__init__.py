@@ -46,8 +46,10 @@ START_TIMEOUT_S = 30.0
 #: recorder's last chunk.
 BATCH_CYCLES = 128
 BATCH_S = 0.02
-#: A run on the lockstep buses (both nodes in this process, faster than real time, no live
-#: view) hands them over every this many cycles instead: ~60 ms of its wall time here,
+#: A run on the lockstep buses (both nodes in this process, faster than real time) whose
+#: recorder serves no live view (a session's worker's; the daemon's does, even for a
+#: lockstep session) hands them over every this many cycles instead: ~60 ms of its wall
+#: time here,
 #: well inside the recorder's chunk (``writer.FLUSH_S``), which bounds what a crash loses
 #: anyway. Batches of 512 cycles take ~0.4 points of a lockstep run less than batches of
 #: 128 (``tools/recording_share.py``: publish_cycles 1.9 → 1.5 % of the run).
@@ -187,7 +189,8 @@ class Recording:
         # The cycles since the last batch: how many frames of each list had come by each.
         self._marks: list[tuple[int, int, int]] = []
         self._flush_at = 1  # the row count that ends this batch
-        self._lockstep = False  # the loop's bus a LockstepBus: batches of LOCKSTEP_BATCH_CYCLES
+        # The loop's bus a LockstepBus and no live view: batches of LOCKSTEP_BATCH_CYCLES.
+        self._lockstep = False
         self._batch_started = time.monotonic()
         self._recorder: Any = None
         self.note = ""  # why the recording is not whole ("" if it is)
@@ -242,7 +245,8 @@ class Recording:
         """Record ``loop``: its rows, the FBG frames it is given, its events; times are the
         loop's ticks (run time, in lockstep and in real time alike)."""
         self._loop, self._period = loop, 1.0 / float(loop.cfg.drive.tick_hz)
-        self._lockstep = isinstance(loop.bus, LockstepBus)
+        # A viewer sees a batch's cycles at once: the live view keeps the 20 ms batches.
+        self._lockstep = isinstance(loop.bus, LockstepBus) and self.process.live_port is None
         self.clock = lambda: loop.ticks * self._period
         self._recorder = loop.recorder
         loop.recorder.share(self)
@@ -287,8 +291,8 @@ class Recording:
         self.received.clear()
         self._frames.clear()
         marks.clear()
-        # The next batch: in lockstep LOCKSTEP_BATCH_CYCLES; else BATCH_S of cycles at the
-        # rate this one came, at most BATCH_CYCLES.
+        # The next batch: in lockstep with no live view LOCKSTEP_BATCH_CYCLES; else BATCH_S
+        # of cycles at the rate this one came, at most BATCH_CYCLES.
         now = time.monotonic()
         if self._lockstep:
             self._flush_at = n + LOCKSTEP_BATCH_CYCLES
