@@ -337,7 +337,7 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted(form: str) -> No
             WavelengthFrame(3, 1, np.ones((3, 6))),
             WavelengthFrame(4, 2, np.ones((3, 6))),  # no room
         ]
-        rings.add_cycles([0.001], [(0, 0, 4)], [], [], fbg, 1)
+        rings.add_cycles([0.001], [0, 0, 4], [], [], fbg, 1)
         cursor = Cursor()
         _, kept = rings.read(cursor)
         assert (rings.count(FBG), rings.refused(FBG), rings.malformed()) == (3, 1, 2)
@@ -345,12 +345,12 @@ def test_a_frame_the_columns_cannot_hold_is_refused_and_counted(form: str) -> No
         assert np.isnan(kept["wl"][:2]).all() and kept["wl"][2].tolist() == [1.0] * 18
         assert rings.count(CYCLES) == 1
         frames = [can.Message(arbitration_id=0x100 + k, data=bytes([k] * 8)) for k in range(3)]
-        rings.add_cycles([0.002], [(3, 0, 0)], _given_as(form, frames), [], [], 2)  # one too many
+        rings.add_cycles([0.002], [3, 0, 0], _given_as(form, frames), [], [], 2)  # one too many
         got, _ = rings.read(cursor)
         assert (rings.count(TX), rings.refused(TX), rings.count(RX)) == (2, 1, 0)
         assert got["id"].tolist() == [0x100, 0x101] and got["tx"].tolist() == [1, 1]
         assert got["t"].tolist() == [0.002, 0.002] and rings.count(CYCLES) == 2
-        rings.add_cycles([0.003], [(0, 0, 1)], [], [], fbg[3:], 3)  # still no room
+        rings.add_cycles([0.003], [0, 0, 1], [], [], fbg[3:], 3)  # still no room
         got, kept = rings.read(cursor)
         assert len(got) == len(kept) == 0 and rings.refused(FBG) == 2
     finally:
@@ -371,7 +371,7 @@ def test_marks_the_column_cannot_hold_are_refused_and_counted_and_the_rest_kept(
     try:
         frames = [can.Message(arbitration_id=0x80, data=bytes([k + 1] * 8)) for k in range(5)]
         times = [0.001 * (k + 1) for k in range(5)]
-        marks = [(k + 1, 0, 0) for k in range(5)]
+        marks = [count for k in range(5) for count in (k + 1, 0, 0)]
         rings.add_cycles(times, marks, _given_as(form, frames), [], [], 1)
         assert (rings.count(MARKS), rings.refused(MARKS)) == (3, 2)
         assert rings.marks[:3].tolist() == [
@@ -402,7 +402,7 @@ def test_a_frame_whose_wavelengths_are_not_in_order_in_memory_is_kept_whole() ->
             WavelengthFrame(2, 0, np.ascontiguousarray(wl.T).T),  # (3, 6), not C order
             WavelengthFrame(3, 0, np.asfortranarray(wl)),
         ]
-        rings.add_cycles([0.001], [(0, 0, 3)], [], [], fbg, 1)
+        rings.add_cycles([0.001], [0, 0, 3], [], [], fbg, 1)
         _, kept = rings.read(Cursor())
         assert [k.tolist() for k in kept["wl"]] == [wl.ravel().tolist()] * 3
         assert rings.malformed() == 0
@@ -426,7 +426,7 @@ def test_a_payload_longer_than_classic_cans_is_kept_cut_to_8_bytes_with_its_leng
             can.Message(arbitration_id=0x101, data=bytes(range(12)), is_fd=True),
             can.Message(arbitration_id=0x102, data=bytes(300)),
         ]
-        rings.add_cycles([0.001], [(0, 3, 0)], [], _given_as(form, frames), [], 1)
+        rings.add_cycles([0.001], [0, 3, 0], [], _given_as(form, frames), [], 1)
         got, _ = rings.read(Cursor())
         assert got["len"].tolist() == [8, 12, 255] and got["tx"].tolist() == [0, 0, 0]
         assert [bytes(d).ljust(8, b"\0") for d in got["data"]] == [
@@ -470,7 +470,7 @@ def test_a_batch_of_cycles_keeps_each_frame_at_its_cycle_in_the_order_it_came(
                 fbg.append(WavelengthFrame(cycle, 10 * cycle, np.full((3, 6), float(cycle))))
                 expected_fbg.append((t, cycle, 10 * cycle))
                 times.append(t)
-                marks.append((len(tx), len(rx), len(fbg)))
+                marks += (len(tx), len(rx), len(fbg))
             rings.add_cycles(times, marks, _given_as(form, tx), _given_as(form, rx), fbg, cycle)
             if batch % 2:  # the reader reads after some batches only
                 got, kept = rings.read(cursor)
@@ -537,7 +537,7 @@ def test_wavelengths_that_are_no_array_are_kept_as_nan_and_counted() -> None:
             WavelengthFrame(2, 0, None),  # type: ignore[arg-type]
             WavelengthFrame(3, 0, np.ones((3, 6))),
         ]
-        rings.add_cycles([0.001], [(0, 0, 3)], [], [], fbg, 1)
+        rings.add_cycles([0.001], [0, 0, 3], [], [], fbg, 1)
         _, kept = rings.read(Cursor())
         assert kept["seq"].tolist() == [1, 2, 3] and rings.malformed() == 2
         assert np.isnan(kept["wl"][:2]).all() and kept["wl"][2].tolist() == [1.0] * 18
@@ -669,6 +669,52 @@ def test_a_lockstep_run_hands_its_frames_over_in_batches_of_512_cycles(
         assert max(sizes) <= recording.BATCH_CYCLES and len(sizes) > rows // 128
 
 
+def test_a_recorded_lockstep_run_sets_off_no_more_garbage_collections_than_one_unrecorded(
+    tmp_path: Path,
+) -> None:
+    """What the recording holds for a batch (its marks, the frames' IDs, payloads and
+    lengths, the FBG frames) and what the batch makes stay under the youngest generation's
+    threshold: a recorded run has the garbage collector run as often as an unrecorded one.
+    (The marks were a tuple a cycle, and the batch took the FBG frames' columns with
+    ``zip(*frames)``, an iterator a frame: a collection every 512-cycle batch, 34 a
+    lockstep insertion against 4 unrecorded, ~4 ms of it.)"""
+    import gc
+
+    from hilctl.config import HilctlConfig
+    from hilctl.experiments.simulate import nominal_plan, simulate, with_overrides
+    from hilctl.recording import Recording, recorder
+
+    cfg = with_overrides(HilctlConfig(), insertion={"depth_mm": 16.0})  # ~6 batches
+    plan = nominal_plan(cfg)
+    collections = [0]
+
+    def count(phase: str, info: dict[str, int]) -> None:
+        collections[0] += phase == "start" and info["generation"] == 0
+
+    def run(run_dir: Path | None) -> int:
+        """One insertion (recorded into ``run_dir`` if given): its collections."""
+        rec = None
+        if run_dir is not None:
+            run_dir.mkdir()
+            rec = Recording.start(recorder(), run_dir, cfg, plan, {})
+        keep = {"attach": rec.attach} if rec else {}
+        collections[0] = 0
+        gc.callbacks.append(count)
+        try:
+            out = simulate(cfg, "rl-apid", seed=3, plan=plan, can_trace=rec, keep=keep)
+        finally:
+            gc.callbacks.remove(count)
+        assert out["state"] == "done"
+        if rec is not None:
+            assert rec.close()["complete"]
+        return collections[0]
+
+    run(tmp_path / "warm-up")  # each path warm (its first run builds caches)
+    unrecorded, recorded = run(None), run(tmp_path / "recorded")
+    recorder().close()
+    assert recorded <= unrecorded + 1, (recorded, unrecorded)
+
+
 def test_every_event_is_what_the_events_schema_says(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -759,7 +805,7 @@ def test_each_can_frame_is_written_with_cantools_signals_or_none() -> None:
     )
     rings = Rings(Sizes(cycles=4, columns=12, can=8, fbg=1, fbg_values=18))
     try:
-        rings.add_cycles([0.001], [(4, 0, 0)], frames, [], [], 1)
+        rings.add_cycles([0.001], [4, 0, 0], frames, [], [], 1)
         start = SimpleNamespace(t0_ns=0, fbg_shape=(3, 6), guide_to_tissue_mm=40.0)
         channels = dict.fromkeys(TOPICS, sink)
         writer = SimpleNamespace(flush=lambda: None)

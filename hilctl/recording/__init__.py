@@ -186,8 +186,10 @@ class Recording:
         self.sent = TakenFrames()
         self.received = TakenFrames()
         self._frames: list[Any] = []  # the FBG frames since the last batch, held (one a cycle)
-        # The cycles since the last batch: how many frames of each list had come by each.
-        self._marks: list[tuple[int, int, int]] = []
+        # The cycles since the last batch: how many frames of each list had come by each,
+        # three ints a cycle in one flat list (no tuple held: ~1 000 tracked objects held a
+        # batch made the garbage collector run once a batch, ~0.2 % of a lockstep run).
+        self._marks: list[int] = []
         self._flush_at = 1  # the row count that ends this batch
         # The loop's bus a LockstepBus and no live view: batches of LOCKSTEP_BATCH_CYCLES.
         self._lockstep = False
@@ -269,14 +271,14 @@ class Recording:
         """A cycle's row is written (Recorder.add): the frames so far are its, and when the
         batch is full they go into the shared file and the counts are published. (All
         this runs in the loop's cycle: two statements.)"""
-        self._marks.append((len(self.sent.ids), len(self.received.ids), len(self._frames)))
+        self._marks += (len(self.sent.ids), len(self.received.ids), len(self._frames))
         if n >= self._flush_at:
             self._publish(n)
 
     def _publish(self, n: int, t_end: float | None = None) -> None:
         """The batch to the shared file: each mark at its row's time (``t_end``: a last
         mark for the frames after the last row, at that time)."""
-        marks, k = self._marks, len(self._marks) - (t_end is not None)
+        marks, k = self._marks, len(self._marks) // 3 - (t_end is not None)
         n = min(n, len(self.rings.cycles))  # beyond: rows the Recorder keeps to itself
         if not self.note:
             try:
@@ -312,7 +314,7 @@ class Recording:
         the recorder told to finish the file. Returns what meta.json says of it."""
         if self._recorder is not None:
             # The batch so far, and the frames after the last cycle, at the time now.
-            self._marks.append((len(self.sent.ids), len(self.received.ids), len(self._frames)))
+            self._marks += (len(self.sent.ids), len(self.received.ids), len(self._frames))
             self._publish(self._recorder.n, t_end=self.clock())
             self._recorder.unshare()
         sent = self.process.send(("end", self.run))

@@ -31,7 +31,6 @@ import struct
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +48,7 @@ CAN_DTYPE = np.dtype([("t", "<f8"), ("id", "<i8"), ("data", "S8"), ("len", "<i8"
 
 _WAVELENGTHS, _SEQUENCE = operator.attrgetter("wavelengths_nm"), operator.attrgetter("sequence")
 _STAMP = operator.attrgetter("timestamp_ns")
+_FIRST, _SECOND, _THIRD = operator.itemgetter(0), operator.itemgetter(1), operator.itemgetter(2)
 _FLOAT64 = np.dtype(np.float64)
 
 
@@ -197,7 +197,7 @@ class Rings:
     def add_cycles(
         self,
         times: Sequence[float] | np.ndarray,
-        marks: list[tuple[int, int, int]],
+        marks: Sequence[int],
         sent: list[Any] | TakenFrames,
         received: list[Any] | TakenFrames,
         frames: list[Any],
@@ -207,9 +207,10 @@ class Rings:
 
         ``sent``, ``received``: the CAN frames sent and received since the last batch, as
         python-can messages or as :class:`TakenFrames`; ``frames``: the FBG frames given.
-        ``times`` and ``marks``, one per cycle: its run time, and how many of each list had
-        arrived by its end (any after the last mark belong to the last cycle). A record a
-        column cannot hold (it is full) is refused and counted, an FBG frame whose
+        ``times``, one per cycle: its run time; ``marks``, three per cycle (one flat list of
+        ints): how many of each list had arrived by its end (any after the last mark belong
+        to the last cycle). A record a column cannot hold (it is full) is refused and
+        counted, an FBG frame whose
         wavelengths are not the layout's doubles (a bad frame, which the loop counts as
         such) kept without them and counted: never an exception in the loop's cycle.
 
@@ -217,7 +218,7 @@ class Rings:
         ``struct`` into the map (in the loop's cycle every Python statement costs 2–3× what
         it costs warm); the marks as one ``struct`` of their counts, put in place with
         three slice assignments."""
-        k = min(len(times), len(marks))
+        k = min(len(times), len(marks) // 3)
         if k:
             base = self._given[TX], self._given[RX], self._given[FBG]
             self._add_can(TX, sent)
@@ -225,7 +226,7 @@ class Rings:
             self._add_fbg(frames)
             i, room = self._room(MARKS, k)
             if room:
-                counts = struct.pack(f"<{3 * room}q", *chain.from_iterable(marks[:room]))
+                counts = struct.pack(f"<{3 * room}q", *marks[: 3 * room])
                 rows = self.marks[i : i + room]
                 rows[:, 0] = times[:room]
                 rows[:, 1:] = np.frombuffer(counts, np.int64).reshape(room, 3)
@@ -288,9 +289,13 @@ class Rings:
         if room < len(frames):
             frames = frames[:room]
         size = self.sizes.fbg_values
-        try:  # WavelengthFrames (NamedTuples): their three columns in one C call
-            seqs, stamps, wls = zip(*frames, strict=True)
-        except (TypeError, ValueError):
+        try:  # WavelengthFrames (NamedTuples): their three columns by index, in C
+            # (not ``zip(*frames)``: its iterator a frame, 512 objects the garbage collector
+            # tracks, set off a collection every lockstep batch)
+            seqs = tuple(map(_FIRST, frames))
+            stamps = tuple(map(_SECOND, frames))
+            wls = tuple(map(_THIRD, frames))
+        except (TypeError, IndexError, KeyError):
             seqs = tuple(map(_SEQUENCE, frames))
             stamps = tuple(map(_STAMP, frames))
             wls = tuple(map(_WAVELENGTHS, frames))
