@@ -12,9 +12,14 @@ Variants (each an 80 mm insertion of the default config, seeds in turn):
 - ``stored``: the batches stored in the shared file, the recorder process stopped (SIGSTOP);
 - ``recorded``: all of it, the recorder writing run.mcap beside the run.
 
+Each recorded run waits for the recorder to have opened its file before it starts, and for
+it to have finished it after (a stopped recorder drains the whole run then), so that no
+variant's run has another's recording work beside it; each round starts with the next
+variant in turn.
+
 It prints, per variant, the lower quartile of the wall times (what the host's stalls move
 least), the median, and the median of the ratios to the unrecorded run of the same round.
-Its spread is about ±3 %: effects smaller than that are not resolved.
+Its spread is about ±2 %: effects smaller than that are not resolved.
 
 Usage: python tools/recording_ablation.py [--rounds 16] [--variants unrecorded,held,...]
 """
@@ -44,6 +49,7 @@ def run(variant: str, cfg: HilctlConfig, plan: Any, seed: int, run_dir: Path) ->
         return float(simulate(cfg, "rl-apid", seed=seed, plan=plan)["wall_s"])
     run_dir.mkdir(parents=True)
     rec = Recording.start(recorder(), run_dir, cfg, plan, {"seed": str(seed)})
+    _synced(rec)  # the file open before the run, in every variant (stopped ones included)
     add_cycles = Rings.add_cycles
     if variant in ("attached", "let_go", "held"):
         Rings.add_cycles = lambda self, *args: None  # type: ignore[method-assign]
@@ -76,7 +82,16 @@ def run(variant: str, cfg: HilctlConfig, plan: Any, seed: int, run_dir: Path) ->
             os.kill(rec.process.proc.pid, signal.SIGCONT)
         Rings.add_cycles = add_cycles  # type: ignore[method-assign]
     rec.close()
+    # Its file finished before the next run starts: a stopped recorder drains the whole run
+    # now, and that must not run beside the next variant's run (before 2026-12-18 it did,
+    # and the recorder's cost was put on whichever variant came next).
+    _synced(rec)
     return float(out["wall_s"])
+
+
+def _synced(rec: Recording) -> None:
+    if not rec.process.sync():
+        raise SystemExit(f"recording_ablation: the recorder: {rec.process.error}")
 
 
 def main() -> None:
@@ -96,7 +111,8 @@ def main() -> None:
         for v in variants:  # warm-up: JIT caches, imports, the recorder's start
             run(v, cfg, plan, 0, Path(tmp) / f"warm-{v}")
         for seed in range(args.rounds):
-            for v in variants:
+            k = seed % len(variants)  # each variant first in turn: none always follows another
+            for v in variants[k:] + variants[:k]:
                 walls[v].append(run(v, cfg, plan, seed, Path(tmp) / f"{v}-{seed}"))
         recorder().close()
     base = np.asarray(walls["unrecorded"])
