@@ -187,8 +187,9 @@ class Recording:
         self.received = TakenFrames()
         self._frames: list[Any] = []  # the FBG frames since the last batch, held (one a cycle)
         # The cycles since the last batch: how many frames of each list had come by each,
-        # three ints a cycle in one flat list (no tuple held: ~1 000 tracked objects held a
-        # batch made the garbage collector run once a batch, ~0.2 % of a lockstep run).
+        # three ints a cycle in one flat list. No tuple a cycle: what a batch holds that the
+        # garbage collector tracks (the FBG frames) stays under its threshold, so that it
+        # does not run once a batch (it did: ~4 ms of a lockstep insertion).
         self._marks: list[int] = []
         self._flush_at = 1  # the row count that ends this batch
         # The loop's bus a LockstepBus and no live view: batches of LOCKSTEP_BATCH_CYCLES.

@@ -210,9 +210,9 @@ class Rings:
         ``times``, one per cycle: its run time; ``marks``, three per cycle (one flat list of
         ints): how many of each list had arrived by its end (any after the last mark belong
         to the last cycle). A record a column cannot hold (it is full) is refused and
-        counted, an FBG frame whose
-        wavelengths are not the layout's doubles (a bad frame, which the loop counts as
-        such) kept without them and counted: never an exception in the loop's cycle.
+        counted, an FBG frame whose wavelengths are not the layout's doubles (a bad frame,
+        which the loop counts as such) kept without them and counted: never an exception
+        in the loop's cycle.
 
         A column at a time, over the batch, with comprehensions, ``bytes.join`` and
         ``struct`` into the map (in the loop's cycle every Python statement costs 2–3× what
