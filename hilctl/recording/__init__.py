@@ -49,9 +49,8 @@ BATCH_S = 0.02
 #: A run on the lockstep buses (both nodes in this process, faster than real time) whose
 #: recorder serves no live view (a session's worker's; the daemon's does, even for a
 #: lockstep session) hands them over every this many cycles instead: ~60 ms of its wall
-#: time here,
-#: well inside the recorder's chunk (``writer.FLUSH_S``), which bounds what a crash loses
-#: anyway. Batches of 512 cycles take ~0.4 points of a lockstep run less than batches of
+#: time here, well inside the recorder's chunk (``writer.FLUSH_S``), which bounds what a
+#: crash loses anyway. Batches of 512 cycles take ~0.4 points of a lockstep run less than batches of
 #: 128 (``tools/recording_share.py``: publish_cycles 1.9 → 1.5 % of the run).
 LOCKSTEP_BATCH_CYCLES = 512
 
