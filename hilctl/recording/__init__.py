@@ -50,8 +50,9 @@ BATCH_S = 0.02
 #: recorder serves no live view (a session's worker's; the daemon's does, even for a
 #: lockstep session) hands them over every this many cycles instead: ~60 ms of its wall
 #: time here, well inside the recorder's chunk (``writer.FLUSH_S``), which bounds what a
-#: crash loses anyway. Batches of 512 cycles take ~0.4 points of a lockstep run less than batches of
-#: 128 (``tools/recording_share.py``: publish_cycles 1.9 → 1.5 % of the run).
+#: crash loses anyway. In a profile, batches of 512 cycles take ~0.4 points of a lockstep
+#: run less than batches of 128 (``tools/recording_share.py``: publish_cycles 1.9 → 1.5 %
+#: of the run); in wall time the two were not told apart (docs/performance.md, 2026-12-18).
 LOCKSTEP_BATCH_CYCLES = 512
 
 
