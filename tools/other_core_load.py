@@ -83,6 +83,8 @@ def main() -> None:
     args = ap.parse_args()
     if not 0.0 < args.duty_ms < 20.0:
         ap.error("--duty-ms: between 0 and 20 (ms of every 20 ms)")
+    if args.rounds < 1:
+        ap.error("--rounds: at least 1")
     cfg = HilctlConfig()
     plan = nominal_plan(cfg)
     walls: dict[str, list[float]] = {v: [] for v in VARIANTS}
