@@ -43,7 +43,7 @@ def record_jig(
     seed: int = 0,
     frames: int = 200,
     curvature_per_mm: float = JIG_CURVATURE_PER_MM,
-) -> dict[str, list[float] | str]:
+) -> dict[str, tuple[float, float]]:
     """Write one serial frame file per jig set into ``out``; returns {name: [κₓ, κ_y]}."""
     sim = sim_config(cfg)
     p, layout = sim.plant, cfg.fbg.layout()
@@ -55,7 +55,7 @@ def record_jig(
     )
     needle = NeedleFbg.draw(layout, errors, seed)
     out.mkdir(parents=True, exist_ok=True)
-    written: dict[str, list[float] | str] = {}
+    written: dict[str, tuple[float, float]] = {}
     for i, (name, (ax, ay)) in enumerate(SETS.items()):
         emu = FbgEmulator(
             layout,
@@ -67,7 +67,7 @@ def record_jig(
         ky = np.full(layout.shape[1], ay * curvature_per_mm)
         data = b"".join(emu.encode(f) for k in range(frames) for f in emu.frames(k * 1e-3, kx, ky))
         (out / f"{name}.bin").write_bytes(data)
-        written[name] = [float(kx[0]), float(ky[0])]
+        written[name] = (float(kx[0]), float(ky[0]))
     return written
 
 

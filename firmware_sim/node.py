@@ -35,7 +35,7 @@ import can
 from firmware_sim.faults import FaultInjector
 from firmware_sim.plant import EndEffectorPlant
 from hilctl.core.frames import WavelengthFrame
-from hilctl.io.can_protocol import Codec, DriveFault, DriveState, HeartbeatState
+from hilctl.io.protocol import Codec, DriveFault, DriveState, HeartbeatState
 
 HEARTBEAT_TICKS = 100
 #: Speed at which the setpoint returns to zero on a watchdog or e-stop (mm/s).

@@ -10,10 +10,12 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from hilctl.io.can_protocol import DATA_IDS as DATA_IDS_OF
-from hilctl.io.can_protocol import Codec, _shipped_database, profile2_crc
+from hilctl.dbc import shipped_database
+from hilctl.io.protocol import DATA_IDS as DATA_IDS_OF
+from hilctl.io.protocol import Codec, profile2_crc
+from hilctl.io.protocol.frames import compile_frame
 
-DB = _shipped_database()
+DB = shipped_database()
 MESSAGES = [m.name for m in DB.messages]
 CODEC = Codec.load()
 
@@ -41,7 +43,7 @@ def _values(draw: st.DrawFn, name: str) -> dict[str, float]:
 def test_pack_is_cantools_encode(data: st.DataObject, name: str) -> None:
     msg = DB.get_message_by_name(name)
     values = _values(data.draw, name)
-    word = CODEC._by_name[name].packer.pack(values)
+    word = CODEC.specs[name].packer.pack(values)
     assert word.to_bytes(msg.length, "little") == msg.encode(values, strict=False)
 
 
@@ -51,7 +53,7 @@ def test_pack_is_cantools_encode(data: st.DataObject, name: str) -> None:
 @example(payload=b"\x00\x00\x00\x00\x00\x80\xff\xff", name="DriveStatus")
 def test_unpack_is_cantools_decode(payload: bytes, name: str) -> None:
     msg = DB.get_message_by_name(name)
-    ours = CODEC._by_name[name].packer.unpack(int.from_bytes(payload, "little"))
+    ours = CODEC.specs[name].packer.unpack(int.from_bytes(payload, "little"))
     theirs = msg.decode(payload, decode_choices=False, scaling=True)
     assert ours == theirs
     assert [type(v) for v in ours.values()] == [type(theirs[k]) for k in ours]
@@ -67,7 +69,7 @@ def test_codec_frames_are_the_ones_cantools_makes(data: st.DataObject, name: str
     frame = tx.encode(name, values)
     msg = DB.get_message_by_name(name)
     expected = bytearray(msg.encode({**values, "Crc": 0, "Counter": 0}, strict=False))
-    expected[0] = profile2_crc(expected, tx._by_name[name].data_id)
+    expected[0] = profile2_crc(expected, tx.specs[name].data_id)
     assert bytes(frame.data) == bytes(expected)
     got = rx.receive(frame)
     decoded = msg.decode(bytes(frame.data), decode_choices=False)
@@ -78,7 +80,7 @@ def test_codec_frames_are_the_ones_cantools_makes(data: st.DataObject, name: str
 
 
 def test_a_value_its_field_cannot_hold_is_refused() -> None:
-    pack = CODEC._by_name["DriveCommand"].packer.pack
+    pack = CODEC.specs["DriveCommand"].packer.pack
     values = {"Crc": 0, "Counter": 0, "Enable": 1, "FaultReset": 0, "FrameTick": 0}
     with pytest.raises(cantools.database.EncodeError):
         pack({**values, "SetpointMm": 90.0})  # 24 signed bits (cantools: OverflowError)
@@ -122,7 +124,7 @@ def test_the_compiled_crc_is_profile2s(payload: bytes, name: str) -> None:
     """A compiled decoder takes exactly the frames whose byte 0 is profile 2's CRC over the
     rest (whatever their values: a refusal for range is not a refusal for the CRC)."""
     data_id = DATA_IDS_OF[name]
-    decode = CODEC._rx_by_id[DB.get_message_by_name(name).frame_id][2]
+    decode = compile_frame(CODEC.specs[name], strict=True).decode
     good = bytes([profile2_crc(payload, data_id)]) + payload[1:]
     bad = bytes([good[0] ^ 0x5A]) + payload[1:]
     assert decode(int.from_bytes(good, "little")) != ("bad_crc", f"{name}: CRC mismatch")
@@ -148,7 +150,7 @@ def test_a_codec_frame_is_the_can_message_python_can_would_make() -> None:
 
     codec = Codec.load(strict=False)
     made_by: dict[str, tuple[can.Message, dict[str, int]]] = {}
-    for name in codec._encoders:
+    for name in codec.specs:
         signals = {
             s.name: 0 for s in codec.message(name).signals if s.name not in ("Crc", "Counter")
         }

@@ -25,8 +25,8 @@ from hilctl.control.controllers import make_controller
 from hilctl.control.loop import ControlLoop, LoopState
 from hilctl.core.frames import WavelengthFrame
 from hilctl.experiments.simulate import nominal_plan, simulate, with_overrides
-from hilctl.io.can_protocol import DATA_IDS, Codec, DriveFault, profile2_crc
 from hilctl.io.lockstep_bus import lockstep_pair
+from hilctl.io.protocol import DATA_IDS, Codec, DriveFault, profile2_crc
 
 NOMINAL = Path(__file__).resolve().parents[1] / "config" / "nominal.toml"
 CFG = load_config(NOMINAL)

@@ -219,7 +219,8 @@ def test_values_outside_the_dbc_or_not_finite_are_refused_in_one_line(
 
 
 def test_the_dbc_limits_are_read_from_the_dbc() -> None:
-    from hilctl.io.can_protocol import Codec, signal_limits
+    from hilctl.dbc import signal_limits
+    from hilctl.io.protocol import Codec
 
     sig = Codec.load().message("StageCommand").get_signal_by_name("SpeedMmS")
     assert signal_limits("StageCommand", "SpeedMmS") == (sig.minimum, sig.maximum) == (0, 50)

@@ -425,7 +425,7 @@ def test_a_realtime_session_completes_with_its_report_and_the_daemon_goes_on(lab
     # The end effector is e-stopped from outside: latched, so no realtime run starts on it.
     from hilctl.config import load_config
     from hilctl.io.bus import make_bus
-    from hilctl.io.can_protocol import Codec
+    from hilctl.io.protocol import Codec
 
     bus = make_bus(load_config(cfg).can)
     try:

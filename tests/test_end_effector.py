@@ -16,8 +16,8 @@ from firmware_sim.plant import EndEffectorPlant
 from firmware_sim.scenario import plant_params
 from hilctl.config import load_config
 from hilctl.core.frames import WavelengthFrame
-from hilctl.io.can_protocol import Codec, DriveFault, HeartbeatState
 from hilctl.io.lockstep_bus import lockstep_pair
+from hilctl.io.protocol import Codec, DriveFault, HeartbeatState
 
 CFG = load_config(Path(__file__).resolve().parents[1] / "config" / "nominal.toml")
 WATCHDOG_MS = 20.0

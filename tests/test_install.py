@@ -92,10 +92,7 @@ def _short_config(where: Path, extra: str = "") -> Path:
 
 
 def test_the_wheel_holds_the_package_and_its_dbc(installed: Path, tmp_path: Path) -> None:
-    code = (
-        "import hilctl, hilctl.io.can_protocol as p; print(hilctl.__file__); "
-        "print(len(p.dbc_text()))"
-    )
+    code = "import hilctl, hilctl.dbc as p; print(hilctl.__file__); print(len(p.dbc_text()))"
     out = _run(installed, "python", "-c", code, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     where, size = out.stdout.split()

@@ -22,7 +22,7 @@ from hilctl.core.identify import TissueIdentifier
 from hilctl.core.reverse import RemovalRules
 from hilctl.core.rl_apid import RlApid
 from hilctl.experiments.simulate import simulate
-from hilctl.io.can_protocol import Codec
+from hilctl.io.protocol import Codec
 
 #: The runs are conftest's short_cfg: 6 mm, 1 200 cycles, replans at 2 and 4 mm.
 #: Calls of the patched function after activation before it raises (~0.3 s into the run).

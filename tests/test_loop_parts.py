@@ -22,9 +22,9 @@ from hilctl.control.recorder import COLUMNS, Recorder, SeedTally
 from hilctl.control.status import EndEffectorStatus
 from hilctl.core.supervisor import Inputs
 from hilctl.experiments.simulate import nominal_plan, with_overrides
-from hilctl.io.can_protocol import Codec, DriveFault, DriveState, EstopReason
 from hilctl.io.drive_link import SOURCE_HILCTL, DriveLink
 from hilctl.io.lockstep_bus import lockstep_pair
+from hilctl.io.protocol import Codec, DriveFault, DriveState, EstopReason
 
 # --------------------------------------------------------------------------- status
 

@@ -19,7 +19,7 @@ from hilctl.errors import ConfigError
 from hilctl.experiments.fwsim_process import wait_ready
 from hilctl.experiments.simulate import simulate, with_overrides
 from hilctl.io.bus import LOCAL_GROUP, make_bus
-from hilctl.io.can_protocol import Codec, DriveFault
+from hilctl.io.protocol import Codec, DriveFault
 
 pytestmark = pytest.mark.slow  # separate processes, real time: not the inner loop
 

@@ -137,7 +137,7 @@ class _Babbling:
     loop does not act on (a Sync), so that a drain never finds it empty."""
 
     def __init__(self, bus: Any) -> None:
-        from hilctl.io.can_protocol import Codec
+        from hilctl.io.protocol import Codec
 
         self.bus, self.babbled = bus, 0
         self.sync_id = Codec.load().message("Sync").frame_id

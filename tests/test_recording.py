@@ -784,7 +784,7 @@ def test_each_can_frame_is_written_with_cantools_signals_or_none() -> None:
     the DBC lacks (no name, no signals), and trailing zero bytes kept."""
     from types import SimpleNamespace
 
-    from hilctl.io.can_protocol import Codec
+    from hilctl.io.protocol import Codec
     from hilctl.recording.rings import Rings, Sizes
     from hilctl.recording.writer import _drain, _Run
 

@@ -21,8 +21,8 @@ from hilctl.control.controllers import make_controller
 from hilctl.control.loop import ControlLoop
 from hilctl.core.frames import WavelengthFrame
 from hilctl.experiments.simulate import nominal_plan
-from hilctl.io.can_protocol import DATA_IDS, Codec, profile2_crc
 from hilctl.io.lockstep_bus import lockstep_pair
+from hilctl.io.protocol import DATA_IDS, Codec, profile2_crc
 from hilctl.service.end_effector import EndEffectorView
 
 HILCTL_CONSUMES = ("DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop")

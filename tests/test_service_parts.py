@@ -21,7 +21,7 @@ from hilctl.config import HilctlConfig
 from hilctl.errors import DeviceLostError, HilctlError, SessionInterrupted
 from hilctl.experiments.simulate import with_overrides
 from hilctl.io.bus import make_bus
-from hilctl.io.can_protocol import Codec, DriveFault, DriveState, HeartbeatState
+from hilctl.io.protocol import Codec, DriveFault, DriveState, HeartbeatState
 from hilctl.service import privileges, requests
 from hilctl.service.daemon import reloaded
 from hilctl.service.devices import Devices

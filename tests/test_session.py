@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from hilctl.cli import main
-from hilctl.io.can_protocol import Codec
+from hilctl.io.protocol import Codec
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -42,8 +42,8 @@ from hilctl.core.pid import ForceController
 from hilctl.core.planner import Plan
 from hilctl.core.rl_apid import RlApid
 from hilctl.core.supervisor import Inputs, Limits, Supervision, next_state
-from hilctl.io.can_protocol import Codec, EstopReason
 from hilctl.io.drive_link import Command, DriveLink
+from hilctl.io.protocol import Codec, EstopReason
 
 _NO_GAINS = (math.nan, math.nan, math.nan)
 

@@ -47,8 +47,8 @@ from hilctl.control.figures import run_figures
 from hilctl.control.loop import ControlLoop, LoopState
 from hilctl.core.planner import Plan
 from hilctl.errors import DeviceLostError
-from hilctl.io.can_protocol import Codec
 from hilctl.io.demodulators import Demodulator
+from hilctl.io.protocol import Codec
 
 #: How often (ticks) the caller's ``poll`` runs during an insertion: its control socket and
 #: watchdog. 10 ms is well inside any watchdog and a human's patience.

@@ -14,8 +14,8 @@ from typing import Any
 
 import can
 
-from hilctl.io.can_protocol import Codec, DriveFault, DriveState
 from hilctl.io.drive_link import SOURCE_HILCTL
+from hilctl.io.protocol import Codec, DriveFault, DriveState
 
 #: The messages the loop acts on; every other frame on the bus (its own, looped back by
 #: udp_multicast, and Sync) is dropped before it is decoded.

@@ -175,7 +175,7 @@ def run_controller_kill(work_dir: str | Path, observe_s: float = 1.5) -> dict[st
 
     from hilctl.experiments.fwsim_process import FirmwareSim
     from hilctl.io.bus import make_bus
-    from hilctl.io.can_protocol import Codec, DriveFault
+    from hilctl.io.protocol import Codec, DriveFault
     from hilctl.service.control_socket import request
 
     work = Path(work_dir)

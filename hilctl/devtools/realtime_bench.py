@@ -209,8 +209,8 @@ def null_controller(cfg: HilctlConfig, bus: Any, demod: Any, seconds: float) -> 
     Returns ``host_stall_ms_max``: the longest gap between two FBG frames arriving here,
     beyond one period: a pause of this process, of firmware_sim, or of the host between them.
     """
-    from hilctl.io.can_protocol import Codec
     from hilctl.io.drive_link import DriveLink
+    from hilctl.io.protocol import Codec
 
     codec, link = Codec.load(), DriveLink()
     fds = [f for f in (bus.fileno(), demod.fileno()) if f >= 0]

@@ -27,7 +27,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from hilctl.io.can_protocol import EstopReason, signal_limits
+from hilctl.dbc import signal_limits
+from hilctl.io.protocol import EstopReason
 
 #: EmergencyStop.Source of this controller (2: the end effector).
 SOURCE_HILCTL = 1

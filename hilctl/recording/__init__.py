@@ -208,7 +208,7 @@ class Recording:
         metadata: dict[str, str],
     ) -> Recording:
         """Columns for the run's worst case, and the recorder told of them."""
-        from hilctl.io.can_protocol import dbc_text
+        from hilctl.dbc import dbc_text
 
         rate = cfg.drive.tick_hz
         cycles = int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * rate * 1.5) + 1000

@@ -91,7 +91,7 @@ def signal_names() -> tuple[str, ...]:
     """Every signal of the shipped DBC, the properties of a CAN frame's ``signals``."""
     import cantools
 
-    from hilctl.io.can_protocol import dbc_text
+    from hilctl.dbc import dbc_text
 
     db = cantools.database.load_string(dbc_text(), database_format="dbc")
     assert isinstance(db, cantools.database.can.Database)

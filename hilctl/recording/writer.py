@@ -223,7 +223,7 @@ def _open(start: RunStart) -> _Run:
 def _codec() -> Any:
     """The shipped DBC's codec, built once per process (~22 ms: cantools parses the DBC,
     each message's layout is compiled); the recorder only reads its layouts."""
-    from hilctl.io.can_protocol import Codec
+    from hilctl.io.protocol import Codec
 
     return Codec.load(strict=False)
 

@@ -47,7 +47,7 @@ from typing import Any
 from hilctl import recording
 from hilctl.config import HilctlConfig, load_config
 from hilctl.errors import ConfigError, SessionInterrupted
-from hilctl.io.can_protocol import Codec, HeartbeatState
+from hilctl.io.protocol import Codec, HeartbeatState
 from hilctl.service import logs, privileges, requests, runners
 from hilctl.service.control_socket import ControlServer
 from hilctl.service.devices import Devices

@@ -20,9 +20,9 @@ import can
 from hilctl.config import HilctlConfig
 from hilctl.errors import ConfigError, DeviceLostError
 from hilctl.io.bus import make_bus
-from hilctl.io.can_protocol import Codec, HeartbeatState
 from hilctl.io.demodulators import Demodulator, make_demodulator
 from hilctl.io.drive_link import DriveLink
+from hilctl.io.protocol import Codec, HeartbeatState
 from hilctl.service.end_effector import EndEffectorView
 from hilctl.service.heartbeat import HeartbeatProducer
 

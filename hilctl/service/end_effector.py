@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from hilctl.io.can_protocol import DriveFault, DriveState
+from hilctl.io.protocol import DriveFault, DriveState
 
 #: A DriveStatus older than this: the end effector is silent (not ready for a realtime run).
 END_EFFECTOR_SILENT_S = 1.0

@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import can
 
-from hilctl.io.can_protocol import Codec, HeartbeatState
+from hilctl.io.protocol import Codec, HeartbeatState
 
 
 class HeartbeatProducer:

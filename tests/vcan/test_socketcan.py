@@ -14,7 +14,7 @@ from hilctl.control.controllers import make_controller
 from hilctl.control.loop import ControlLoop, LoopState
 from hilctl.experiments.simulate import nominal_plan, simulate
 from hilctl.io.bus import make_bus
-from hilctl.io.can_protocol import Codec
+from hilctl.io.protocol import Codec
 
 VCAN = CanConfig(interface="socketcan", channel="vcan0")
 

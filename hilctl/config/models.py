@@ -1,30 +1,24 @@
-"""Configuration: TOML files validated by pydantic (spec §7, style.md §7).
+"""The config's models: every section of a config file, validated by pydantic (spec §7,
+style.md §7).
 
 Every section is a model with ``extra="forbid"`` so that a typo is an error, units are in the
 key names, and every key has the documented nominal default of spec §2 (an empty file is the
-nominal scenario). :func:`load_config` is the one place that reads TOML; it turns every
-problem into a :class:`~hilctl.errors.ConfigError` whose message is one line,
-``FILE: section.key: what is wrong``.
+nominal scenario). The rules that span keys are in :mod:`.checks`, the reading of files in
+:mod:`.load`.
 """
 
 from __future__ import annotations
 
-import difflib
+import ipaddress
 import itertools
-import json
-import tomllib
-from collections.abc import Mapping
-from pathlib import Path
-from typing import Any, Literal, TypeVar, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from hilctl.core.fbg import FbgLayout
 from hilctl.core.identify import IdentifySettings
 from hilctl.core.needle import ForceProfile, NeedleParams, flexural_rigidity_n_mm2
-from hilctl.errors import ConfigError
-from hilctl.io.can_protocol import signal_limits
 
 #: The force controllers, by the names configs, sessions and the CLI use.
 ControllerName = Literal["none", "feedforward", "pid", "pid-positional", "rl-apid"]
@@ -284,8 +278,6 @@ class LiveConfig(_Section):
     @field_validator("host")
     @classmethod
     def _loopback_only(cls, host: str) -> str:
-        import ipaddress
-
         try:
             loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
         except ValueError:
@@ -346,230 +338,3 @@ class HilctlConfig(_Section):
     def force_profile_value(self) -> ForceProfile:
         f = self.force_profile
         return ForceProfile(f.force_n, f.start_depth_mm, f.stop_depth_mm)
-
-
-def _cross_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
-    """Rules that span keys; each problem names the key a user should change."""
-    out: list[tuple[str, str]] = []
-    n, g, ins = cfg.needle, cfg.geometry, cfg.insertion
-    if n.inner_diameter_mm >= n.outer_diameter_mm:
-        out.append(
-            (
-                "needle.inner_diameter_mm",
-                f"{n.inner_diameter_mm} must be below outer_diameter_mm ({n.outer_diameter_mm})",
-            )
-        )
-    if g.guide_to_force_mm >= g.guide_to_tissue_mm:
-        out.append(
-            (
-                "geometry.guide_to_force_mm",
-                f"{g.guide_to_force_mm} mm must be below guide_to_tissue_mm "
-                f"({g.guide_to_tissue_mm} mm): the force acts between guide and tissue",
-            )
-        )
-    if g.guide_to_tissue_mm + ins.depth_mm > n.length_mm:
-        out.append(
-            (
-                "insertion.depth_mm",
-                f"{ins.depth_mm} mm is beyond the needle: guide_to_tissue_mm + depth_mm = "
-                f"{g.guide_to_tissue_mm + ins.depth_mm} mm > needle.length_mm = "
-                f"{n.length_mm} mm",
-            )
-        )
-    if cfg.model.step_mm > ins.depth_mm:
-        out.append(("model.step_mm", f"{cfg.model.step_mm} mm is larger than insertion.depth_mm"))
-    if cfg.plan.force_stop_depth_mm > ins.depth_mm:
-        out.append(
-            (
-                "plan.force_stop_depth_mm",
-                f"{cfg.plan.force_stop_depth_mm} mm is beyond insertion.depth_mm "
-                f"({ins.depth_mm} mm)",
-            )
-        )
-    fp = cfg.force_profile
-    if fp.start_depth_mm > fp.stop_depth_mm:
-        out.append(
-            (
-                "force_profile.start_depth_mm",
-                f"{fp.start_depth_mm} mm is after stop_depth_mm ({fp.stop_depth_mm} mm)",
-            )
-        )
-    for i, d in enumerate(cfg.seeds.depths_mm):
-        if not 0.0 < d <= ins.depth_mm:
-            out.append(
-                (f"seeds.depths_mm[{i}]", f"{d} mm is outside the insertion (0, {ins.depth_mm}] mm")
-            )
-    f = cfg.fbg
-    n_fib, n_gr = len(f.fibre_angles_deg), len(f.grating_positions_from_tip_mm)
-    if n_fib < 3:
-        msg = f"{n_fib} fibres: at least 3 are needed to separate bending from the common mode"
-        out.append(("fbg.fibre_angles_deg", msg))
-    if len(f.center_wavelengths_nm) != n_fib or any(
-        len(row) != n_gr for row in f.center_wavelengths_nm
-    ):
-        msg = f"needs {n_fib} lists (one per fibre) of {n_gr} values (one per grating)"
-        out.append(("fbg.center_wavelengths_nm", msg))
-    elif f.calibration_per_mm is not None and np.asarray(f.calibration_per_mm).shape != (
-        n_gr,
-        2,
-        n_fib,
-    ):
-        out.append(("fbg.calibration_per_mm", f"needs shape {n_gr} × 2 × {n_fib}"))
-    if cfg.demodulator.kind == "replay" and not cfg.demodulator.replay_path:
-        out.append(("demodulator.replay_path", 'is needed when kind = "replay"'))
-    if cfg.rl_apid.sigma_min > cfg.rl_apid.sigma_max:
-        out.append(("rl_apid.sigma_min", "must not exceed sigma_max"))
-    if any(b <= a for a, b in zip(cfg.seeds.depths_mm, cfg.seeds.depths_mm[1:], strict=False)):
-        out.append(("seeds.depths_mm", "depths must increase"))
-    out += _dbc_checks(cfg)
-    return out
-
-
-def _dbc_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
-    """Every value that ends up in a CAN signal, against that signal's range in the DBC
-    (read from the DBC, so that the two cannot drift apart). Out of range, the encoder
-    would refuse the frame mid-run, or the end effector could not report the value that a
-    safety stop watches for. A limit on a sum (the depth and force stops) names the key
-    that alone is out of range, else the margin."""
-    ins, loop, plan = cfg.insertion, cfg.loop, cfg.plan
-    checks: tuple[tuple[tuple[tuple[str, float], ...], str, str, str], ...] = (
-        # ((key, value), ...) summed; message; signal; what the signal carries
-        ((("insertion.speed_mm_s", ins.speed_mm_s),), "StageCommand", "SpeedMmS", "stage speed"),
-        ((("insertion.depth_mm", ins.depth_mm),), "StageCommand", "TargetDepthMm", "target depth"),
-        (
-            (("insertion.depth_mm", ins.depth_mm), ("loop.depth_margin_mm", loop.depth_margin_mm)),
-            "StageStatus",
-            "DepthMm",
-            "reported depth; insertion.depth_mm + loop.depth_margin_mm is the depth stop",
-        ),
-        (
-            (("controller.command_limit_mm", cfg.controller.command_limit_mm),),
-            "DriveCommand",
-            "SetpointMm",
-            "pusher setpoint",
-        ),
-        (
-            (("plan.max_force_n", plan.max_force_n), ("loop.force_margin_n", loop.force_margin_n)),
-            "DriveStatus",
-            "ForceN",
-            "reported force; plan.max_force_n + loop.force_margin_n is the force stop",
-        ),
-    )
-    out = []
-    for terms, message, signal, what in checks:
-        lo, hi = signal_limits(message, signal)
-        value = sum(v for _, v in terms)
-        if lo <= value <= hi:
-            continue
-        key = next((k for k, v in terms if not lo <= v <= hi), terms[-1][0])
-        text = f"{value:g} is outside the DBC's {message}.{signal} range [{lo:g}, {hi:g}]"
-        out.append((key, f"{text} ({what})"))
-    return out
-
-
-def first_error(errors: list[Any]) -> Any:
-    """The error to report: an unknown key first (a typo also makes the intended key
-    "missing", and the unknown key with its suggestion is what the user needs to see)."""
-    return next((e for e in errors if e.get("type") == "extra_forbidden"), errors[0])
-
-
-def describe_error(err: Mapping[str, Any], model: type[BaseModel]) -> tuple[str, str]:
-    loc = err.get("loc", ())
-    path = ""
-    for part in loc:
-        path += f"[{part}]" if isinstance(part, int) else (f".{part}" if path else str(part))
-    msg = str(err.get("msg", "invalid"))
-    if err.get("type") == "extra_forbidden":
-        known = _known_keys(model, [p for p in loc[:-1] if isinstance(p, str)])
-        close = difflib.get_close_matches(str(loc[-1]), known, n=1)
-        msg = "unknown key" + (f" (did you mean '{close[0]}'?)" if close else "")
-        if known:
-            msg += f"; known here: {', '.join(sorted(known))}"
-    elif "input" in err and err.get("type") not in ("missing",):
-        msg += f" (got {err['input']!r})"
-    return path or "(top level)", msg
-
-
-def _known_keys(model: type[BaseModel], path: list[str]) -> list[str]:
-    current: Any = model
-    for name in path:
-        field = current.model_fields.get(name) if hasattr(current, "model_fields") else None
-        if field is None:
-            return []
-        ann = field.annotation
-        args = getattr(ann, "__args__", ())
-        current = next((a for a in (ann, *args) if hasattr(a, "model_fields")), None)
-        if current is None:
-            return []
-    return list(current.model_fields) if hasattr(current, "model_fields") else []
-
-
-_M = TypeVar("_M", bound=BaseModel)
-
-
-def validated(model: type[_M], data: Any, source: str) -> _M:
-    """``data`` as ``model``, or :class:`ConfigError` with one line,
-    ``SOURCE: section.key: what is wrong (and N more problems)``."""
-    try:
-        return model.model_validate(data)
-    except ValidationError as err:
-        path, msg = describe_error(first_error(err.errors()), model)
-        more = len(err.errors()) - 1
-        extra = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
-        raise ConfigError(f"{source}: {path}: {msg}{extra}") from None
-
-
-def read_text(path: Path) -> str:
-    """A config, session or study file's text; ConfigError (one line) if it cannot be read."""
-    try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: cannot read: {err}") from None
-
-
-def read_toml(path: Path) -> dict[str, Any]:
-    """A TOML file, decoded; ConfigError (one line) on a read or syntax error."""
-    try:
-        return tomllib.loads(read_text(path))
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: TOML syntax: {err}") from None
-
-
-def parse_config(data: dict[str, Any], source: str = "<config>") -> HilctlConfig:
-    """Validate a decoded TOML document; raises :class:`ConfigError` (one line)."""
-    cfg = validated(HilctlConfig, data, source)
-    problems = _cross_checks(cfg)
-    if problems:
-        path, msg = problems[0]
-        raise ConfigError(f"{source}: {path}: {msg}")
-    return cfg
-
-
-#: Keys that name a file or directory: relative to the config file that names them.
-PATH_KEYS = (("demodulator", "replay_path"), ("daemon", "socket_path"), ("daemon", "out_dir"))
-
-
-def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
-    """A relative path in ``data`` made absolute against ``base`` (the file's directory), so
-    that a config means the same from any working directory."""
-    out = dict(data)
-    for section, key in PATH_KEYS:
-        sec = out.get(section)
-        value = sec.get(key) if isinstance(sec, dict) else None
-        if isinstance(value, str) and value and not Path(value).is_absolute():
-            out[section] = {**sec, key: str((base / value).resolve())}  # type: ignore[dict-item]
-    return out
-
-
-def load_config(path: str | Path) -> HilctlConfig:
-    """Read and validate a TOML config file; raises :class:`ConfigError` (one line)."""
-    p = Path(path)
-    if p.suffix == ".json":  # what hilctl hands a process it starts (the resolved config)
-        try:
-            data = json.loads(read_text(p))
-        except json.JSONDecodeError as err:
-            raise ConfigError(f"{p}: JSON syntax: {err}") from None
-        return parse_config(data, str(p))
-    return parse_config(_resolve_paths(read_toml(p), p.resolve().parent), str(p))
