@@ -1,3 +1,5 @@
 """hilctl: hardware-in-the-loop control of corrective-force needle steering."""
 
-__version__ = "0.1.0"
+from hilctl.provenance import version
+
+__version__ = version()

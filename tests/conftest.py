@@ -22,7 +22,7 @@ from hilctl.config import HilctlConfig, load_config
 from hilctl.experiments.simulate import with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
-pytest_plugins = ["pytester"]  # tests/test_layering.py runs the leak guard on a leaking test
+pytest_plugins = ["pytester"]  # tests/unit/test_layering.py runs the leak guard on a leaking test
 
 settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
 if os.environ.get("CI", "").lower() in ("1", "true", "yes"):

@@ -80,6 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also each insertion recorded to run.mcap, alternating, and the cost",
     )
+    q.add_argument(
+        "--against",
+        metavar="REV",
+        help="pair each insertion with one on another revision (git) of hilctl: the ratio",
+    )
     q = bench("controller", "per-cycle update cost of PID and RL-APID")
     q.add_argument("--cycles", type=int, default=100_000, help="timed cycles (default 100000)")
 

@@ -5,11 +5,15 @@ from __future__ import annotations
 import argparse
 
 from hilctl.cli.common import load_scenario, print_json, table
+from hilctl.config import HilctlConfig
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from hilctl.config import HilctlConfig
-    from hilctl.devtools import bench, realtime_bench
+    from hilctl.devtools import (  # lazy: loaded when the command runs
+        bench,
+        lockstep_bench,
+        realtime_bench,
+    )
 
     cfg = load_scenario(args.config) if args.config else HilctlConfig()
     if args.bench_command == "model":
@@ -19,8 +23,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.bench_command == "realtime":
         out = realtime_bench.bench_realtime(cfg, seconds=args.seconds, recording=args.recording)
     elif args.bench_command == "lockstep":
-        out = bench.bench_lockstep(
-            cfg, runs=args.runs, controller=args.controller, recording=args.recording
+        out = lockstep_bench.bench_lockstep(
+            cfg,
+            runs=args.runs,
+            controller=args.controller,
+            recording=args.recording,
+            against=args.against,
+            config_path=args.config,
         )
     else:
         out = bench.bench_controller(cfg, cycles=args.cycles)

@@ -8,10 +8,13 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    from hilctl.config import HilctlConfig
+from rich.console import Console
+from rich.table import Table
+
+from firmware_sim.config import load_scenario as load_both
+from hilctl.config import DaemonConfig, HilctlConfig, load_config
 
 EXIT_USAGE = 2  # a user's mistake (a bad config, a missing file): one line on stderr
 EXIT_INTERRUPTED = 130  # SIGINT or SIGTERM: stopped safely, what was recorded is kept
@@ -34,9 +37,6 @@ def _finite(v: Any) -> Any:
 
 
 def table(title: str, columns: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     table = Table(title=title)
     for c in columns:
         table.add_column(c, justify="right")
@@ -61,7 +61,6 @@ def every(depths: Sequence[float], spacing_mm: float = 10.0) -> list[int]:
 def socket_path(args: argparse.Namespace) -> str:
     if args.socket:
         return str(args.socket)
-    from hilctl.config import DaemonConfig, load_config
 
     if args.config:
         return load_config(args.config).daemon.socket_path
@@ -71,6 +70,5 @@ def socket_path(args: argparse.Namespace) -> str:
 def load_scenario(path: str | Path) -> HilctlConfig:
     """A scenario file for a command: hilctl's sections and the simulator's, each validated
     by its own side, so that a typo anywhere in the file is one line whatever the command."""
-    from firmware_sim.config import load_scenario as load_both
 
     return load_both(path)[0]

@@ -11,7 +11,7 @@ from hilctl.cli.common import load_scenario, print_json
 
 
 def cmd_fbg(args: argparse.Namespace) -> int:
-    from hilctl.experiments import fbg_tools
+    from hilctl.experiments import fbg_tools  # lazy: loaded when the command runs
 
     cfg = load_scenario(args.config)
     if args.fbg_command == "decode":

@@ -7,13 +7,20 @@ import argparse
 import sys
 from typing import Any
 
+import tomli_w
+
+from firmware_sim.config import resolved_dump
 from hilctl import __version__
 from hilctl.cli.common import every, load_scenario, print_json, table
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from hilctl.core.needle import ForceProfile, RitzModel, insert
-    from hilctl.core.planner import make_plan
+    from hilctl.core.needle import (  # lazy: loaded when the command runs
+        ForceProfile,
+        RitzModel,
+        insert,
+    )
+    from hilctl.core.planner import make_plan  # lazy: loaded when the command runs
 
     cfg = load_scenario(args.config)
     model = RitzModel(cfg.needle_params())
@@ -60,7 +67,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_model_insert(args: argparse.Namespace) -> int:
-    from hilctl.core.needle import RitzModel, insert
+    from hilctl.core.needle import (  # lazy: loaded when the command runs
+        RitzModel,
+        insert,
+    )
 
     cfg = load_scenario(args.config)
     model = RitzModel(cfg.needle_params())
@@ -88,9 +98,6 @@ def cmd_model_insert(args: argparse.Namespace) -> int:
 def cmd_config_show(args: argparse.Namespace) -> int:
     """``config show FILE``: the resolved config, every default included, as TOML (JSON with
     ``--json``). Keys without a value (None) are left out: TOML has no null."""
-    import tomli_w
-
-    from firmware_sim.config import resolved_dump
 
     data = resolved_dump(load_scenario(args.config))
     if args.json:

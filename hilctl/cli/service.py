@@ -4,20 +4,25 @@ its clients."""
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
-from typing import TYPE_CHECKING
+import threading
+import time
+
+from rich.console import Console
+from rich.live import Live
+from rich.panel import Panel
+from rich.table import Table
 
 from hilctl.cli.common import print_json, socket_path
-
-if TYPE_CHECKING:
-    from rich.panel import Panel
+from hilctl.errors import HilctlError
 
 
 def cmd_session_client(args: argparse.Namespace) -> int:
     """``session submit|status|abort``: one request to the daemon's socket."""
-    import os
 
-    from hilctl.service.control_socket import request
+    from hilctl.service.control_socket import request  # lazy: loaded when the command runs
 
     if args.session_command == "submit":
         req = {"cmd": "submit", "session": os.path.abspath(args.session)}
@@ -53,14 +58,8 @@ def follow(sock: str) -> int:
     among them, it left the panel's exit waiting for good on its own refresh thread, as
     far as two hangs on 2026-12-17 showed (py-spy: the main thread waiting for Live's
     lock)."""
-    import signal
-    import threading
 
-    from rich.console import Console
-    from rich.live import Live
-
-    from hilctl.errors import HilctlError
-    from hilctl.service.control_socket import request
+    from hilctl.service.control_socket import request  # lazy: loaded when the command runs
 
     stop = threading.Event()
     previous = signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
@@ -85,7 +84,6 @@ def follow(sock: str) -> int:
 
 def status_panel(status: dict[str, object]) -> Panel:
     """The panel of one status reply."""
-    from rich.table import Table
 
     def num(v: object, fmt: str) -> str:
         return format(v, fmt) if isinstance(v, int | float) else "–"
@@ -113,7 +111,6 @@ def status_panel(status: dict[str, object]) -> Panel:
     ]
     for k, v in rows:
         table.add_row(k, v)
-    from rich.panel import Panel
 
     return Panel(table, title="hilctl", subtitle="Ctrl-C to leave")
 
@@ -121,9 +118,8 @@ def status_panel(status: dict[str, object]) -> Panel:
 def cmd_fault_reset(args: argparse.Namespace) -> int:
     """``fault-reset``: ask the daemon to clear the end effector's latched faults, then wait
     (up to 3 s) until the end effector reports none."""
-    import time
 
-    from hilctl.service.control_socket import request
+    from hilctl.service.control_socket import request  # lazy: loaded when the command runs
 
     sock = socket_path(args)
     reply = request(sock, {"cmd": "fault_reset"})
@@ -155,8 +151,8 @@ def cmd_fault_reset(args: argparse.Namespace) -> int:
 
 
 def cmd_daemon(args: argparse.Namespace) -> int:
-    from hilctl.service import logs
-    from hilctl.service.daemon import Daemon
+    from hilctl.service import logs  # lazy: loaded when the command runs
+    from hilctl.service.daemon import Daemon  # lazy: loaded when the command runs
 
     logs.configure()
     return Daemon(args.config).serve()

@@ -4,18 +4,21 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import numpy as np
+from rich.progress import Progress
 
 from hilctl.cli.common import load_scenario, print_json
+from hilctl.errors import HilctlError
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from hilctl.experiments.simulate import simulate
+    from hilctl.experiments.simulate import simulate  # lazy: loaded when the command runs
 
     cfg = load_scenario(args.config)
     if args.strategy:
-        from hilctl.experiments.simulate import with_overrides
+        from hilctl.experiments.simulate import with_overrides  # lazy: loaded when the command runs
 
         cfg = with_overrides(cfg, loop={"strategy": args.strategy})
     out = simulate(cfg, args.controller, args.seed)
@@ -51,11 +54,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_session_run(args: argparse.Namespace) -> int:
-    from hilctl.experiments.session import run_session
+    from hilctl.experiments.session import run_session  # lazy: loaded when the command runs
 
     if sys.stderr.isatty():
-        from rich.progress import Progress
-
         with Progress(transient=True) as bar:
             task = bar.add_task("session", total=None)
 
@@ -74,14 +75,10 @@ def cmd_session_run(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from hilctl.experiments.report import write_report
+    from hilctl.experiments.report import write_report  # lazy: loaded when the command runs
 
     path = Path(args.dir)
     if not path.is_dir():
-        from hilctl.errors import HilctlError
-
         raise HilctlError(f"{path}: not a directory")
     print(f"report: {write_report(path)}")
     return 0

@@ -7,12 +7,17 @@ import json
 import sys
 from pathlib import Path
 
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
 from hilctl.cli.common import EXIT_INTERRUPTED, print_json
+from hilctl.errors import HilctlError, SessionInterrupted
 
 
 def cmd_study_run(args: argparse.Namespace) -> int:
-    from hilctl.errors import HilctlError, SessionInterrupted
-    from hilctl.experiments.study import load_study, run_study
+    from hilctl.experiments.study import (  # lazy: loaded when the command runs
+        load_study,
+        run_study,
+    )
 
     study = load_study(args.study)
     resume = Path(args.resume) if args.resume else None
@@ -37,8 +42,6 @@ def cmd_study_run(args: argparse.Namespace) -> int:
 
     try:
         if sys.stderr.isatty() and not args.json:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
             columns = (
                 TextColumn("{task.description}"),
                 BarColumn(),

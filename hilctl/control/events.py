@@ -1,7 +1,7 @@
 """Where the loop's events go (activated, done, safe_stop, can_fault, internal_error): to
 ``on_event`` when the caller gives one (the daemon's structured log), else internal errors
-to stdlib logging, so that a traceback is never lost. A failing sink never takes the loop's
-safe state with it."""
+to stdlib logging, so that a traceback is never lost; and to the run's observer. A failing
+sink never takes the loop's safe state with it."""
 
 from __future__ import annotations
 
@@ -15,13 +15,15 @@ EventSink = Callable[[str, dict[str, object]], None]
 
 
 class Events:
-    def __init__(self, sink: EventSink | None = None) -> None:
+    """``sink``: the caller's (a log); ``observer``: the run's observer's, which sees every
+    event too (:mod:`hilctl.control.observer`)."""
+
+    def __init__(self, sink: EventSink | None = None, observer: EventSink | None = None) -> None:
         self.sink = sink
-        #: A second sink that sees every event: the run's recording (hilctl.recording).
-        self.tap: EventSink | None = None
+        self.observer = observer
 
     def emit(self, name: str, fields: dict[str, object]) -> None:
-        for sink in (self.sink, self.tap):
+        for sink in (self.sink, self.observer):
             if sink is None:
                 continue
             try:
@@ -36,7 +38,6 @@ class Events:
     def internal_error(self, part: str, reason: str, err: BaseException) -> None:
         """An unexpected exception in ``part`` of the loop, with its traceback."""
         text = "".join(traceback.format_exception(err))
-        if self.sink is not None:
-            self.emit("internal_error", {"part": part, "error": reason, "traceback": text})
-        else:
+        if self.sink is None:
             _log.error("%s in %s\n%s", reason, part, text)
+        self.emit("internal_error", {"part": part, "error": reason, "traceback": text})

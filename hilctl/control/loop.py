@@ -20,6 +20,10 @@ The loop holds the lifecycle and the order of a cycle; its parts hold the rest:
 
 A cycle: validate the frame → tip estimate → reference → controller → DriveCommand →
 record → one model run of a running replan → the seeds passed.
+
+Whoever watches the run (its recording, its CAN trace, the daemon's status) is a
+:class:`~hilctl.control.observer.RunObserver` passed in: it is told of every row, frame and
+event, and the loop knows nothing else of it.
 """
 
 from __future__ import annotations
@@ -27,12 +31,13 @@ from __future__ import annotations
 import enum
 import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import can
 
 from hilctl.config import HilctlConfig
 from hilctl.control.events import Events, EventSink
+from hilctl.control.observer import RunObserver
 from hilctl.control.pipeline import Pipeline
 from hilctl.control.recorder import Recorder, SeedTally
 from hilctl.control.status import EndEffectorStatus
@@ -82,16 +87,15 @@ class ControlLoop:
         codec: Codec | None = None,
         truth: Callable[[], float] | None = None,
         on_event: EventSink | None = None,
+        observer: RunObserver | None = None,
     ) -> None:
         self.cfg, self.bus, self.controller, self.plan = cfg, bus, controller, plan
         self.codec = codec or Codec.load()
-        self.events = Events(on_event)
+        self.observer = observer
+        self._tick_hz = cfg.drive.tick_hz
+        self.events = Events(on_event, self._observe_event if observer is not None else None)
         self.codec.on_fault = self.events.can_fault  # a shared codec reports to its loop
         self.truth = truth
-        #: Called with every frame this loop sends or receives (a CAN trace), if set.
-        self.trace: Callable[[can.Message], None] | None = None
-        #: Called with every FBG frame the loop is given (the run's recording), if set.
-        self.fbg_tap: Callable[[WavelengthFrame], None] | None = None
         self.state = LoopState.UNCONFIGURED
         self.stop_reason = ""
         self.faults: list[str] = []
@@ -190,8 +194,9 @@ class ControlLoop:
 
     def handle_frame(self, frame: can.Message) -> None:
         """One received CAN frame (never raises)."""
+        observe = self._observe_rx if self.observer is not None else None
         try:
-            if reason := self.status.receive(frame, self.codec, self.ticks, self.trace):
+            if reason := self.status.receive(frame, self.codec, self.ticks, observe):
                 self._guard(reason)
         except Exception as err:
             self.internal_error("status decode", err)
@@ -213,14 +218,17 @@ class ControlLoop:
         except Exception as err:
             self.internal_error("supervisor", err)
 
+    def send_sync(self, tick: int) -> None:
+        """Lockstep: the Sync that advances the end effector one tick."""
+        self._send("Sync", {"Tick": tick & 0xFFFFFFFF})
+
     def on_fbg(self, frame: WavelengthFrame) -> None:
         """One control cycle (never raises: a failure of any part is a safe stop)."""
-        if self.fbg_tap is not None:
+        if self.observer is not None:
             try:
-                self.fbg_tap(frame)
+                self.observer.on_fbg(self.ticks / self._tick_hz, frame)
             except Exception as err:
-                self.fbg_tap = None  # the recording stops; the run goes on
-                self.events.internal_error("recording (FBG frame)", f"{err!r}", err)
+                self._observer_failed("FBG frame", err)
         if self.state != LoopState.ACTIVE:
             return
         self._part = "frame check and estimator"
@@ -258,8 +266,14 @@ class ControlLoop:
         gains = c.gains.tolist() if isinstance(c, RlApid) else _NO_GAINS  # 3 floats
         true_tip = self.truth() if self.truth is not None else math.nan
         t = self.ticks / cfg.drive.tick_hz
-        row = (t, d, tip, true_tip, self.plan.tip_at(d), ref.raw_force_n, ref.force_n)
-        self.recorder.add((*row, st.force_n, u, *gains))
+        planned = self.plan.tip_at(d)
+        row = (t, d, tip, true_tip, planned, ref.raw_force_n, ref.force_n, st.force_n, u, *gains)
+        self.recorder.add(row)
+        if self.observer is not None:
+            try:
+                self.observer.on_cycle(row)
+            except Exception as err:
+                self._observer_failed("cycle", err)
         self._part = "replan"
         pipe.step_replan()  # after the command: one model run of a running replan
         self._part = "seeds"
@@ -298,9 +312,31 @@ class ControlLoop:
         except (can.CanError, OSError) as err:
             self._guard(f"bus error on send: {err}")
             return
-        if self.trace is not None:
+        if self.observer is not None:
             msg.is_rx = False  # sent by hilctl
-            self.trace(msg)
+            try:
+                self.observer.on_can(self.ticks / self._tick_hz, msg)
+            except Exception as err:
+                self._observer_failed("CAN frame", err)
+
+    # ------------------------------------------------------------------ the observer
+    def _observe_rx(self, msg: can.Message) -> None:
+        if self.observer is not None:
+            msg.is_rx = True
+            try:
+                self.observer.on_can(self.ticks / self._tick_hz, msg)
+            except Exception as err:
+                self._observer_failed("CAN frame", err)
+
+    def _observe_event(self, name: str, fields: Mapping[str, object]) -> None:
+        if self.observer is not None:
+            self.observer.on_event(self.ticks / self._tick_hz, name, fields)
+
+    def _observer_failed(self, what: str, err: Exception) -> None:
+        """An observer raised: it is dropped for the rest of the run, which goes on, and
+        the log says so."""
+        self.observer = None
+        self.events.internal_error(f"observer ({what})", f"{type(err).__name__}: {err}", err)
 
     def _guard(self, reason: str) -> None:
         self._stop_or_note(reason, stop_in=(LoopState.ACTIVE,))

@@ -37,7 +37,6 @@ import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import can
 
@@ -45,6 +44,8 @@ from hilctl.config import HilctlConfig
 from hilctl.control.controllers import make_controller
 from hilctl.control.figures import run_figures
 from hilctl.control.loop import ControlLoop, LoopState
+from hilctl.control.observer import RunObserver
+from hilctl.control.run import RunResult
 from hilctl.core.planner import Plan
 from hilctl.errors import DeviceLostError
 from hilctl.io.demodulators import Demodulator
@@ -127,39 +128,40 @@ def run_insertion(
     *,
     stop: Callable[[], str] = lambda: "",
     poll: Callable[[], None] | None = None,
-    trace: Callable[[can.Message], None] | None = None,
-    keep: dict[str, Any] | None = None,
+    observer: RunObserver | None = None,
     on_event: Callable[[str, dict[str, object]], None] | None = None,
     max_seconds: float | None = None,
     codec: Codec | None = None,
-) -> dict[str, Any]:
-    """Run one planned insertion in real time; returns its figures (:func:`run_figures`).
+) -> RunResult:
+    """Run one planned insertion in real time; its figures are :func:`run_figures`' and the
+    lateness (:class:`Overruns`).
 
-    ``keep["loop"]`` receives the ControlLoop as soon as it exists, so that a caller can save
-    what was recorded whatever happens. Never raises for a device problem, nor for an
-    exception from ``poll``, ``stop`` or the loop's parts: each becomes the loop's stop
-    reason (a safe stop). KeyboardInterrupt stops safely and is re-raised.
+    Never raises for a device problem, nor for an exception from ``poll``, ``stop`` or the
+    loop's parts: each becomes the loop's stop reason (a safe stop). A reason from ``stop``
+    (the operator, a signal) stops it safely and the result says it was interrupted.
+    KeyboardInterrupt stops safely and is re-raised.
 
     ``codec``: a long-lived caller (the daemon) passes the same one to every run, so that the
     alive counters run on; a fresh codec's first frames would look like a counter jump to the
     end effector and be rejected.
     """
     loop = ControlLoop(
-        cfg, bus, make_controller(cfg, controller), plan, codec=codec, on_event=on_event
+        cfg,
+        bus,
+        make_controller(cfg, controller),
+        plan,
+        codec=codec,
+        on_event=on_event,
+        observer=observer,
     )
-    loop.trace = trace
     # Real time: the FBG silence rule is the overrun budget in milliseconds.
     budget = math.ceil(cfg.loop.overrun_budget_ms * cfg.drive.tick_hz / 1000.0)
     loop.limits = dataclasses.replace(loop.limits, fbg_silence_cycles=budget)
     lateness = Overruns()
-    if keep is not None:
-        keep["loop"] = loop
-        keep["overruns"] = lateness
-        if "attach" in keep:  # the run's recording (hilctl.recording)
-            keep["attach"](loop)
+    interrupted = False
     loop.configure()
     if loop.state == LoopState.SAFE_STOP:
-        return run_figures(loop, 0.0)
+        return RunResult({**run_figures(loop, 0.0), **lateness.as_dict()}, loop)
     if loop.pipeline is not None:
         loop.pipeline.replan_steps_per_cycle = REPLAN_STEPS_PER_CYCLE
     # A source without a descriptor (-1) is read every time; a lost demodulator's (None) is
@@ -179,9 +181,10 @@ def run_insertion(
     limit = max_seconds or (cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * 1.5 + 10.0)
     try:
         try:
-            reason = _fresh_track(cfg, loop, demod, fds, stop)
+            reason, asked = _fresh_track(cfg, loop, demod, fds, stop)
             if reason:
-                loop.safe_stop(reason)
+                interrupted = asked
+                loop.safe_stop(f"interrupted: {reason}" if asked else reason)
             else:
                 loop.activate()
                 demod.read_available()  # what came before the activation is no cycle
@@ -232,7 +235,10 @@ def run_insertion(
                     loop.on_tick()
                 next_tick = t_run + (elapsed + 1) * period
                 why = stop()
-                if why:
+                if why and loop.state == LoopState.ACTIVE:
+                    interrupted = True
+                    loop.safe_stop(f"interrupted: {why}")
+                elif why:
                     loop.safe_stop(why)
                 if warning := lateness.warning(now):
                     loop.events.emit("overrun", warning)
@@ -263,7 +269,7 @@ def run_insertion(
             gc.unfreeze()
     out = run_figures(loop, time.monotonic() - t0)
     out.update(lateness.as_dict())
-    return out
+    return RunResult(out, loop, interrupted)
 
 
 def _fresh_track(
@@ -272,9 +278,9 @@ def _fresh_track(
     demod: Demodulator,
     fds: list[int],
     stop: Callable[[], str],
-) -> str:
-    """StageCommand Reset (every 100 ms until seen), then a StageStatus at depth 0; ""
-    or why not."""
+) -> tuple[str, bool]:
+    """StageCommand Reset (every 100 ms until seen), then a StageStatus at depth 0: ("",
+    False), or why not and whether it was ``stop`` that said so."""
     deadline = time.monotonic() + cfg.daemon.reset_timeout_ms / 1000.0
     seen = loop.status.stage_count
     resend = 0.0
@@ -285,16 +291,16 @@ def _fresh_track(
             seen = loop.status.stage_count
         why = stop()
         if why:
-            return why
+            return why, True
         select.select(fds, [], [], 0.01)
         loop.on_bus(BUS_FRAMES_PER_WAKE)
         try:
             demod.read_available()  # frames before the run are not control input
         except DeviceLostError as err:
-            return f"demodulator: {err}"
+            return f"demodulator: {err}", False
         if loop.status.stage_count > seen + 2 and loop.status.depth_mm <= 1e-6:
-            return ""
+            return "", False
     return (
         f"the end effector did not report a fresh track at depth 0 within "
         f"{cfg.daemon.reset_timeout_ms:g} ms (is firmware_sim / the rig running?)"
-    )
+    ), False

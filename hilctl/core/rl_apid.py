@@ -38,7 +38,8 @@ state leaves the RBF coverage (a large error, shrunk widths): in a 100 000-cycle
 it all three gains reached 0 and stayed there, the command frozen, the error at 4 N.
 Widths are clamped to [σ_min, σ_max]; the command is limited in size and rate and stored
 limited (anti-windup); a non-finite measurement leaves the command and the learning as they
-are. ``tests/test_controllers.py`` checks each update against a finite-difference gradient of J.
+are. ``tests/unit/test_controllers.py`` checks each update against a finite-difference
+gradient of J.
 """
 
 from __future__ import annotations

@@ -6,20 +6,34 @@ The figures: whether the loop reached the safe state and why, the time from inje
 first drive disable seen *at firmware_sim* (both stamps on CLOCK_MONOTONIC, which is
 system-wide), and whether the cycle data is complete up to the stop. ``sigkill`` kills
 firmware_sim mid-insertion; it cannot report, so that time is the loop's own (kill →
-safe stop). Used by ``tests/test_faults.py`` and ``tools/fault_table.py``.
+safe stop). Used by ``tests/integration/test_faults.py`` and ``tools/fault_table.py``.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import random
+import signal
 import socket
+import subprocess
+import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
 from firmware_sim.config import FAULT_KINDS
 from hilctl.config import HilctlConfig
+from hilctl.control.realtime import run_insertion
+from hilctl.experiments.fwsim_process import FirmwareSim
+from hilctl.experiments.simulate import nominal_plan
+from hilctl.io.bus import make_bus
+from hilctl.io.demodulators import make_demodulator
+from hilctl.io.protocol import Codec, DriveFault
+from hilctl.service.control_socket import request
+from hilctl.service.run_view import RunView
 
 #: Every fault of the suite: the [faults] kinds, and the ones done from outside.
 SUITE: tuple[str, ...] = (*[k for k in FAULT_KINDS if k != "none"], "sigkill")
@@ -75,16 +89,11 @@ def run_fault(
     kind: str, can_interface: str = "udp_multicast", channel: str = "", tolerant: bool = False
 ) -> dict[str, Any]:
     """Run one insertion with ``kind`` injected; returns the figures (see the module doc)."""
-    from hilctl.control.realtime import run_insertion
-    from hilctl.experiments.fwsim_process import FirmwareSim
-    from hilctl.experiments.simulate import nominal_plan
-    from hilctl.io.bus import make_bus
-    from hilctl.io.demodulators import make_demodulator
 
     cfg = fault_config(kind, can_interface, channel, tolerant)
     plan = nominal_plan(cfg)
     events: list[tuple[float, str, dict[str, object]]] = []
-    keep: dict[str, Any] = {}
+    view = RunView()  # the run's depth, for the kill
     killed_at: list[float] = []
     with FirmwareSim(cfg, "realtime") as sim:
         bus = make_bus(cfg.can)
@@ -92,13 +101,8 @@ def run_fault(
         demod.open()
 
         def poll() -> None:
-            loop = keep.get("loop")
-            if (
-                kind == "sigkill"
-                and not killed_at
-                and loop is not None
-                and loop.status.depth_mm >= AT_DEPTH_MM
-            ):
+            depth_mm = view.row[1] if view.row is not None else 0.0
+            if kind == "sigkill" and not killed_at and depth_mm >= AT_DEPTH_MM:
                 killed_at.append(time.monotonic())
                 sim.kill()
 
@@ -109,14 +113,15 @@ def run_fault(
             "rl-apid",
             plan,
             poll=poll,
-            keep=keep,
+            observer=view,
             on_event=lambda name, fields: events.append((time.monotonic(), name, fields)),
             max_seconds=15.0,
         )
         demod.close()
         bus.shutdown()
     fw = sim.report
-    loop = keep["loop"]
+    loop = result.loop
+    assert loop is not None  # run_insertion always makes its loop
     stop_t = next((t for t, name, _ in events if name == "safe_stop"), None)
     injected = (fw.get("faults_injected") or {}).get("injected_at_monotonic")
     if kind == "sigkill":
@@ -166,17 +171,6 @@ def run_controller_kill(work_dir: str | Path, observe_s: float = 1.5) -> dict[st
     effector does on its own: when its reported depth stops rising, and when its reported
     force is back within FORCE_ZERO_N of zero for good. Both from the kill, on
     CLOCK_MONOTONIC (this process stamps the kill and each frame as it arrives)."""
-    import json
-    import os
-    import signal
-    import subprocess
-    import sys
-    import threading
-
-    from hilctl.experiments.fwsim_process import FirmwareSim
-    from hilctl.io.bus import make_bus
-    from hilctl.io.protocol import Codec, DriveFault
-    from hilctl.service.control_socket import request
 
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)

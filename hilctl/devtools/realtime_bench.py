@@ -22,12 +22,25 @@ import random
 import resource
 import select
 import socket
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hilctl.config import HilctlConfig
+from hilctl.control.realtime import run_insertion
+from hilctl.errors import DeviceLostError
+from hilctl.experiments.fwsim_process import FirmwareSim
+from hilctl.experiments.simulate import nominal_plan, objects_before_the_run_frozen
+from hilctl.io.bus import make_bus
+from hilctl.io.demodulators import make_demodulator
+from hilctl.io.drive_link import DriveLink
+from hilctl.io.protocol import Codec
+from hilctl.recording import RecorderProcess, Recording, topics
 
 #: The figures of one run that the JSON reports for hilctl's run and for the null runs.
 _FIGURES = ("latency_us_p50", "latency_us_p99", "latency_us_max", "missed_cycles", "frames")
@@ -124,10 +137,6 @@ def _bench_config(cfg: HilctlConfig, seconds: float) -> HilctlConfig:
 def _run(
     cfg: HilctlConfig, seconds: float, fifo: bool, null: bool, recording: bool = False
 ) -> dict[str, Any]:
-    from hilctl.experiments.fwsim_process import FirmwareSim
-    from hilctl.experiments.simulate import nominal_plan, objects_before_the_run_frozen
-    from hilctl.io.bus import make_bus
-    from hilctl.io.demodulators import make_demodulator
 
     cfg = _bench_config(cfg, seconds)
     plan = None if null else nominal_plan(cfg)
@@ -146,11 +155,9 @@ def _run(
                 if plan is None:
                     result = null_controller(cfg, bus, demod, seconds)
                 elif not recording:
-                    from hilctl.control.realtime import run_insertion
-
                     result = run_insertion(
                         cfg, bus, demod, "rl-apid", plan, max_seconds=seconds + 15
-                    )
+                    ).figures
                 else:
                     result = _recorded(cfg, bus, demod, plan, seconds)
                 r1, t1 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
@@ -209,8 +216,6 @@ def null_controller(cfg: HilctlConfig, bus: Any, demod: Any, seconds: float) -> 
     Returns ``host_stall_ms_max``: the longest gap between two FBG frames arriving here,
     beyond one period: a pause of this process, of firmware_sim, or of the host between them.
     """
-    from hilctl.io.drive_link import DriveLink
-    from hilctl.io.protocol import Codec
 
     codec, link = Codec.load(), DriveLink()
     fds = [f for f in (bus.fileno(), demod.fileno()) if f >= 0]
@@ -245,7 +250,6 @@ def null_controller(cfg: HilctlConfig, bus: Any, demod: Any, seconds: float) -> 
 def _fresh_track(codec: Any, link: Any, bus: Any, demod: Any, send: Any) -> None:
     """As :func:`hilctl.control.realtime.run_insertion` before its run: a Reset, then three
     StageStatus at depth 0 (firmware_sim has made its new plant and ticks it)."""
-    from hilctl.errors import DeviceLostError
 
     send(link.reset())
     seen, deadline = 0, time.monotonic() + 5.0
@@ -262,22 +266,16 @@ def _fresh_track(codec: Any, link: Any, bus: Any, demod: Any, send: Any) -> None
 def _recorded(cfg: HilctlConfig, bus: Any, demod: Any, plan: Any, seconds: float) -> dict[str, Any]:
     """hilctl's run with its recording, as the daemon records it with ``[live]`` on, and a
     viewer on the live view that subscribes to every topic and then never reads."""
-    import tempfile
-    from pathlib import Path
-
-    from hilctl.control.realtime import run_insertion
-    from hilctl.recording import RecorderProcess, Recording
 
     with tempfile.TemporaryDirectory() as tmp:
         process = RecorderProcess({"host": "127.0.0.1", "port": 0, "rate_hz": 50.0})
         viewer = _stalled_viewer(process.live_port)
         try:
-            rec = Recording.start(process, Path(tmp), cfg, plan, {"bench": "realtime"})
-            keep: dict[str, Any] = {"attach": rec.attach}
+            meta = {"bench": "realtime"}
+            rec = Recording.start(process, Path(tmp), cfg, plan, meta, lockstep=False)
             result = run_insertion(
-                cfg, bus, demod, "rl-apid", plan, max_seconds=seconds + 15, keep=keep,
-                trace=rec.can,
-            )  # fmt: skip
+                cfg, bus, demod, "rl-apid", plan, max_seconds=seconds + 15, observer=rec
+            ).figures
             rec.close()
         finally:
             if viewer is not None:
@@ -310,10 +308,6 @@ asyncio.run(main(int(sys.argv[1]), int(sys.argv[2])))
 
 def _stalled_viewer(port: int | None) -> Any:
     """The stalled viewer's process, once it has subscribed (None without a live view)."""
-    import subprocess
-    import sys
-
-    from hilctl.recording import topics
 
     if port is None:
         return None

@@ -7,6 +7,7 @@ reads and writes the files.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,7 @@ from hilctl.config import HilctlConfig
 from hilctl.core.fbg import CurvatureDecoder, TipEstimator, frame_fault, frame_faults
 from hilctl.core.frames import SerialStreamDecoder, WavelengthFrame, encode_serial
 from hilctl.errors import ConfigError, DeviceLostError, HilctlError, LinkTimeoutError
+from hilctl.io.demodulators import make_demodulator
 
 
 def _read_frames(path: str | Path) -> tuple[list[WavelengthFrame], SerialStreamDecoder]:
@@ -89,7 +91,6 @@ def decode_file(
 def record(cfg: HilctlConfig, seconds: float, out: str | Path) -> dict[str, Any]:
     """Frames from the configured adapter for ``seconds`` into ``out`` (serial frames),
     flushed as they come: a device that vanishes leaves everything read so far on disk."""
-    from hilctl.io.demodulators import make_demodulator
 
     demod = make_demodulator(cfg)
     n = timeouts = 0
@@ -145,8 +146,6 @@ def calibrate(
         "rest_noise_pm": float(np.std(np.stack(good), axis=0).mean() * 1e3),
     }
     if curved:
-        from dataclasses import replace
-
         dec = CurvatureDecoder(replace(layout, center_wavelengths_nm=lam0))
         strains, targets = [], []
         for path, kx, ky in [(str(rest), 0.0, 0.0), *curved]:

@@ -15,7 +15,6 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -28,13 +27,16 @@ from hilctl.config import HilctlConfig
 from hilctl.control.controllers import make_controller
 from hilctl.control.figures import rms, run_figures
 from hilctl.control.loop import ControlLoop, LoopState
+from hilctl.control.observer import RunObserver
+from hilctl.control.run import RunResult
 from hilctl.core.frames import WavelengthFrame
 from hilctl.core.needle import RitzModel
 from hilctl.core.planner import Plan, make_plan
-from hilctl.errors import SessionInterrupted
+from hilctl.errors import DeviceLostError, LinkTimeoutError
 from hilctl.experiments.fwsim_process import TIMEOUT_SCALE, FirmwareSim
+from hilctl.io.bus import make_bus
+from hilctl.io.demodulators import HyperionDemodulator
 from hilctl.io.lockstep_bus import lockstep_pair
-from hilctl.recording import Recording
 
 #: Ticks the simulation goes on after a stop, so that the drive's ramp to zero is seen.
 AFTER_STOP_TICKS = 200
@@ -58,27 +60,37 @@ def simulate(
     controller: str | None = None,
     seed: int = 0,
     plan: Plan | None = None,
-    can_trace: Any | None = None,
-    keep: dict[str, Any] | None = None,
-    poll: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
-    """One lockstep insertion; the spec §7 keys plus a few more (see the README).
+    """One lockstep insertion's figures: the spec §7 keys plus a few more (the README)."""
+    return run_lockstep(cfg, controller, seed, plan).figures
+
+
+def run_lockstep(
+    cfg: HilctlConfig,
+    controller: str | None = None,
+    seed: int = 0,
+    plan: Plan | None = None,
+    *,
+    observer: RunObserver | None = None,
+    stop: Callable[[], str] | None = None,
+    poll: Callable[[], None] | None = None,
+) -> RunResult:
+    """One lockstep insertion.
 
     ``[can] interface = "udp_multicast"`` or ``"socketcan"`` (vcan0, a real bus): firmware_sim
-    runs as its own process
-    (``python -m firmware_sim``), FBG frames come over its Hyperion stream on loopback TCP.
-    Otherwise the node runs in this process on a lockstep bus pair; ``can_trace`` (a
-    python-can Listener, e.g. ``can.ASCWriter``) then receives every frame of both nodes, and
-    ``keep`` (a dict) receives the loop, so that a caller can save its cycle data. A
-    SessionInterrupted (or a KeyboardInterrupt) stops the run safely (zero force, drive
-    disabled) and is re-raised;
-    ``poll`` (called every :data:`POLL_TICKS` ticks: the daemon's sockets and watchdog) may
-    raise it.
+    runs as its own process (``python -m firmware_sim``), FBG frames come over its Hyperion
+    stream on loopback TCP. Otherwise the node runs in this process on a lockstep bus pair.
+
+    ``observer`` watches the run (its recording, its CAN trace). Every :data:`POLL_TICKS`
+    ticks ``poll`` runs (the daemon's watchdog) and ``stop`` is asked: a reason stops the
+    run safely (zero force, drive disabled; the drive's ramp is still simulated) and the
+    result says it was interrupted. A KeyboardInterrupt stops it the same way and is
+    re-raised.
     """
     name = controller or cfg.controller.name
     plan = plan or nominal_plan(cfg)
     if cfg.can.interface in ("udp_multicast", "socketcan"):
-        return _simulate_process(cfg, name, seed, plan)
+        return _run_process(cfg, name, seed, plan, observer)
     ctl_bus, sim_bus = lockstep_pair()
     frames: deque[WavelengthFrame] = deque()
     sim = sim_config(cfg)
@@ -91,27 +103,10 @@ def simulate(
         lockstep=True,
         seed_depths_mm=tuple(cfg.seeds.depths_mm),
     )
-    loop = ControlLoop(cfg, ctl_bus, make_controller(cfg, name), plan, truth=plant.true_tip_mm)
-    if keep is not None:
-        keep["loop"] = loop
-        if "attach" in keep:  # the run's recording (hilctl.recording)
-            keep["attach"](loop)
-    if isinstance(can_trace, Recording):  # the recording alone: its own taps, no listener
-        ctl_bus.tap, sim_bus.tap = can_trace.sent, can_trace.received
-    elif can_trace is not None:
-
-        def traced(is_rx: bool) -> Callable[[Any], None]:
-            """hilctl's side of the bus: what it sends is Tx, what the simulator sends Rx."""
-
-            def trace(msg: Any) -> None:
-                msg.timestamp = loop.ticks / cfg.drive.tick_hz
-                msg.is_rx = is_rx
-                can_trace.on_message_received(msg)
-
-            return trace
-
-        ctl_bus.trace = traced(False)
-        sim_bus.trace = traced(True)
+    loop = ControlLoop(
+        cfg, ctl_bus, make_controller(cfg, name), plan, truth=plant.true_tip_mm, observer=observer
+    )
+    interrupted = False
     t0 = time.perf_counter()
     with objects_before_the_run_frozen():
         try:
@@ -120,16 +115,19 @@ def simulate(
             after = 0
             for tick in range(_max_ticks(cfg)):
                 try:
-                    ctl_bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
+                    loop.send_sync(tick)
                     node.poll()
                     loop.on_bus()
                     loop.on_tick()
                     while frames:
                         loop.on_fbg(frames.popleft())
-                    if poll is not None and tick % POLL_TICKS == 0:
-                        poll()
-                except SessionInterrupted:
-                    raise  # asked to stop: handled below, not a failure
+                    if tick % POLL_TICKS == 0:
+                        if poll is not None:
+                            poll()
+                        why = stop() if stop is not None else ""
+                        if why and not interrupted:
+                            interrupted = True
+                            loop.safe_stop(f"interrupted: {why}")
                 except Exception as err:  # the loop's parts guard themselves; this is the rest
                     if loop.stop_reason.startswith("internal error"):
                         break  # a second failure: no more ticks
@@ -140,18 +138,20 @@ def simulate(
             if loop.state == LoopState.ACTIVE:
                 loop.safe_stop("insertion did not finish in time")
             final_true_tip = plant.true_tip_mm()
-        except (KeyboardInterrupt, SessionInterrupted):
-            loop.safe_stop("interrupted (SIGINT/SIGTERM)")
-            for _ in range(AFTER_STOP_TICKS):  # let the drive see the stop and ramp down
-                ctl_bus.send(loop.codec.encode("Sync", {"Tick": 0}))
+        except KeyboardInterrupt:
+            loop.safe_stop("interrupted: SIGINT")
+            for tick in range(AFTER_STOP_TICKS):  # let the drive see the stop and ramp down
+                loop.send_sync(tick)
                 node.poll()
+                loop.on_bus()
                 frames.clear()
             raise
         finally:
             ctl_bus.shutdown()
             node.close()
     wall = time.perf_counter() - t0
-    return _summary(cfg, name, seed, loop, node, plan, final_true_tip, wall)
+    figures = _summary(cfg, name, seed, loop, node, plan, final_true_tip, wall)
+    return RunResult(figures, loop, interrupted)
 
 
 #: How long firmware_sim may take to answer one Sync (s); scaled on an emulated machine.
@@ -181,13 +181,11 @@ def objects_before_the_run_frozen() -> Iterator[None]:
         gc.unfreeze()
 
 
-def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> dict[str, Any]:
+def _run_process(
+    cfg: HilctlConfig, name: str, seed: int, plan: Plan, observer: RunObserver | None
+) -> RunResult:
     """firmware_sim as a subprocess on the configured bus (udp_multicast or socketcan), FBG
     over its Hyperion stream."""
-    from hilctl.errors import DeviceLostError, LinkTimeoutError
-    from hilctl.io.bus import make_bus
-    from hilctl.io.demodulators import HyperionDemodulator
-
     with FirmwareSim(cfg, "lockstep", seed) as sim:
         bus = make_bus(cfg.can)
         centers = np.asarray(cfg.fbg.center_wavelengths_nm, dtype=np.float64)
@@ -199,7 +197,7 @@ def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> di
             cfg.fbg.band_nm,
             SYNC_ANSWER_S,
         )
-        loop = ControlLoop(cfg, bus, make_controller(cfg, name), plan)
+        loop = ControlLoop(cfg, bus, make_controller(cfg, name), plan, observer=observer)
         t0 = time.perf_counter()
         try:
             demod.open()
@@ -207,7 +205,7 @@ def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> di
             loop.activate()
             after = 0
             for tick in range(_max_ticks(cfg)):
-                bus.send(loop.codec.encode("Sync", {"Tick": tick & 0xFFFFFFFF}))
+                loop.send_sync(tick)
                 try:
                     frame = demod.read_frame(SYNC_ANSWER_S)
                 except (LinkTimeoutError, DeviceLostError) as err:
@@ -237,7 +235,7 @@ def _simulate_process(cfg: HilctlConfig, name: str, seed: int, plan: Plan) -> di
     loop.seeds.true_errors_mm = [abs(t - lateral) for t in report.get("seed_tips_mm", [])]
     summary = _summary(cfg, name, seed, loop, None, plan, report.get("tip_mm", math.nan), wall)
     summary["firmware_sim"] = report
-    return summary
+    return RunResult(summary, loop)
 
 
 def _summary(
@@ -295,4 +293,4 @@ def replace_model(model: Any, values: dict[str, Any]) -> Any:
     return model.model_copy(update=values) if values else model
 
 
-__all__ = ["nominal_plan", "plant_params", "replace", "simulate", "with_overrides"]
+__all__ = ["nominal_plan", "plant_params", "run_lockstep", "simulate", "with_overrides"]

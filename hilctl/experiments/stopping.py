@@ -1,22 +1,43 @@
-"""SIGINT and SIGTERM as a request to stop, while a block runs: a session's, a study's."""
+"""SIGINT and SIGTERM as a request to stop, while a block runs: a session's, a session
+worker's, a study's. The request is a reason that the runs ask for (``stop()``), never an
+exception raised wherever the signal lands (landing while a run's files were being written,
+one would leave the run without its meta.json)."""
 
 from __future__ import annotations
 
-import contextlib
 import signal
-from collections.abc import Callable, Iterator
+from types import FrameType, TracebackType
+from typing import Any
+
+#: The signals that ask a run to stop.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
-@contextlib.contextmanager
-def on_stop_signals(handler: Callable[[int], None]) -> Iterator[None]:
-    """``handler(signum)`` on SIGINT and SIGTERM while the block runs; the previous handlers
-    again after it, however it ends."""
-    old = {
-        sig: signal.signal(sig, lambda signum, frame: handler(signum))
-        for sig in (signal.SIGINT, signal.SIGTERM)
-    }
-    try:
-        yield
-    finally:
-        for sig, previous in old.items():
+class StopSignals:
+    """``with StopSignals() as stop:`` … ``stop()`` is "" until SIGINT or SIGTERM comes, then
+    the signal's name. The previous handlers again after the block, however it ends."""
+
+    def __init__(self) -> None:
+        self.reason = ""
+        self._previous: dict[int, Any] = {}
+
+    def __call__(self) -> str:
+        return self.reason
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self.reason = self.reason or signal.Signals(signum).name
+
+    def __enter__(self) -> StopSignals:
+        self.reason = ""
+        self._previous = {sig: signal.signal(sig, self._on_signal) for sig in STOP_SIGNALS}
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        for sig, previous in self._previous.items():
             signal.signal(sig, previous)
+        self._previous = {}

@@ -10,7 +10,7 @@ then writes their lines at once, each line made of the same two templates
 frame's channel, ID, direction and DLC, and of its time. 1–2 µs a frame. Anything else (the
 first frame, which writes the header; error, remote and FD frames; a frame without a time)
 flushes the batch and goes through ``ASCWriter`` as it is, so the file is the one
-``ASCWriter`` writes, byte for byte (tests/test_asc_trace.py holds the two equal on
+``ASCWriter`` writes, byte for byte (tests/codec/test_asc_trace.py holds the two equal on
 arbitrary frames; python-can stays the reference). If python-can's templates ever change
 shape, every frame takes ``ASCWriter``'s own path.
 
@@ -20,6 +20,8 @@ What a crash of the run's process loses: the frames of the batch not yet written
 
 from __future__ import annotations
 
+import time
+from collections.abc import Mapping
 from typing import Any
 
 import can
@@ -102,3 +104,29 @@ class AscTrace(can.ASCWriter):
         if not self.file.closed:
             self.flush_held()
         super().stop()
+
+
+class CanTrace:
+    """A run's CAN trace as a run observer (:class:`hilctl.control.observer.RunObserver`):
+    every frame the loop sends or takes, to a python-can Listener (an :class:`AscTrace`, a
+    ``can.Printer``...). Stamped with the run's time in lockstep (``run_time``), else with
+    the bus's receive time, or the wall clock for a frame the loop sent."""
+
+    def __init__(self, listener: can.Listener, run_time: bool) -> None:
+        self.listener, self.run_time = listener, run_time
+
+    def on_can(self, t_s: float, msg: can.Message) -> None:
+        if self.run_time:
+            msg.timestamp = t_s
+        elif not msg.timestamp:
+            msg.timestamp = time.time()
+        self.listener.on_message_received(msg)
+
+    def on_cycle(self, row: tuple[float, ...]) -> None:
+        pass
+
+    def on_fbg(self, t_s: float, frame: Any) -> None:
+        pass
+
+    def on_event(self, t_s: float, name: str, fields: Mapping[str, object]) -> None:
+        pass

@@ -20,6 +20,7 @@ from types import TracebackType
 from typing import Protocol
 
 import numpy as np
+import serial
 
 from hilctl.config import HilctlConfig
 from hilctl.core.frames import (
@@ -145,8 +146,6 @@ class SerialDemodulator(_StreamDemodulator):
         self._serial: object | None = None
 
     def open(self) -> None:
-        import serial
-
         try:
             self._serial = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0)
         except (serial.SerialException, OSError, ValueError) as err:
@@ -161,8 +160,6 @@ class SerialDemodulator(_StreamDemodulator):
                 ser.close()  # type: ignore[attr-defined]
 
     def _read_chunk(self, timeout_s: float) -> bytes:
-        import serial
-
         ser = self._serial
         assert ser is not None
         try:
@@ -181,8 +178,6 @@ class SerialDemodulator(_StreamDemodulator):
         return int(ser.fileno()) if ser is not None and hasattr(ser, "fileno") else -1
 
     def _read_now(self) -> bytes:
-        import serial
-
         ser = self._serial
         assert ser is not None
         try:

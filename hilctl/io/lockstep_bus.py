@@ -10,7 +10,6 @@ cantools, E2E protection, counters.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable
 from typing import Any
 
 import can
@@ -23,27 +22,10 @@ class LockstepBus(can.BusABC):
         self._rx: deque[can.Message] = deque()
         self.peer: LockstepBus | None = None
         self._open = True
-        #: Called with every frame sent on this bus (a CAN trace), if set.
-        self.trace: Callable[[can.Message], None] | None = None
-        #: Or, for a run's recording, where each frame's ID, payload and length go as it is
-        #: sent (``ids`` and ``lens`` lists, ``data`` a bytearray: a
-        #: :class:`hilctl.recording.rings.TakenFrames`), taken here without a call.
-        self.tap: Any = None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if not self._open or self.peer is None or not self.peer._open:
             raise can.CanOperationError("lockstep bus is closed")
-        if self.trace is not None:
-            self.trace(msg)
-        tap = self.tap
-        if tap is not None:
-            data = msg.data
-            try:
-                tap.data += data
-            except TypeError:  # not a byte buffer: the recording takes what it can
-                data = tap.add_odd(data)
-            tap.ids.append(msg.arbitration_id)
-            tap.lens.append(len(data))
         self.peer._rx.append(msg)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:

@@ -34,7 +34,21 @@ from __future__ import annotations
 import functools
 from typing import Any
 
+import cantools
+import foxglove
+from foxglove.channels import SceneUpdateChannel
+from foxglove.messages import (
+    Color,
+    LinePrimitive,
+    LinePrimitiveLineType,
+    Point3,
+    SceneEntity,
+    SceneUpdate,
+    Timestamp,
+)
+
 from hilctl.control.recorder import COLUMNS
+from hilctl.dbc import dbc_text
 
 CYCLE = "/hilctl/cycle"
 CAN_FRAMES = "/can/frames"
@@ -89,9 +103,6 @@ EVENT_FIELDS: dict[str, str] = {
 @functools.cache
 def signal_names() -> tuple[str, ...]:
     """Every signal of the shipped DBC, the properties of a CAN frame's ``signals``."""
-    import cantools
-
-    from hilctl.dbc import dbc_text
 
     db = cantools.database.load_string(dbc_text(), database_format="dbc")
     assert isinstance(db, cantools.database.can.Database)
@@ -156,8 +167,6 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 
 def channels(context: Any) -> dict[str, Any]:
     """The six channels on a foxglove-sdk context."""
-    import foxglove
-    from foxglove.channels import SceneUpdateChannel
 
     out: dict[str, Any] = {
         topic: foxglove.Channel(topic, schema=schema, message_encoding="json", context=context)
@@ -169,15 +178,6 @@ def channels(context: Any) -> dict[str, Any]:
 
 def scene_update(points: list[tuple[float, float]], log_time_ns: int) -> Any:
     """The needle as a line strip through ``points`` (z along the insertion, u lateral)."""
-    from foxglove.messages import (
-        Color,
-        LinePrimitive,
-        LinePrimitiveLineType,
-        Point3,
-        SceneEntity,
-        SceneUpdate,
-        Timestamp,
-    )
 
     line = LinePrimitive(
         type=LinePrimitiveLineType.LineStrip,

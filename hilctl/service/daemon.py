@@ -36,26 +36,33 @@ protocol), :mod:`~hilctl.service.runners` (one insertion by clock) and
 
 from __future__ import annotations
 
-import functools
-import math
 import os
 import signal
 import time
 from pathlib import Path
 from typing import Any
 
-from hilctl import recording
 from hilctl.config import HilctlConfig, load_config
-from hilctl.errors import ConfigError, SessionInterrupted
+from hilctl.control.observer import Observers, RunObserver
+from hilctl.control.run import Runner, RunResult
+from hilctl.core.planner import Plan
+from hilctl.errors import ConfigError
+from hilctl.experiments.session import lockstep_runner
 from hilctl.io.protocol import Codec, HeartbeatState
+from hilctl.recording import RecorderProcess
 from hilctl.service import logs, privileges, requests, runners
 from hilctl.service.control_socket import ControlServer
 from hilctl.service.devices import Devices
 from hilctl.service.end_effector import EndEffectorView
 from hilctl.service.notify import Notifier
-from hilctl.service.queue import Runner, SessionQueue
+from hilctl.service.queue import SessionQueue
 from hilctl.service.requests import Reply, refused
+from hilctl.service.run_view import RunView
 
+#: What ``status`` says of the last realtime run's lateness (realtime.Overruns).
+LATENESS_KEYS = (
+    "overruns", "late_ticks", "late_frames", "longest_overrun_ms", "longest_overrun_cpu_ms"
+)  # fmt: skip
 #: The daemon's states in which a session of each clock may start: a lockstep session needs
 #: no end effector, a realtime one waits until it is up.
 _STATES_TO_START = {"lockstep": ("idle", "waiting"), "realtime": ("idle",)}
@@ -73,13 +80,13 @@ class Daemon:
         self.codec = Codec.load()
         self.devices = Devices(self.codec, self.log)
         self._terminate, self._abort = "", ""
-        self._realtime_keep: dict[str, Any] = {}  # the running or last realtime run's parts
-        self._run_keep: dict[str, Any] = {}  # the running or last run's parts (any clock)
+        self._view: RunView | None = None  # the running or last run, as status shows it
+        self._lateness: dict[str, Any] | None = None  # the last realtime run's overruns
         self._reload = self._fault_reset = False
         self.sessions = SessionQueue(self.log, self.notifier)
         self.privileges: dict[str, str] = {}
         #: The recorder process of every run, serving the live view when [live] asks.
-        self.recorder: recording.RecorderProcess | None = None
+        self.recorder: RecorderProcess | None = None
 
     @property
     def end_effector(self) -> EndEffectorView:
@@ -93,7 +100,7 @@ class Daemon:
             self.control = ControlServer(self.cfg.daemon.socket_path, self.handle_request, self.log)
             self.control.start()
             self.devices.open_bus(self.cfg, self._heartbeat_state)
-            self._start_live()
+            self._start_recorder()
             self._set_state("waiting", "for the demodulator")
             self.privileges = privileges.acquire(self.cfg.daemon, self.log)
             while not self._terminate:
@@ -131,25 +138,25 @@ class Daemon:
             self.control = None
         self.devices.close()
         if self.recorder is not None:
-            recording.use(None)
             self.recorder.close()  # the last run.mcap finished
         self.log.info("stopped", reason=self._terminate or "shutdown")
 
-    def _start_live(self) -> None:
-        """[live] enabled: the recorder process, serving the live view; a port it cannot
-        have is logged and the daemon goes on without it (runs are still recorded)."""
+    def _start_recorder(self) -> None:
+        """The recorder process of every run, serving the live view when [live] asks; a
+        port it cannot have is logged and the daemon goes on without the view (runs are
+        still recorded)."""
         live = self.cfg.live
         if not live.enabled:
+            self.recorder = RecorderProcess()
             return
-        self.recorder = recording.RecorderProcess(
+        self.recorder = RecorderProcess(
             {"host": live.host, "port": live.port, "rate_hz": live.rate_hz}
         )
         if self.recorder.live_port is None:
             self.log.error("live view not started", error=self.recorder.error)
             self.recorder.close()
-            self.recorder = None
+            self.recorder = RecorderProcess()
             return
-        recording.use(self.recorder)
         self.log.info("live view", url=f"ws://{live.host}:{self.recorder.live_port}")
 
     def _on_signal(self, signum: int) -> None:
@@ -235,6 +242,7 @@ class Daemon:
             "state": self.state,
             "detail": self.detail,
             "session_dir": str(sessions.session_dir) if sessions.session_dir else None,
+            "pending": str(pending) if (pending := sessions.pending_dir()) else None,
             "run": sessions.run_label,
             "last_session": sessions.last_session,
             "end_effector": self.end_effector.as_dict(time.monotonic()),
@@ -261,35 +269,14 @@ class Daemon:
         }
 
     def _run_now(self) -> dict[str, Any] | None:
-        """The running (or last) run as its loop last recorded it: what ``session status
-        --follow`` shows. Read from the loop's own arrays; nothing is asked of the loop."""
-        loop = self._run_keep.get("loop")
-        if loop is None:
-            return None
-        from hilctl.control.recorder import COLUMNS
-
-        rec = loop.recorder
-        n = rec.n
-        row = rec.data[n - 1].tolist() if n else [math.nan] * len(COLUMNS)
-        values = dict(zip(COLUMNS, (v if math.isfinite(v) else None for v in row), strict=True))
-        overruns = self._run_keep.get("overruns")
-        return {
-            "state": str(loop.state),
-            "cycles": n,
-            "depth_mm": values["depth_mm"],
-            "tip_estimate_mm": values["tip_estimate_mm"],
-            "f_star_n": values["f_star_n"],
-            "force_reference_n": values["force_reference_n"],
-            "force_measured_n": values["force_measured_n"],
-            "late_frames": overruns.late_frames if overruns is not None else None,
-            "overruns": overruns.overruns if overruns is not None else None,
-            "last_fault": loop.faults[-1] if loop.faults else "",
-        }
+        """The running (or last) run as its loop last told it: what ``session status
+        --follow`` shows."""
+        view = self._view
+        return view.as_dict() if view is not None else None
 
     def _realtime_counts(self) -> dict[str, Any] | None:
-        """The running (or last) realtime run's overruns and late frames; None before one."""
-        overruns = self._realtime_keep.get("overruns")
-        return None if overruns is None else overruns.as_dict()
+        """The last realtime run's overruns and late frames; None before one."""
+        return self._lateness
 
     # ------------------------------------------------------------------ sessions
     def _run_pending(self) -> None:
@@ -301,24 +288,28 @@ class Daemon:
                 self._set_state("running", f"{session.session.name} ({clock})")
             return why
 
-        self.sessions.run(start, self._runner_for, lambda: self._terminate or self._abort)
+        self.sessions.run(
+            start, self._runner_for, self.recorder, lambda: self._terminate or self._abort
+        )
         self._set_state("idle" if self.devices.demod is not None else "waiting", "")
 
     def _runner_for(self, clock: str) -> Runner:
-        if clock == "realtime":
-            return self._realtime_runner
         # The poll, every 20 ticks: systemd's watchdog (the control socket and the
         # heartbeat have threads of their own).
-        run = functools.partial(
-            runners.lockstep, poll=self.notifier.watchdog, stop=self._stop_reason
+        inner = (
+            self._realtime_runner
+            if clock == "realtime"
+            else lockstep_runner(self._stop_reason, self.notifier.watchdog)
         )
 
-        def lockstep(cfg: HilctlConfig, controller: str, seed: int, plan: Any, trace: Any,
-                     keep: Any) -> dict[str, Any]:  # fmt: skip
-            self._run_keep = keep  # the status reads the run's loop from it
-            return run(cfg, controller, seed, plan, trace, keep)
+        def run(
+            cfg: HilctlConfig, controller: str, seed: int, plan: Plan, observer: RunObserver | None
+        ) -> RunResult:
+            self._view = view = RunView()  # the status reads the run from it
+            watched = Observers(view, observer) if observer is not None else view
+            return inner(cfg, controller, seed, plan, watched)
 
-        return lockstep
+        return run
 
     def _stop_reason(self) -> str:
         if self._terminate:
@@ -326,26 +317,28 @@ class Daemon:
         return self._abort
 
     def _realtime_runner(
-        self, cfg: HilctlConfig, controller: str, seed: int, plan: Any, trace: Any, keep: Any
-    ) -> dict[str, Any]:
-        self._realtime_keep = self._run_keep = keep  # the status reads the run from it
-        out = runners.realtime(
+        self,
+        cfg: HilctlConfig,
+        controller: str,
+        seed: int,
+        plan: Plan,
+        observer: RunObserver | None,
+    ) -> RunResult:
+        result = runners.realtime(
             cfg,
             controller,
             plan,
-            trace,
-            keep,
+            observer,
             devices=self.devices,
             log=self.log,
             poll=self.notifier.watchdog,
             stop=self._stop_reason,
         )
+        self._lateness = {k: result.figures.get(k) for k in LATENESS_KEYS}
         demod = self.devices.demod
         if demod is not None and not demod.is_open:
-            self._lose_demodulator(out.get("stop_reason", "closed"))
-        if self._stop_reason():
-            raise SessionInterrupted(self._stop_reason())
-        return out
+            self._lose_demodulator(str(result.figures.get("stop_reason", "closed")))
+        return result
 
 
 def reloaded(running: HilctlConfig, read: HilctlConfig) -> tuple[HilctlConfig, bool]:

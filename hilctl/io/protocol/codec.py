@@ -95,6 +95,11 @@ class Codec:
         the first): what a peer, or a test, puts in a frame this codec takes as in order."""
         return (self._rx_counter.get(name, -1) + 1) & 0xF
 
+    def spec_of(self, frame_id: int) -> MessageSpec | None:
+        """The spec of the message with this frame ID (None: the DBC has none)."""
+        rx = self._rx_by_id.get(frame_id)
+        return self.specs[rx[0]] if rx is not None else None
+
     def name_of(self, frame_id: int) -> str:
         """The DBC name of a frame ID; "" when the DBC has none."""
         rx = self._rx_by_id.get(frame_id)

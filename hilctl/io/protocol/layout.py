@@ -1,7 +1,7 @@
 """A DBC message's bit layout, precompiled: each signal's place in the 64-bit little-endian
 payload word, with cantools' own conversion and rounding, so that the 1 kHz loop packs and
 unpacks a frame as one integer of shifts and masks instead of cantools' per-call bit
-packing. tests/codec/test_layout.py holds it equal to cantools' encode and decode on every
+packing. tests/codec/test_can_layout.py holds it equal to cantools' encode and decode on every
 message, over the whole range of every signal and on arbitrary payloads.
 
 The code of a layout is written out as straight-line statements, one per signal and no loop,

@@ -1,0 +1,157 @@
+"""One recorded run of a session, and the files it leaves in its directory.
+
+``cycles.csv`` (one row per cycle, units in the column names: pandas ``read_csv`` and
+MATLAB ``readtable`` read it as it is), ``can.asc`` (the CAN trace, :mod:`hilctl.io.asc_trace`),
+``run.mcap`` (:mod:`hilctl.recording`), ``config.json`` (the resolved config) and
+``meta.json`` (package version, git revision, seed, controller, the run's figures and
+faults). A run that did not finish keeps an ``INCOMPLETE`` file with the reason; what was
+recorded up to the stop is on disk either way.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+
+from firmware_sim.config import resolved_dump
+from hilctl.config import HilctlConfig
+from hilctl.control.observer import Observers, RunObserver
+from hilctl.control.recorder import COLUMNS
+from hilctl.control.run import Runner, RunResult
+from hilctl.core.frames import WavelengthFrame
+from hilctl.core.planner import Plan
+from hilctl.errors import HilctlError
+from hilctl.experiments.report.runs import INCOMPLETE
+from hilctl.experiments.session.file import RunSpec
+from hilctl.io.asc_trace import AscTrace, CanTrace
+from hilctl.jsonout import write_json
+from hilctl.provenance import revision, version
+from hilctl.recording import RecorderProcess, Recording
+
+_log = logging.getLogger("hilctl.experiments.session")
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """How a recorded run ended, for the session to go on or stop."""
+
+    complete: bool
+    interrupted: bool
+
+
+class CycleRows:
+    """Every row of a run as the loop hands it over (a run observer): what cycles.csv is
+    written from, whatever way the run ends, a runner that raises included."""
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[float, ...]] = []
+
+    def on_cycle(self, row: tuple[float, ...]) -> None:
+        self.rows.append(row)
+
+    def on_can(self, t_s: float, msg: can.Message) -> None:
+        pass
+
+    def on_fbg(self, t_s: float, frame: WavelengthFrame) -> None:
+        pass
+
+    def on_event(self, t_s: float, name: str, fields: Mapping[str, object]) -> None:
+        pass
+
+
+def write_cycles(path: Path, rows: list[tuple[float, ...]]) -> int:
+    """The rows as CSV, units in the header's column names; returns how many."""
+    data = np.asarray(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
+    np.savetxt(path, data, delimiter=",", header=",".join(COLUMNS), comments="", fmt="%.9g")
+    return len(rows)
+
+
+def record_run(
+    cfg: HilctlConfig,
+    spec: RunSpec,
+    plan: Plan,
+    runner: Runner,
+    recorder: RecorderProcess | None,
+    *,
+    lockstep: bool,
+) -> RunOutcome:
+    """Run ``spec`` through ``runner`` into its directory (made by the caller), recorded
+    through ``recorder`` (None: no run.mcap). ``lockstep``: the run's CAN trace is stamped
+    in run time."""
+    run_dir = spec.run_dir
+    (run_dir / INCOMPLETE).write_text("running\n", encoding="utf-8")
+    write_json(run_dir / "config.json", resolved_dump(cfg))
+    identity = {
+        "hilctl_version": version(), "git_revision": revision(), "seed": str(spec.seed),
+        "session": run_dir.parent.name, "run": run_dir.name, "group": spec.group.name,
+        "controller": spec.group.controller,
+    }  # fmt: skip
+    trace = AscTrace(str(run_dir / "can.asc"))
+    recording, why_not = _start_recording(recorder, run_dir, cfg, plan, identity, lockstep)
+    cycles = CycleRows()
+    watching: list[RunObserver] = [cycles, CanTrace(trace, run_time=lockstep)]
+    if recording is not None:
+        watching.append(recording)
+    observer = Observers(*watching)
+    result = RunResult({})
+    try:
+        result = runner(cfg, spec.group.controller, spec.seed, plan, observer)
+    except HilctlError:
+        raise  # not ready, a device refused: the session says so
+    except Exception as err:  # a bug outside the loop's own guards: this run ends
+        reason = f"internal error: {type(err).__name__}: {err}"
+        _log.exception("%s in the run %s", reason, run_dir)
+        result = RunResult({"state": "safe_stop", "stop_reason": reason, "faults": [reason]})
+    finally:
+        trace.stop()
+        rows = write_cycles(run_dir / "cycles.csv", cycles.rows)
+        if recording is not None:
+            recorded = recording.close()
+        else:
+            recorded = {"file": None, "complete": False, "note": why_not}
+    figures = result.figures
+    complete = figures.get("state") == "done" and not result.interrupted
+    meta = {
+        "group": spec.group.name,
+        "controller": spec.group.controller,
+        "repetition": spec.rep + 1,
+        "seed": spec.seed,
+        "hilctl_version": identity["hilctl_version"],
+        "git_revision": identity["git_revision"],
+        "python": sys.version.split()[0],
+        "rows": rows,
+        "complete": complete,
+        "faults": figures.get("faults", []),
+        "recording": recorded,
+        "result": figures,
+    }
+    write_json(run_dir / "meta.json", meta)
+    if complete:
+        (run_dir / INCOMPLETE).unlink()
+    else:
+        reason = "; ".join(meta["faults"]) or "did not finish"
+        (run_dir / INCOMPLETE).write_text(reason + "\n", encoding="utf-8")
+    return RunOutcome(complete, result.interrupted)
+
+
+def _start_recording(
+    recorder: RecorderProcess | None,
+    run_dir: Path,
+    cfg: HilctlConfig,
+    plan: Plan,
+    identity: dict[str, str],
+    lockstep: bool,
+) -> tuple[Recording | None, str]:
+    """The run's ``run.mcap`` recording, or None and why not (the run goes on without it)."""
+    if recorder is None:
+        return None, "not recorded"
+    try:
+        return Recording.start(recorder, run_dir, cfg, plan, identity, lockstep=lockstep), ""
+    except (OSError, ValueError) as err:
+        return None, f"no recording: {err}"

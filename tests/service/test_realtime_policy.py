@@ -1,0 +1,261 @@
+"""The real-time loop's overrun policy (hilctl/control/realtime.py): lateness is counted and
+warned about at most once a second, the loop skips ahead, and only a silence longer than
+``[loop] overrun_budget_ms`` (or the end effector's own watchdog) stops it."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from typing import Any
+
+import pytest
+
+from hilctl.config import HilctlConfig
+from hilctl.control.realtime import Overruns
+
+
+def test_lateness_is_counted_and_warned_about_at_most_once_a_second() -> None:
+    late = Overruns()
+    late.woke(0, 0.0002)  # on time: nothing
+    assert late.warning(0.0) is None
+    late.woke(3, 0.0042, 0.0003)  # three periods skipped, 4.2 ms late, 0.3 ms of CPU
+    late.late_frames += 3
+    first = late.warning(10.0)
+    assert first == {
+        "overruns": 1, "late_frames": 3, "new_overruns": 1, "new_late_frames": 3,
+        "longest_ms": 4.2,
+    }  # fmt: skip
+    late.woke(1, 0.0015, 0.0015)  # shorter: the longest stays the first
+    assert late.warning(10.5) is None  # news, but within the second
+    second = late.warning(11.0)
+    assert second is not None and second["new_overruns"] == 1 and second["overruns"] == 2
+    assert late.warning(13.0) is None  # no news: no warning
+    assert late.as_dict() == {
+        "overruns": 2, "late_ticks": 4, "late_frames": 3, "longest_overrun_ms": 4.2,
+        "longest_overrun_cpu_ms": 0.3,
+    }  # fmt: skip
+
+
+#: The FBG silence budget the pause tests run at, and their pauses: one within it (more than
+#: the 10 cycles that used to stop a run, with 25 ms to spare for this VM's own stalls) and
+#: one beyond it.
+BUDGET_MS = 50.0
+WITHIN_S = 0.025
+BEYOND_S = 0.1
+
+
+def _stall_tolerant(cfg: HilctlConfig, budget_ms: float) -> HilctlConfig:
+    """``cfg`` with the drive's watchdog and hilctl's drive-status silence rule at 60 ms and
+    the FBG silence budget at ``budget_ms``: the tests that use it try something else than
+    those rules (tests/integration/test_faults.py tries them at their defaults), and at
+    20 ms this VM's own stalls, up to several ms at any time and more in its slow spells,
+    stop a run now and then."""
+    return cfg.model_copy(
+        update={
+            "end_effector": {**cfg.end_effector, "watchdog_ms": 60.0},
+            "can": cfg.can.model_copy(update={"status_timeout_ms": 60.0}),
+            "loop": cfg.loop.model_copy(update={"overrun_budget_ms": budget_ms}),
+        }
+    )
+
+
+def _run_with_pause(
+    short_cfg: HilctlConfig, pause_s: float, loop_too: bool
+) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any]]]]:
+    """A 3 s real-time insertion (6 mm) against firmware_sim in its own process; ~1 s in,
+    firmware_sim pauses for ``pause_s`` (SIGSTOP: no frame, no status, no tick), and the
+    loop's process too if ``loop_too`` (a stall of the host: both late, an overrun) or else
+    the loop runs on through it (the end effector silent)."""
+    from hilctl.control.realtime import run_insertion
+    from hilctl.devtools.realtime_bench import _bench_config
+    from hilctl.experiments.fwsim_process import FirmwareSim
+    from hilctl.experiments.simulate import nominal_plan
+    from hilctl.io.bus import make_bus
+    from hilctl.io.demodulators import make_demodulator
+
+    # What these tests try is the rule, a budget in milliseconds rather than a count of
+    # cycles, at a budget of BUDGET_MS: at the default 20 ms, a 12 ms pause left 8 ms for
+    # this VM's own stalls, which are up to several ms at any time, and they stopped 3 of
+    # ~40 runs here (the FBG silence, or hilctl's drive-status silence). Nor are the end
+    # effector's watchdog and hilctl's drive-status rule what they try
+    # (tests/integration/test_faults.py does, at their defaults): both 60 ms.
+    cfg = _stall_tolerant(_bench_config(short_cfg, 3.0), BUDGET_MS)
+    events: list[tuple[str, dict[str, Any]]] = []
+    calls = {"n": 0}
+    with FirmwareSim(cfg, "realtime") as sim:
+
+        def poll() -> None:  # every 10 iterations of the loop
+            calls["n"] += 1
+            if calls["n"] == 150:
+                os.kill(sim.pid, signal.SIGSTOP)
+                if loop_too:
+                    time.sleep(pause_s)
+                    os.kill(sim.pid, signal.SIGCONT)
+                else:
+                    threading.Timer(pause_s, os.kill, (sim.pid, signal.SIGCONT)).start()
+
+        bus, demod = make_bus(cfg.can), make_demodulator(cfg)
+        demod.open()
+        try:
+            out = run_insertion(
+                cfg, bus, demod, "rl-apid", nominal_plan(cfg), poll=poll,
+                on_event=lambda name, fields: events.append((name, fields)),
+            ).figures  # fmt: skip
+        finally:
+            demod.close()
+            bus.shutdown()
+    assert calls["n"] > 150, f"the pause did not happen: {out['state']}, {out['stop_reason']!r}"
+    return out, events
+
+
+@pytest.mark.slow
+def test_a_pause_within_the_budget_is_an_overrun_not_a_stop(short_cfg: HilctlConfig) -> None:
+    """Both processes paused 25 ms (a stall of the host): more than the 10 cycles that used to
+    stop the run, less than the 50 ms budget. The run goes on to its end, the lapse counted
+    and warned about."""
+    out, events = _run_with_pause(short_cfg, WITHIN_S, loop_too=True)
+    assert out["state"] == "done", out["stop_reason"]
+    assert out["overruns"] >= 1 and out["late_ticks"] >= 20, out
+    # The loop's thread slept through it (as a held-up thread would): the longest overrun
+    # says it was not the loop's own work.
+    assert out["longest_overrun_ms"] >= 20.0
+    assert out["longest_overrun_cpu_ms"] < 0.5 * out["longest_overrun_ms"], out
+    warnings = [f for name, f in events if name == "overrun"]
+    assert any(w["overruns"] >= 1 and w["longest_ms"] >= 20.0 for w in warnings), warnings
+    assert all(b["new_overruns"] + b["new_late_frames"] > 0 for b in warnings)  # news only
+
+
+class _Hung(BaseException):
+    """Raised by the test's alarm: the loop never came back (not an Exception, so that no
+    guard of the loop takes it for its own error)."""
+
+
+class _Babbling:
+    """The bus with a babbling node on it: whenever the bus has run dry, one more frame the
+    loop does not act on (a Sync), so that a drain never finds it empty."""
+
+    def __init__(self, bus: Any) -> None:
+        from hilctl.io.protocol import Codec
+
+        self.bus, self.babbled = bus, 0
+        self.sync_id = Codec.load().message("Sync").frame_id
+
+    def recv(self, timeout: float | None = None) -> Any:
+        import can
+
+        frame = self.bus.recv(0.0)
+        if frame is None:
+            self.babbled += 1
+            return can.Message(arbitration_id=self.sync_id, data=b"", is_extended_id=False)
+        return frame
+
+    def send(self, msg: Any, timeout: float | None = None) -> None:
+        self.bus.send(msg, timeout)
+
+    def fileno(self) -> int:
+        return int(self.bus.fileno())
+
+
+@pytest.mark.slow
+def test_a_bus_that_never_runs_dry_never_holds_up_the_cycle(short_cfg: HilctlConfig) -> None:
+    """A babbling node (or a host too slow to keep up with the bus): each wake-up takes a
+    bounded number of frames off the bus, so the statuses are still read, the commands
+    still go out and the run ends as it should. A drain until the bus is empty never came
+    back (the alarm ends the test)."""
+    from hilctl.control.realtime import run_insertion
+    from hilctl.devtools.realtime_bench import _bench_config
+    from hilctl.experiments.fwsim_process import FirmwareSim
+    from hilctl.experiments.simulate import nominal_plan
+    from hilctl.io.bus import make_bus
+    from hilctl.io.demodulators import make_demodulator
+
+    # What this tries is that the loop comes back from the bus, not the 20 ms silence
+    # rules: in CI a 20 ms drive-status silence stopped it once (2026-12-17), a stall of
+    # the VM, as in the pause tests.
+    cfg = _stall_tolerant(_bench_config(short_cfg, 3.0), 60.0)
+
+    def hung(signum: int, frame: Any) -> None:
+        raise _Hung
+
+    previous = signal.signal(signal.SIGALRM, hung)
+    with FirmwareSim(cfg, "realtime") as sim:
+        bus, demod = make_bus(cfg.can), make_demodulator(cfg)
+        demod.open()
+        babbling = _Babbling(bus)
+        signal.alarm(40)
+        try:
+            out = run_insertion(cfg, babbling, demod, "rl-apid", nominal_plan(cfg)).figures  # type: ignore[arg-type]
+        except _Hung:
+            pytest.fail("the loop never came back from the bus")
+        finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, previous)
+            demod.close()
+            bus.shutdown()
+    assert out["state"] == "done", out["stop_reason"]
+    assert out["depth_final_mm"] == pytest.approx(cfg.insertion.depth_mm, abs=0.1)
+    assert babbling.babbled > 1000
+    assert sim.report.get("watchdog_trips") == 0
+
+
+@pytest.mark.slow
+def test_a_silence_beyond_the_budget_stops_safely(short_cfg: HilctlConfig) -> None:
+    """The end effector silent for 100 ms while the loop runs: its budget (50 ms) stops it,
+    on the FBG frames or the drive status missing, whichever it notices first."""
+    out, _ = _run_with_pause(short_cfg, BEYOND_S, loop_too=False)
+    assert out["state"] == "safe_stop"
+    reason = out["stop_reason"]
+    assert "no FBG frame" in reason or "no drive status" in reason or "COMM_TIMEOUT" in reason
+
+
+@pytest.mark.slow
+def test_an_end_effector_silent_within_the_budget_is_no_stop(short_cfg: HilctlConfig) -> None:
+    """The end effector silent for 25 ms while the loop runs on time: more than the 10
+    cycles that used to stop the run, less than the 50 ms budget."""
+    out, _ = _run_with_pause(short_cfg, WITHIN_S, loop_too=False)
+    assert out["state"] == "done", out["stop_reason"]
+
+
+def test_firmware_sims_own_part_of_the_latency_is_the_commands_wait_at_its_end() -> None:
+    """LatencyStamps: a command's wait is from its arrival (the kernel's stamp, realtime
+    clock) to its stamp at the node; a bus without such a stamp adds none."""
+    from firmware_sim.node import LatencyStamps
+
+    stamps = LatencyStamps()
+    stamps.sent(1)
+    time.sleep(0.003)
+    stamps.answered(1, time.time() - 0.002)  # it came 2 ms ago
+    stamps.sent(2)
+    stamps.answered(2, None)
+    stamps.sent(3)
+    stamps.answered(3, 12.5)  # a bus's own counter, not this clock: no wait
+    out = stamps.summary()
+    assert out["answered"] == 3 and len(stamps.answer_waits_s) == 1
+    assert 2000.0 <= out["answer_wait_us_max"] < 3000.0
+    assert out["latency_us_max"] >= 3000.0
+
+
+@pytest.mark.slow
+def test_the_realtime_bench_says_how_much_of_its_floor_is_firmware_sims(
+    short_cfg: HilctlConfig,
+) -> None:
+    """``hilctl bench realtime`` on 1 s runs: the null runs' commands waited at
+    firmware_sim's end for part of their latency, which the bench reports."""
+    from hilctl.devtools.realtime_bench import bench_realtime
+
+    out = bench_realtime(short_cfg, seconds=1.0)
+    for r in out["runs"]:
+        assert r["frames"] > 500, r
+        assert 0.0 <= r["fwsim_answer_wait_us_p50"] <= r["latency_us_p50"], r
+    for q in ("p50", "p99"):
+        assert 0.0 < out[f"null_fwsim_share_{q}"] < 1.0, out
+    # the floor's own movement: the two null runs' difference
+    a, b = out["runs"][0], out["runs"][2]
+    assert out["null_missed_spread_pct"] == pytest.approx(
+        100.0 * abs(a["missed_cycles"] - b["missed_cycles"]) / out["null_frames"]
+    )
+    assert out["null_latency_us_max_spread"] == pytest.approx(
+        abs(a["latency_us_max"] - b["latency_us_max"])
+    )

@@ -1,0 +1,322 @@
+"""The pieces taken out of the Daemon (issue 13), each on its own: the control socket's
+protocol (service/requests.py), the end effector's idle view (service/end_effector.py),
+the session queue (service/queue.py), the devices (service/devices.py), the reload rule
+and the real-time privileges (service/privileges.py). The daemon as a whole is
+tests/service/test_daemon.py's."""
+
+from __future__ import annotations
+
+import gc
+import json
+import random
+import socket
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+import hilctl.service.queue
+from hilctl.config import HilctlConfig
+from hilctl.errors import DeviceLostError, HilctlError
+from hilctl.experiments.simulate import with_overrides
+from hilctl.io.bus import make_bus
+from hilctl.io.protocol import Codec, DriveFault, DriveState, HeartbeatState
+from hilctl.service import privileges, requests
+from hilctl.service.daemon import reloaded
+from hilctl.service.devices import Devices
+from hilctl.service.end_effector import END_EFFECTOR_SILENT_S, EndEffectorView
+from hilctl.service.logs import get as get_log
+from hilctl.service.notify import Notifier
+from hilctl.service.queue import SessionQueue
+
+LOG = get_log("tests.service_parts")
+
+# --------------------------------------------------------------------------- requests
+
+
+@pytest.mark.parametrize(
+    ("line", "says"),
+    [
+        (b"\xff\xfe", "not JSON"),
+        (b"{not json", "not JSON"),
+        (b"[1, 2]", "expected a JSON object"),
+        (b'{"cmd": "launch"}', "unknown cmd 'launch': expected one of submit, status"),
+        (b"{}", "unknown cmd None"),
+    ],
+)
+def test_a_malformed_request_is_refused_in_words(line: bytes, says: str) -> None:
+    reply = requests.parse(line)
+    assert isinstance(reply, dict) and reply["ok"] is False and says in reply["error"]
+
+
+def test_a_good_request_parses_to_its_command() -> None:
+    assert requests.parse(b'{"cmd": "status"}\n') == ("status", {"cmd": "status"})
+
+
+@pytest.mark.parametrize(
+    ("req", "says"),
+    [
+        ({}, 'submit needs "session"'),
+        ({"session": ""}, 'submit needs "session"'),
+        ({"session": 3}, 'submit needs "session"'),
+        ({"session": "rel/s.toml"}, "must be absolute"),
+        ({"session": "/abs/s.toml", "out": 5}, '"out" must be a directory path'),
+    ],
+)
+def test_a_submits_paths_are_checked(req: dict[str, Any], says: str) -> None:
+    reply = requests.submit_paths(req, "/var/lib/hilctl/runs")
+    assert isinstance(reply, dict) and says in reply["error"]
+
+
+def test_a_submit_without_out_goes_to_the_default() -> None:
+    assert requests.submit_paths({"session": "/a/s.toml"}, "/runs") == ("/a/s.toml", "/runs")
+    assert requests.submit_paths({"session": "/a/s.toml", "out": "/o"}, "/runs") == (
+        "/a/s.toml",
+        "/o",
+    )
+
+
+# --------------------------------------------------------------------------- end effector
+
+
+def test_the_idle_view_refuses_a_silent_or_latched_end_effector() -> None:
+    view = EndEffectorView()
+    assert "no DriveStatus" in view.refusal(now=100.0)
+    view.update("DriveStatus", {"State": int(DriveState.FAULT), "Faults": 8 | 1}, now=100.0)
+    why = view.refusal(now=100.5)
+    assert "latched faults" in why and DriveFault(8).name in why and "fault-reset" in why
+    view.update("DriveStatus", {"State": int(DriveState.DISABLED), "Faults": 0}, now=101.0)
+    assert view.refusal(now=101.0 + END_EFFECTOR_SILENT_S) == ""  # at the limit: seen
+    assert "no DriveStatus" in view.refusal(now=101.0 + END_EFFECTOR_SILENT_S + 0.01)
+    view.update("StageStatus", {"DepthMm": 7.5}, now=102.0)
+    assert view.as_dict(102.0)["depth_mm"] == 7.5
+
+
+# --------------------------------------------------------------------------- queue
+
+
+def _session_file(tmp_path: Path) -> Path:
+    (tmp_path / "c.toml").write_text(
+        "[insertion]\ndepth_mm = 4.0\n[seeds]\ndepths_mm = [4.0]\n"
+        "[plan]\nforce_stop_depth_mm = 3.0\n",
+        encoding="utf-8",
+    )
+    path = tmp_path / "s.toml"
+    path.write_text(
+        '[session]\nname = "q"\nconfig = "c.toml"\nrepetitions = 1\n'
+        '[[groups]]\nname = "RL"\ncontroller = "rl-apid"\n',
+        encoding="utf-8",
+    )
+    return path
+
+
+def _queue() -> SessionQueue:
+    return SessionQueue(LOG, Notifier(environ={}))
+
+
+def test_the_queue_holds_one_session_and_refuses_a_second(tmp_path: Path) -> None:
+    q, path = _queue(), _session_file(tmp_path)
+    first = q.submit(str(path), str(tmp_path / "out"), lambda clock: "")
+    assert first["ok"] and Path(first["dir"]).is_dir() and q.waiting_clock() == "lockstep"
+    second = q.submit(str(path), str(tmp_path / "out"), lambda clock: "")
+    assert not second["ok"] and "busy" in second["error"]
+
+
+def test_the_queue_asks_the_daemon_with_the_sessions_clock(tmp_path: Path) -> None:
+    q, path, asked = _queue(), _session_file(tmp_path), []
+
+    def refuse(clock: str) -> str:
+        asked.append(clock)
+        return "not ready: waiting"
+
+    reply = q.submit(str(path), str(tmp_path / "out"), refuse)
+    assert asked == ["lockstep"] and reply == {"ok": False, "error": "not ready: waiting"}
+    assert q.pending is None
+    bad = q.submit(str(tmp_path / "missing.toml"), str(tmp_path / "out"), lambda c: "")
+    assert not bad["ok"] and "missing.toml" in bad["error"]
+
+
+@pytest.mark.parametrize(
+    ("outcome", "result"),
+    [
+        ((True, False), "complete"),
+        ((False, False), "ended by a fault (see the runs' INCOMPLETE)"),
+        ((False, True), "interrupted: SIGTERM"),
+        (HilctlError("disk full"), "failed: disk full"),
+        (ZeroDivisionError("bug"), "failed: internal error: ZeroDivisionError: bug"),
+    ],
+)
+def test_every_ending_of_a_session_is_recorded_and_the_queue_is_free_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, outcome: Any, result: str
+) -> None:
+    def run_prepared(*args: Any, **kwargs: Any) -> tuple[bool, bool]:
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome  # type: ignore[no-any-return]
+
+    monkeypatch.setattr(hilctl.service.queue, "run_prepared", run_prepared)
+    q = _queue()
+    q.submit(str(_session_file(tmp_path)), str(tmp_path / "out"), lambda c: "")
+    q.run(lambda session: "", lambda clock: lambda *a: {}, None, lambda: "SIGTERM")  # type: ignore[arg-type,return-value]
+    assert q.last_session is not None and q.last_session["result"] == result
+    assert q.pending is None and q.session_dir is None and q.run_label == ""
+
+
+def test_a_session_that_may_not_start_is_recorded_as_not_started(tmp_path: Path) -> None:
+    q = _queue()
+    q.submit(str(_session_file(tmp_path)), str(tmp_path / "out"), lambda c: "")
+    q.run(lambda session: "latched faults", lambda clock: pytest.fail, None, lambda: "")  # type: ignore[arg-type,return-value]
+    assert q.last_session is not None
+    assert q.last_session["result"] == "not started: latched faults"
+    assert q.session_dir is None and q.pending is None
+
+
+# --------------------------------------------------------------------------- reload
+
+
+def test_a_reload_keeps_the_bus_and_the_socket_and_says_so() -> None:
+    running = with_overrides(HilctlConfig(), daemon={"socket_path": "/run/a.sock"})
+    read = with_overrides(
+        HilctlConfig(),
+        daemon={"socket_path": "/run/b.sock", "out_dir": "/data/runs"},
+        can={"channel": "vcan1"},
+        loop={"force_margin_n": 0.5},
+    )
+    cfg, deferred = reloaded(running, read)
+    assert deferred
+    assert cfg.daemon.socket_path == "/run/a.sock" and cfg.can == running.can
+    assert cfg.daemon.out_dir == "/data/runs" and cfg.loop.force_margin_n == 0.5
+    same = with_overrides(read, daemon={"socket_path": "/run/a.sock"}, can=running.can.model_dump())
+    assert reloaded(running, same)[1] is False
+
+
+# --------------------------------------------------------------------------- devices
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_an_absent_demodulator_is_retried_only_after_the_retry_period() -> None:
+    cfg = with_overrides(
+        HilctlConfig(),
+        demodulator={"kind": "hyperion", "tcp_port": _free_port(), "timeout_ms": 50.0},
+        daemon={"demodulator_retry_ms": 60_000.0},
+    )
+    devices = Devices(Codec.load(), LOG)
+    try:
+        why = devices.connect_demodulator(cfg)
+        assert why and devices.demod is None  # refused: nothing listens there
+        assert devices.connect_demodulator(cfg) is None  # not tried again yet
+        with pytest.raises(DeviceLostError), devices.lent():
+            pass
+    finally:
+        devices.close()
+
+
+def test_a_demodulator_lost_and_found_again_is_read_again() -> None:
+    """firmware_sim restarted under an idle daemon (seen 2026-12-17): the Hyperion
+    demodulator closes its socket when the stream ends, so its entry in the selector must
+    go by the number it had. Left behind, it refused the next connection's socket, which
+    the kernel gives the same number (KeyError), and the daemon waited for good."""
+    server = socket.create_server(("127.0.0.1", 0))
+    cfg = with_overrides(
+        HilctlConfig(),
+        demodulator={"kind": "hyperion", "tcp_port": server.getsockname()[1]},
+        daemon={"demodulator_retry_ms": 1.0},
+    )
+    devices = Devices(Codec.load(), LOG)
+    try:
+        assert devices.connect_demodulator(cfg) == ""
+        first, _ = server.accept()
+        assert devices.demod is not None
+        fd = devices.demod.fileno()
+        first.close()
+        lost = ""
+        for _ in range(20):
+            lost = lost or devices.service(0.05)
+        assert "closed the connection" in lost and devices.demod.fileno() == -1
+        devices.drop_demodulator()
+        assert fd not in devices.sel.get_map()
+        time.sleep(0.01)
+        assert devices.connect_demodulator(cfg) == ""
+        second, _ = server.accept()
+        assert devices.demod is not None and devices.demod.fileno() == fd  # the same number
+        assert devices.sel.get_map()[fd].data == "demod"
+        second.close()
+        lost = ""
+        for _ in range(20):
+            lost = lost or devices.service(0.05)
+        assert "closed the connection" in lost  # the new socket is the one watched
+    finally:
+        devices.close()
+        server.close()
+
+
+def test_the_idle_bus_feeds_the_view_and_carries_the_fault_reset() -> None:
+    port = random.randint(40000, 60000)
+    cfg = with_overrides(HilctlConfig(), can={"interface": "udp_multicast", "udp_port": port})
+    devices, fwsim = Devices(Codec.load(), LOG), Codec.load(strict=False)
+    assert not devices.send_fault_reset()  # no bus yet
+    devices.open_bus(cfg, lambda: HeartbeatState.IDLE)
+    peer = make_bus(cfg.can)
+    try:
+        status = {"State": int(DriveState.FAULT), "Faults": 8, "ForceN": 0.0, "PositionMm": 0.0}
+        peer.send(fwsim.encode("DriveStatus", status))
+        peer.send(fwsim.encode("StageStatus", {"State": 0, "DepthMm": 3.0, "SpeedMmS": 0.0}))
+        for _ in range(5):
+            devices.service(0.05)
+        ee = devices.end_effector
+        assert ee.latched() == ["ESTOP"] and ee.depth_mm == pytest.approx(3.0, abs=1e-5)
+        assert devices.send_fault_reset()
+        command = None
+        while command is None and (m := peer.recv(2.0)) is not None:  # heartbeats besides
+            if fwsim.name_of(m.arbitration_id) == "DriveCommand":
+                command = m
+        assert command is not None
+        decoded = fwsim.receive(command)
+        assert decoded is not None and decoded[1]["FaultReset"] == 1
+        assert decoded[1]["Enable"] == 0
+    finally:
+        peer.shutdown()
+        devices.close()
+
+
+def test_an_internal_error_is_logged_with_its_traceback(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The daemon's "internal error in the daemon's loop" as a JSON line (journald): the
+    traceback is in it, not only ``"exc_info": true`` (as it was until 2026-12-17)."""
+    import json
+
+    import structlog
+
+    from hilctl.service import logs
+
+    logs.configure(json_lines=True)
+    try:
+        try:
+            {}["missing"]
+        except KeyError:
+            logs.get("test").exception("internal error in the daemon's loop")
+        line = json.loads(capsys.readouterr().err.strip().splitlines()[-1])
+    finally:
+        structlog.reset_defaults()
+    assert line["event"] == "internal error in the daemon's loop"
+    assert "Traceback" in line["exception"] and "KeyError: 'missing'" in line["exception"]
+
+
+# --------------------------------------------------------------------------- privileges
+
+
+def test_privileges_say_what_was_asked_for_and_what_was_obtained() -> None:
+    cfg = with_overrides(HilctlConfig(), daemon={"realtime_priority": 0, "lock_memory": False})
+    try:
+        got = privileges.acquire(cfg.daemon, LOG)
+    finally:
+        gc.unfreeze()
+    assert got == {"sched": "SCHED_OTHER (realtime_priority = 0)", "gc": "frozen after start-up"}
+    json.dumps(got)  # it goes into status as it is
