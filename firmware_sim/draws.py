@@ -1,7 +1,7 @@
 """Random draws served from pre-drawn blocks.
 
-A numpy ``Generator`` call costs ~3 µs on the lab PC whatever its size; the plant draws a few
-values every 1 ms tick. :class:`Draws` takes them ``block`` at a time, which is the same
+A numpy ``Generator`` call costs the same whatever its size, and the plant draws a few values
+every 1 ms tick. :class:`Draws` takes them ``block`` at a time, which is the same
 distribution and just as reproducible from the seed (the stream is consumed in another order
 than one call per draw, so the values differ from per-draw calls).
 """

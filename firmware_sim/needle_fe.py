@@ -303,8 +303,8 @@ class FENeedle:
         for k, (force, cutting) in enumerate(loads):
             rhs_all[2 * i_c2, k] += force
             rhs_all[tip_dof, k] += cutting
-        # scipy.linalg.solve_banded's own gbsv call, without its checks and copies (~0.1 ms
-        # of every solve): the same LAPACK routine on the same numbers.
+        # scipy.linalg.solve_banded's own gbsv call, without its checks and copies (a large
+        # share of every solve): the same LAPACK routine on the same numbers.
         _, _, x, info = dgbsv(lower, upper, work[:, 2:], rhs_all[2:], overwrite_ab=True)
         if info > 0:
             raise np.linalg.LinAlgError("singular matrix")

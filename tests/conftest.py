@@ -31,7 +31,7 @@ if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
 
 @pytest.fixture
 def nominal_config_path() -> Path:
-    return ROOT / "config" / "nominal.toml"
+    return ROOT / "config" / "scenarios" / "nominal.toml"
 
 
 @pytest.fixture(scope="session")
@@ -39,7 +39,7 @@ def short_cfg() -> HilctlConfig:
     """The nominal scenario cut to 6 mm (1 200 cycles at 5 mm/s; replans, with the tissue
     identification, at 2 and 4 mm), seeds at 3 and 6 mm."""
     return with_overrides(
-        load_config(ROOT / "config" / "nominal.toml"),
+        load_config(ROOT / "config" / "scenarios" / "nominal.toml"),
         insertion={"depth_mm": 6.0},
         seeds={"depths_mm": [3.0, 6.0]},
         plan={"force_stop_depth_mm": 5.0},

@@ -31,21 +31,21 @@ from hilctl.devtools.docs import generated_by, replace_section
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = [
-    "config/nominal.toml",
-    "config/sessions/layered-tissue.toml",
-    "config/sessions/mismatch-30pct.toml",
-    "config/sessions/mismatch-minus-30pct.toml",
-    "config/sessions/mismatch-mixed.toml",
-    "config/sessions/physics-moderate.toml",
+    "config/scenarios/nominal.toml",
+    "config/scenarios/layered-tissue.toml",
+    "config/scenarios/mismatch-30pct.toml",
+    "config/scenarios/mismatch-minus-30pct.toml",
+    "config/scenarios/mismatch-mixed.toml",
+    "config/scenarios/physics-moderate.toml",
 ]
 STRATEGIES = ("replan", "paper")
 CONTROLLERS = ("pid", "rl-apid")
 #: The needles calibrated: (label, scenario, [plant] overrides), replan and RL-APID.
 NEEDLES = (
-    ("physics-moderate, every error", "config/sessions/physics-moderate.toml", {}),
+    ("physics-moderate, every error", "config/scenarios/physics-moderate.toml", {}),
     (
         "nominal, fibres 3° and gains 5 % off",
-        "config/nominal.toml",
+        "config/scenarios/nominal.toml",
         {"fbg_angle_error_sd_deg": 3.0, "fbg_gain_error_sd": 0.05},
     ),
 )

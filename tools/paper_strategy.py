@@ -25,10 +25,10 @@ from hilctl.devtools.docs import generated_by
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = [
-    "config/nominal.toml",
-    "config/sessions/layered-tissue.toml",
-    "config/sessions/mismatch-30pct.toml",
-    "config/sessions/mismatch-minus-30pct.toml",
+    "config/scenarios/nominal.toml",
+    "config/scenarios/layered-tissue.toml",
+    "config/scenarios/mismatch-30pct.toml",
+    "config/scenarios/mismatch-minus-30pct.toml",
 ]
 #: (label, strategy, look-ahead mm, clip F* instead of removing it, replan path weight /mm)
 VARIANTS = [

@@ -20,11 +20,14 @@ from hilctl.errors import HilctlError
 
 
 def cmd_session_client(args: argparse.Namespace) -> int:
-    """``session submit|status|abort``: one request to the daemon's socket."""
-
+    """``session submit|status|abort``: one request to the daemon's socket. ``status``
+    prints a short summary at a terminal and the daemon's JSON with ``--json`` or when
+    its output is not a terminal (a pipe, a file), as git and systemctl do."""
+    from hilctl.experiments.session import load_session  # lazy: loaded when the command runs
     from hilctl.service.control_socket import request  # lazy: loaded when the command runs
 
     if args.session_command == "submit":
+        load_session(args.session)  # a mistake in the file is one line here (exit 2)
         req = {"cmd": "submit", "session": os.path.abspath(args.session)}
         if args.out:
             req["out"] = os.path.abspath(args.out)
@@ -33,14 +36,48 @@ def cmd_session_client(args: argparse.Namespace) -> int:
     if args.session_command == "status" and getattr(args, "follow", False):
         return follow(socket_path(args))
     reply = request(socket_path(args), req)
-    if args.json or args.session_command == "status":
+    if args.json or (args.session_command == "status" and not sys.stdout.isatty()):
         print_json(reply)
+    elif args.session_command == "status" and reply.get("ok"):
+        print(status_summary(reply))
     elif reply.get("ok"):
         print(f"{args.session_command}: ok" + (f", {reply['dir']}" if "dir" in reply else ""))
     if not reply.get("ok"):
         print(f"hilctl: error: {reply.get('error', 'refused')}", file=sys.stderr)
         return 1
     return 0
+
+
+def status_summary(status: dict[str, object]) -> str:
+    """``session status`` for a person: the daemon's state, the end effector, the session
+    running or waiting, the last one, the live view."""
+
+    def get(d: object, key: str) -> object:
+        return d.get(key) if isinstance(d, dict) else None
+
+    state = f"{status.get('state')}" + (f" ({status['detail']})" if status.get("detail") else "")
+    ee = status.get("end_effector")
+    if get(ee, "seen"):
+        latched = get(ee, "latched_faults") or []
+        faults = ", ".join(str(f) for f in latched) if isinstance(latched, list) else ""
+        end_effector = f"drive {get(ee, 'drive_state')}, latched faults: {faults or 'none'}"
+        if faults:
+            end_effector += " (hilctl fault-reset once the rig is checked)"
+    else:
+        end_effector = "not heard on the bus"
+    lines = [f"hilctl daemon (pid {status.get('pid')}): {state}", f"  end effector: {end_effector}"]
+    if status.get("session_dir"):
+        run = get(status.get("run_now"), "depth_mm")
+        depth = f", depth {run:.1f} mm" if isinstance(run, int | float) else ""
+        lines.append(f"  running: {status['session_dir']} {status.get('run') or ''}{depth}")
+    if status.get("pending"):
+        lines.append(f"  waiting to run: {status['pending']}")
+    last = status.get("last_session")
+    if isinstance(last, dict):
+        lines.append(f"  last session: {last.get('dir')}: {last.get('result')}")
+    url = get(status.get("live"), "url")
+    lines.append(f"  live view: {url or 'off'}")
+    return "\n".join(lines)
 
 
 #: The follow panel's refresh rate (Hz): one status request each time.
@@ -55,9 +92,8 @@ def follow(sock: str) -> int:
 
     Ctrl-C sets a flag that the loop reads between refreshes; it never raises
     KeyboardInterrupt into rich's Live. Raised at any instruction, inside Live's lock
-    among them, it left the panel's exit waiting for good on its own refresh thread, as
-    far as two hangs on 2026-12-17 showed (py-spy: the main thread waiting for Live's
-    lock)."""
+    among them, it can leave the panel's exit waiting for good on its own refresh
+    thread."""
 
     from hilctl.service.control_socket import request  # lazy: loaded when the command runs
 

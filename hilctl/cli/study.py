@@ -5,12 +5,36 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from hilctl.cli.common import EXIT_INTERRUPTED, print_json
 from hilctl.errors import HilctlError, SessionInterrupted
+
+#: Without a terminal, a line on stderr each time this share of the runs more has finished.
+PROGRESS_LINE_EVERY = 0.05
+
+
+def _progress_lines(name: str, arms: int) -> Callable[[int, int, float], None]:
+    """A study's progress as lines on stderr (a log, a pipe), one per
+    :data:`PROGRESS_LINE_EVERY` of the runs, as ``session run`` prints its own."""
+    said = [-1.0]
+
+    def progress(done: int, total: int, elapsed_s: float) -> None:
+        share = done / total if total else 1.0
+        if share - said[0] >= PROGRESS_LINE_EVERY or done == total:
+            said[0] = share
+            per_min = done / arms / elapsed_s * 60.0 if elapsed_s > 0 else 0.0
+            print(
+                f"[{done}/{total}] {name}: {done // arms} of {total // arms} patients, "
+                f"{per_min:.1f} patients/min",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    return progress
 
 
 def cmd_study_run(args: argparse.Namespace) -> int:
@@ -65,7 +89,7 @@ def cmd_study_run(args: argparse.Namespace) -> int:
 
                 root = run(progress)
         else:
-            root = run()
+            root = run(_progress_lines(study.file.study.name, arms))
     except SessionInterrupted as err:
         print(f"hilctl: interrupted: {err}", file=sys.stderr)
         return EXIT_INTERRUPTED

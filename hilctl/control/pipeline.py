@@ -181,7 +181,7 @@ class Pipeline:
         self.measure(np.full_like(lam0, np.nan), 0.0, 0.0)
         kx = self.decoder.curvature_x(lam0)
         # The estimator's weights for every free length of the insertion, computed now
-        # rather than one every 0.2 mm during it (~0.1 ms each).
+        # rather than during it, where each would cost a cycle a solve.
         depth = cfg.insertion.depth_mm + cfg.loop.depth_margin_mm
         for d in np.arange(0.0, depth + 0.2, 0.2):
             self.estimator.tip_x(self.l0 + d, kx, 0.0)

@@ -57,16 +57,16 @@ POLL_TICKS = 10
 #: At most one overrun warning per this many seconds.
 WARN_PERIOD_S = 1.0
 #: A replan's model steps per cycle in real time (hilctl.control.replanner.Replanner.job):
-#: a 0.5 mm model step is ~4 µs warm, so a cycle's share stays near 0.1 ms where a whole
-#: model run was 0.3–1.1 ms, and its frame's successor no longer waits behind it. A replan
-#: then takes ~4× its cycles (~40 at 20 mm: 10 ms, 0.05 mm of depth at 5 mm/s).
+#: a small share of a cycle, where a whole model run could take most of one, so that the
+#: next frame never waits behind a replan. A replan then spreads over a few tens of cycles,
+#: a small fraction of a millimetre of depth.
 REPLAN_STEPS_PER_CYCLE = 24
-#: At most this many CAN frames are taken off the bus per wake-up (~3 arrive a
+#: At most this many CAN frames are taken off the bus per wake-up (about three arrive a
 #: millisecond: DriveStatus, StageStatus, the loop's own DriveCommand looped back). The rest
 #: wait for the next wake-up, which comes at once while the socket is readable. An
-#: unbounded drain never returned while frames came faster than it took them: a babbling
-#: node, or a host so slow that each frame cost ~0.4 ms (seen here: a 36 ms drain of 96
-#: frames, no command meanwhile, the drive's watchdog tripped).
+#: unbounded drain never returns while frames come faster than it takes them (a babbling
+#: node, or a host in a slow spell): no command goes out meanwhile, and the drive's
+#: watchdog trips.
 BUS_FRAMES_PER_WAKE = 8
 
 

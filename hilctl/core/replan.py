@@ -120,7 +120,7 @@ def segment_forces(
     First the unconstrained least squares, ``np.linalg.lstsq`` as ``lsq_linear`` calls it:
     within the bounds it is the optimum (the problem is convex), and ``lsq_linear`` would
     return that same array. Only if a bound binds, after a yield, ``lsq_linear``'s BVLS
-    (~0.3 ms warm, 1–3 ms in a real-time cycle: a cycle of its own)."""
+    (long enough in a real-time cycle to be given a cycle of its own)."""
     if not (np.isfinite(base_mm).all() and np.isfinite(slopes_mm_per_n).all()):
         raise ValueError("model runs are not finite")
     a_mat, rhs = least_squares_system(base_mm, slopes_mm_per_n, objective)

@@ -114,7 +114,7 @@ class RlApid:
         )  # fmt: skip
         self.gain_max = unit * params.gain_max_factor
         # The learner's state: views into one array, so that a cycle hands the compiled
-        # step one array, not nine (each array argument costs the call ~0.1 µs).
+        # step one array, not nine (each array argument adds to the call's cost).
         self._state = np.zeros(_state_size(h))
         (
             self.w, self.v, self.mu, self.sigma, self.mem, self.x_prev, self.theta_prev,

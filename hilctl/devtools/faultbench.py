@@ -74,9 +74,9 @@ def run_fault_retrying(
     kind: str, can_interface: str = "udp_multicast", channel: str = "", attempts: int = 6
 ) -> dict[str, Any]:
     """:func:`run_fault` again (up to ``attempts``) when the run stopped *before* the
-    injection. This VM loses 3–17 % of its CPU to the hypervisor (vmstat's "st") in ~20 ms
-    stalls; a stall longer than a silence timeout stops the run safely before the fault is
-    reached. The attempts are counted in the result (``attempts``)."""
+    injection. A shared VM loses CPU to its hypervisor in stalls as long as a silence
+    timeout, and such a stall stops the run safely before the fault is reached. The
+    attempts are counted in the result (``attempts``)."""
     for n in range(1, attempts + 1):
         out = run_fault(kind, can_interface, channel)
         out["attempts"] = n

@@ -69,7 +69,25 @@ def bench_realtime(
         _run(cfg, seconds, fifo, null=False),
         _run(cfg, seconds, fifo, null=True),
     ]
-    hilctl, nulls = runs[1], (runs[0], runs[2])
+    out = against_the_floor(runs[1], (runs[0], runs[2]))
+    if recording:
+        rec = _run(cfg, seconds, fifo, null=False, recording=True)
+        runs.append(rec)
+        for key in _FIGURES:
+            out[f"recording_{key}"] = rec[key]
+        for q in ("p50", "p99"):
+            out[f"recording_cost_us_{q}"] = rec[f"latency_us_{q}"] - out[f"latency_us_{q}"]
+        out["recording_run_state"] = rec["run_state"]
+    out["runs"] = runs
+    return out
+
+
+def against_the_floor(
+    hilctl: dict[str, Any], nulls: tuple[dict[str, Any], dict[str, Any]]
+) -> dict[str, Any]:
+    """hilctl's run's figures beside the null runs': their mean (``null_*``), hilctl's
+    overhead over it, the host's longest stall, the bench's own cost and how far the floor
+    moved between the two null runs."""
     out = dict(hilctl)
     for key in _FIGURES:
         out[f"null_{key}"] = float(np.mean([float(r[key]) for r in nulls]))
@@ -92,15 +110,6 @@ def bench_realtime(
         100.0 * abs(a["missed_cycles"] - b["missed_cycles"]) / max(out["null_frames"], 1)
     )
     out["null_latency_us_max_spread"] = abs(float(a["latency_us_max"]) - float(b["latency_us_max"]))
-    if recording:
-        rec = _run(cfg, seconds, fifo, null=False, recording=True)
-        runs.append(rec)
-        for key in _FIGURES:
-            out[f"recording_{key}"] = rec[key]
-        for q in ("p50", "p99"):
-            out[f"recording_cost_us_{q}"] = rec[f"latency_us_{q}"] - out[f"latency_us_{q}"]
-        out["recording_run_state"] = rec["run_state"]
-    out["runs"] = runs
     return out
 
 

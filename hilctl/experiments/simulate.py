@@ -167,10 +167,9 @@ def _max_ticks(cfg: HilctlConfig) -> int:
 def objects_before_the_run_frozen() -> Iterator[None]:
     """The objects that exist before a lockstep run (modules, caches, the plan) out of the
     cyclic collector's way while it runs (``gc.freeze``, as the real-time loop does at its
-    start), given back after it: a collection in the run scans the run's own objects only.
-    A full scan of them all takes ~50 ms, 4 % of an insertion, and a run that holds its
-    frames for a batch (a recorded one) set one off every other run. Left alone where they
-    are frozen already (the daemon freezes its own at start)."""
+    start), given back after it: a collection in the run scans the run's own objects only,
+    not every module and cache there is. Left alone where they are frozen already (the
+    daemon freezes its own at start)."""
     if gc.get_freeze_count():
         yield
         return

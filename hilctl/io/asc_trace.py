@@ -2,12 +2,11 @@
 lines made in batches.
 
 ``ASCWriter.on_message_received`` formats each frame through two ``str.format`` calls and
-writes it: 4–8 µs a frame here (the VM's speed moves), ~80 000 frames an 80 mm lockstep
-insertion, a sixth of a session run's time (py-spy, 2026-12-17). :class:`AscTrace` is an
-``ASCWriter`` that keeps a classical data frame until :data:`BATCH_FRAMES` have come and
-then writes their lines at once, each line made of the same two templates
-(``FORMAT_EVENT``, ``FORMAT_MESSAGE``) with what they share looked up once: the text of a
-frame's channel, ID, direction and DLC, and of its time. 1–2 µs a frame. Anything else (the
+writes it, and a lockstep insertion has tens of thousands of frames: a large share of a
+session run's time. :class:`AscTrace` is an ``ASCWriter`` that keeps a classical data frame
+until :data:`BATCH_FRAMES` have come and then writes their lines at once, each line made of
+the same two templates (``FORMAT_EVENT``, ``FORMAT_MESSAGE``) with what they share looked up
+once: the text of a frame's channel, ID, direction and DLC, and of its time. Anything else (the
 first frame, which writes the header; error, remote and FD frames; a frame without a time)
 flushes the batch and goes through ``ASCWriter`` as it is, so the file is the one
 ``ASCWriter`` writes, byte for byte (tests/codec/test_asc_trace.py holds the two equal on
@@ -27,9 +26,9 @@ from typing import Any
 import can
 from can.util import channel2int
 
-#: Frames held before their lines are written: 64 (16 lockstep ticks of four frames, ~16 ms
-#: of a real-time run, whose trace is written on the loop's thread). Their lines take
-#: ~0.12 ms, in one cycle; 512 would save 0.1 µs a frame and take ~0.9 ms (measured here).
+#: Frames held before their lines are written: 16 lockstep ticks of four frames, a few tens
+#: of ms of a real-time run, whose trace is written on the loop's thread. Larger batches
+#: save little a frame and make the one cycle that writes them long.
 BATCH_FRAMES = 64
 
 

@@ -1,10 +1,10 @@
 """A pair of in-process CAN buses for lockstep simulation.
 
 python-can's ``virtual`` interface is built for threads (a locked queue per bus, a copy per
-frame), which costs ~20 µs a frame here; a lockstep simulation runs both nodes in one thread
-and needs none of that. :func:`lockstep_pair` returns two ``can.BusABC`` buses whose frames
-go straight into the other's deque. Everything above the bus is unchanged: can.Message,
-cantools, E2E protection, counters.
+frame); a lockstep simulation runs both nodes in one thread and needs none of that.
+:func:`lockstep_pair` returns two ``can.BusABC`` buses whose frames go straight into the
+other's deque. Everything above the bus is unchanged: can.Message, cantools, E2E
+protection, counters.
 """
 
 from __future__ import annotations

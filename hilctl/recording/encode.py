@@ -66,7 +66,7 @@ def open_run(start: RunStart) -> RunFile:
         start.path,
         allow_overwrite=True,
         context=context,
-        # LZ4: 40 % less of this process's time than zstd, for files ~1.6× the size.
+        # LZ4 rather than zstd: less of this process's time, for somewhat larger files.
         writer_options=MCAPWriteOptions(
             chunk_size=topics.CHUNK_BYTES, compression=MCAPCompression.Lz4
         ),
@@ -86,8 +86,8 @@ def open_run(start: RunStart) -> RunFile:
 
 @functools.cache
 def _codec() -> Any:
-    """The shipped DBC's codec, built once per process (~22 ms: cantools parses the DBC,
-    each message's layout is compiled); the recorder only reads its layouts."""
+    """The shipped DBC's codec, built once per process (cantools parses the DBC and each
+    message's layout is compiled); the recorder only reads its layouts."""
     return Codec.load(strict=False)
 
 
@@ -103,7 +103,7 @@ def log_message(run: RunFile, view: Live | None, topic: str, t_s: float, payload
 def _logger(run: RunFile, topic: str) -> Callable[[bytes, int, None], None]:
     """The channel's own log, ``log(json_bytes, log_time, None)``: foxglove-sdk's
     ``Channel.log`` less its wrapper, which asks the channel's encoding and the message's
-    type at every call (~0.3 of a 0.7 µs call, ~100 000 calls an 80 mm run)."""
+    type at every call, a large part of a call made for every message of a run."""
     log: Callable[[bytes, int, None], None] = run.channels[topic].base.log
     return log
 

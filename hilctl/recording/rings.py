@@ -215,9 +215,9 @@ class Rings:
         in the loop's cycle.
 
         A column at a time, over the batch, with comprehensions, ``bytes.join`` and
-        ``struct`` into the map (in the loop's cycle every Python statement costs 2–3× what
-        it costs warm); the marks as one ``struct`` of their counts, put in place with
-        three slice assignments."""
+        ``struct`` into the map (in the loop's cycle, with cold caches, every Python
+        statement costs several times what it costs warm); the marks as one ``struct`` of
+        their counts, put in place with three slice assignments."""
         k = min(len(times), len(marks) // 3)
         if k:
             base = self._given[TX], self._given[RX], self._given[FBG]

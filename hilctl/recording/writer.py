@@ -97,9 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the owner stops it, through the pipe
     # Never a real-time process, whatever its owner is (a SCHED_FIFO parent's child
     # inherits it, and would starve the loop and the end effector while it encodes), and
-    # below every other: SCHED_IDLE runs only on a core no one else wants (nice 10 still
-    # took ~10 % of a core it shared with the run). Its columns hold the whole run, so a
-    # recorder that waits loses nothing; the live view waits with it.
+    # below every other: SCHED_IDLE runs only on a core no one else wants (a nice value
+    # still takes a share of a core it shares with the run). Its columns hold the whole
+    # run, so a recorder that waits loses nothing; the live view waits with it.
     with contextlib.suppress(OSError, AttributeError):
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     np.seterr(all="ignore")

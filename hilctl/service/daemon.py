@@ -58,14 +58,12 @@ from hilctl.service.notify import Notifier
 from hilctl.service.queue import SessionQueue
 from hilctl.service.requests import Reply, refused
 from hilctl.service.run_view import RunView
+from hilctl.service.states import STATES_TO_START, DaemonEvent, DaemonState, next_state
 
 #: What ``status`` says of the last realtime run's lateness (realtime.Overruns).
 LATENESS_KEYS = (
     "overruns", "late_ticks", "late_frames", "longest_overrun_ms", "longest_overrun_cpu_ms"
 )  # fmt: skip
-#: The daemon's states in which a session of each clock may start: a lockstep session needs
-#: no end effector, a realtime one waits until it is up.
-_STATES_TO_START = {"lockstep": ("idle", "waiting"), "realtime": ("idle",)}
 
 
 class Daemon:
@@ -74,7 +72,7 @@ class Daemon:
         self.cfg: HilctlConfig = load_config(self.config_path)
         self.notifier = notifier or Notifier()
         self.log = logs.get("hilctl.service.daemon")
-        self.state, self.detail = "starting", ""
+        self.state, self.detail = DaemonState.STARTING, ""
         self.control: ControlServer | None = None
         #: One codec for every run: the alive counters run on from run to run.
         self.codec = Codec.load()
@@ -101,7 +99,7 @@ class Daemon:
             self.control.start()
             self.devices.open_bus(self.cfg, self._heartbeat_state)
             self._start_recorder()
-            self._set_state("waiting", "for the demodulator")
+            self._event(DaemonEvent.BUS_UP, "for the demodulator")
             self.privileges = privileges.acquire(self.cfg.daemon, self.log)
             while not self._terminate:
                 try:
@@ -125,14 +123,14 @@ class Daemon:
                 latched = self.end_effector.latched()
                 self.log.warning("fault reset sent on the operator's request", was=latched)
         clock = self.sessions.waiting_clock()
-        if clock is not None and self.state in _STATES_TO_START[clock]:
+        if clock is not None and self.state in STATES_TO_START[clock]:
             self._run_pending()
-        if self._reload and self.state in ("idle", "waiting"):
+        if self._reload and self.state in (DaemonState.IDLE, DaemonState.WAITING):
             self._do_reload()
 
     def shutdown(self) -> None:
         self.notifier.stopping(f"stopping: {self._terminate or 'shutdown'}")
-        self._set_state("stopping", self._terminate)
+        self._event(DaemonEvent.STOP, self._terminate)
         if self.control is not None:
             self.control.close()  # unlinks the socket it bound, whatever a reload changed
             self.control = None
@@ -166,24 +164,27 @@ class Daemon:
             self._terminate = signal.Signals(signum).name
 
     def _heartbeat_state(self) -> HeartbeatState:
-        return HeartbeatState.RUNNING if self.state == "running" else HeartbeatState.IDLE
+        running = self.state == DaemonState.RUNNING
+        return HeartbeatState.RUNNING if running else HeartbeatState.IDLE
 
     def _keep_demodulator(self) -> None:
         """Connect the demodulator when it is away, at most every retry period."""
         why = self.devices.connect_demodulator(self.cfg)
         if why:
             if self.detail != f"for the demodulator: {why}":
-                self._set_state("waiting", f"for the demodulator: {why}")
+                self._event(DaemonEvent.DEMODULATOR_LOST, f"for the demodulator: {why}")
         elif why == "":
-            self._set_state("idle", "")
+            self._event(DaemonEvent.DEMODULATOR_UP, "")
             self.notifier.ready("idle")
 
     def _lose_demodulator(self, why: str) -> None:
         self.devices.drop_demodulator()
         self.log.warning("demodulator lost", detail=why)
-        self._set_state("waiting", f"for the demodulator: {why}")
+        self._event(DaemonEvent.DEMODULATOR_LOST, f"for the demodulator: {why}")
 
-    def _set_state(self, state: str, detail: str) -> None:
+    def _event(self, event: DaemonEvent, detail: str) -> None:
+        """The state after ``event`` (:mod:`hilctl.service.states`), said where it changed."""
+        state = next_state(self.state, event)
         if (state, detail) == (self.state, self.detail):
             return
         self.state, self.detail = state, detail
@@ -217,11 +218,11 @@ class Daemon:
             paths = requests.submit_paths(req, self.cfg.daemon.out_dir)
             return paths if isinstance(paths, dict) else self.sessions.submit(*paths, self._refusal)
         if cmd == "fault_reset":
-            if self.state == "running":
+            if self.state == DaemonState.RUNNING:
                 return refused("a session is running: abort it first")
             self._fault_reset = True
             return {"ok": True, "latched_faults": self.end_effector.latched()}
-        if self.state != "running":  # cmd == "abort"
+        if self.state != DaemonState.RUNNING:  # cmd == "abort"
             return refused(f"nothing to abort (state {self.state})")
         self._abort = "aborted by the operator"
         return {"ok": True, "aborting": str(self.sessions.session_dir)}
@@ -232,14 +233,14 @@ class Daemon:
 
     def _not_ready_for_realtime(self) -> str:
         """Why a realtime run cannot start now ("" if it can)."""
-        if self.state != "idle":
+        if self.state != DaemonState.IDLE:
             return f"not ready: {self.state} {self.detail}".strip()
         return self.end_effector.refusal(time.monotonic())
 
     def status(self) -> dict[str, Any]:
         control, sessions = self.control, self.sessions
         return {
-            "state": self.state,
+            "state": str(self.state),
             "detail": self.detail,
             "session_dir": str(sessions.session_dir) if sessions.session_dir else None,
             "pending": str(pending) if (pending := sessions.pending_dir()) else None,
@@ -285,13 +286,14 @@ class Daemon:
             why = self._refusal(clock)
             if not why:
                 self._abort = ""
-                self._set_state("running", f"{session.session.name} ({clock})")
+                self._event(DaemonEvent.SESSION_STARTED, f"{session.session.name} ({clock})")
             return why
 
         self.sessions.run(
             start, self._runner_for, self.recorder, lambda: self._terminate or self._abort
         )
-        self._set_state("idle" if self.devices.demod is not None else "waiting", "")
+        up = self.devices.demod is not None
+        self._event(DaemonEvent.SESSION_ENDED if up else DaemonEvent.SESSION_ENDED_WAITING, "")
 
     def _runner_for(self, clock: str) -> Runner:
         # The poll, every 20 ticks: systemd's watchdog (the control socket and the

@@ -133,8 +133,8 @@ def test_stream_decoder_never_raises(data: bytes, cut: int) -> None:
     garbage=st.lists(st.binary(max_size=40), min_size=1, max_size=9),
     cuts=st.lists(st.integers(1, 97), min_size=1, max_size=20),
 )
-# Found on a fresh clone: the first frame's CRC ends in 0xAA, the next frame's AA 55 follows at
-# once, fed a byte at a time. The decoder kept the spent 0xAA and counted a lost sync.
+# The first frame's CRC ends in 0xAA, the next frame's AA 55 follows at once, fed a byte at a
+# time: the decoder kept the spent 0xAA and counted a lost sync.
 @example(frames=[(2958, 249788119, 4, 5, 43113), (0, 0, 1, 1, 0)], garbage=[b""], cuts=[1])
 def test_stream_decoder_recovers_every_frame_after_garbage(frames, garbage, cuts) -> None:  # type: ignore[no-untyped-def]
     parts = []

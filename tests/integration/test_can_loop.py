@@ -28,7 +28,7 @@ from hilctl.experiments.simulate import nominal_plan, run_lockstep, simulate, wi
 from hilctl.io.lockstep_bus import lockstep_pair
 from hilctl.io.protocol import DATA_IDS, Codec, DriveFault, profile2_crc
 
-NOMINAL = Path(__file__).resolve().parents[2] / "config" / "nominal.toml"
+NOMINAL = Path(__file__).resolve().parents[2] / "config" / "scenarios" / "nominal.toml"
 CFG = load_config(NOMINAL)
 SHORT = with_overrides(
     CFG,

@@ -19,7 +19,7 @@ from hilctl.core.frames import WavelengthFrame
 from hilctl.io.lockstep_bus import lockstep_pair
 from hilctl.io.protocol import Codec, DriveFault, HeartbeatState
 
-CFG = load_config(Path(__file__).resolve().parents[2] / "config" / "nominal.toml")
+CFG = load_config(Path(__file__).resolve().parents[2] / "config" / "scenarios" / "nominal.toml")
 WATCHDOG_MS = 20.0
 HEARTBEAT_TIMEOUT_MS = 300.0
 

@@ -120,9 +120,9 @@ def _conforms(message: dict[str, Any], schema: dict[str, Any]) -> list[str]:
 
 
 def test_the_rules_of_lichtblicks_schema_reader_refuse_what_it_refuses() -> None:
-    """The check below, on the three schemas Lichtblick 1.28 refused in a run.mcap of
-    2026-12-16 (its alerts: "Unsupported type [...] for time_s", for signals, and
-    "Unsupported type "array" for array item wavelengths_nm"), and on what it reads."""
+    """The check below, on the three kinds of schema Lichtblick 1.28 refuses in a run.mcap
+    (its alerts: "Unsupported type [...] for time_s", for signals, and "Unsupported type
+    "array" for array item wavelengths_nm"), and on what it reads."""
     number_or_null = {"type": "object", "properties": {"time_s": {"type": ["number", "null"]}}}
     assert _lichtblick_refuses(number_or_null) == ["time_s: unsupported type ['number', 'null']"]
     nested = {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}
@@ -750,13 +750,13 @@ def test_each_can_frame_is_written_with_cantools_signals_or_none() -> None:
 
 def test_the_recorder_runs_only_on_a_core_no_one_else_wants() -> None:
     """SCHED_IDLE, whatever its owner's policy: a run sharing a core with it loses next to
-    nothing (under nice 10 it lost ~10 % of that core), and a SCHED_FIFO daemon's recorder
-    can never hold up the loop."""
+    nothing (a nice value still takes a share of the core), and a SCHED_FIFO daemon's
+    recorder can never hold up the loop."""
     from hilctl.recording import RecorderProcess
 
     proc = RecorderProcess()
     try:
-        # At once: its start (imports, ~1 s) already runs below everything, not only once
+        # At once: its start (its imports) already runs below everything, not only once
         # its own main() has said so (a SCHED_FIFO owner's child would inherit SCHED_FIFO).
         assert os.sched_getscheduler(proc.proc.pid) == os.SCHED_IDLE
         time.sleep(2.0)  # its main() sets the policy again: it stays

@@ -231,3 +231,22 @@ def test_a_cycles_csv_cut_short_or_not_one_is_read_or_refused_in_one_line(
         with pytest.raises(HilctlError, match=what) as info:
             read_cycles(path)
         assert "\n" not in str(info.value) and str(path) in str(info.value)
+
+
+def test_a_report_with_no_complete_run_names_each_groups_controller(tmp_path: Path) -> None:
+    """Every run of the session stopped on a fault: the tables still say which controller
+    each group had (not "None"), and the figures are left out."""
+    from hilctl.experiments.report import write_report
+
+    for group, controller in (("PID", "pid"), ("RL-APID", "rl-apid")):
+        run = tmp_path / f"{controller}-01"
+        run.mkdir()
+        meta = {"group": group, "controller": controller, "repetition": 1, "complete": False,
+                "result": {"state": "safe_stop", "stop_reason": "no drive status"}}  # fmt: skip
+        (run / "meta.json").write_text(json.dumps(meta), encoding="utf-8")
+        (run / "INCOMPLETE").write_text("no drive status\n", encoding="utf-8")
+    report = write_report(tmp_path).read_text(encoding="utf-8")
+    summary = json.loads((tmp_path / "summary.json").read_text(encoding="utf-8"))
+    assert summary["complete_runs"] == 0
+    assert [g["controller"] for g in summary["groups"].values()] == ["pid", "rl-apid"]
+    assert "None" not in report and "| PID | pid | 0 |" in report

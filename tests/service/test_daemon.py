@@ -35,9 +35,9 @@ def _free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
-#: stall_tolerant: for the tests that need a realtime run to last. This VM's ~20 ms
-#: hypervisor stalls would otherwise trip the 10-cycle FBG silence or the 20 ms drive watchdog
-#: now and then: the right reaction, but not what these tests are about (test_faults is).
+#: stall_tolerant: for the tests that need a realtime run to last. A shared VM's hypervisor
+#: stalls would otherwise trip the 10-cycle FBG silence or the 20 ms drive watchdog now and
+#: then: the right reaction, but not what these tests are about (test_faults is).
 def _write_config(
     tmp: Path, depth_mm: float = 4.0, speed_mm_s: float = 5.0, stall_tolerant: bool = False
 ) -> Path:
@@ -228,13 +228,17 @@ def test_control_socket_refuses_malformed_requests_clearly(lab: dict, tmp_path: 
                    'controller = "pid"\n', encoding="utf-8")  # fmt: skip
     reply = request(lab["sock"], {"cmd": "submit", "session": str(bad)})
     assert not reply["ok"] and "session.repetitons" in reply["error"]
-    # The CLI client: one line on stderr, exit 1, no traceback.
-    cli = [sys.executable, "-m", "hilctl.cli", "session", "submit", str(bad)]
-    out = subprocess.run(
-        [*cli, "--socket", lab["sock"]], capture_output=True, text=True, timeout=60
-    )
-    assert out.returncode == 1 and "session.repetitons" in out.stderr
-    assert "Traceback" not in out.stderr
+    # The CLI client reads the file first: a mistake in it is one line on stderr and exit
+    # status 2, as from `session run`, before the daemon is asked anything; so is a file
+    # that is not there.
+    for path in (bad, tmp_path / "missing.toml"):
+        cli = [sys.executable, "-m", "hilctl.cli", "session", "submit", str(path)]
+        out = subprocess.run(
+            [*cli, "--socket", lab["sock"]], capture_output=True, text=True, timeout=60
+        )
+        assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+        assert str(path) in out.stderr and "Traceback" not in out.stderr
+    assert "session.repetitons" in out.stderr or "no such file" in out.stderr
     assert _stop(daemon)[0] == 0
 
 

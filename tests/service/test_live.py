@@ -53,8 +53,8 @@ def test_the_shipped_layout_is_the_tools_output() -> None:
     values = json.dumps(layout["configById"])
     for topic in (topics.CYCLE, topics.SHAPE, topics.PATH, topics.EVENTS):
         assert topic in values
-    # Lichtblick draws a series or a custom x axis only if it says "enabled" (an empty
-    # plot, seen 2026-12-17), and a synced plot takes the time range of the others.
+    # Lichtblick draws a series or a custom x axis only if it says "enabled" (else an
+    # empty plot), and a synced plot takes the time range of the others.
     plots = {k: v for k, v in layout["configById"].items() if k.startswith("Plot!")}
     series = [p for v in plots.values() for p in v["paths"]]
     assert series and all(p["enabled"] and p["timestampMethod"] for p in series)
@@ -218,8 +218,8 @@ def test_session_status_follow_is_a_live_panel_and_ctrl_c_ends_it(tmp_path: Path
         assert request(sock, {"cmd": "submit", "session": str(session)})["ok"]
         _wait(sock, lambda s: (s.get("run_now") or {}).get("cycles", 0) > 100, 60.0)
         # Ctrl-C at several moments of the panel's refresh: raised as KeyboardInterrupt into
-        # rich's Live, one in some tens left Live's lock held and the panel hung (twice on
-        # 2026-12-17); it must end every time.
+        # rich's Live, it can leave Live's lock held and the panel hung; it must end every
+        # time.
         for delay_s in (0.0, 0.03, 0.07, 0.12, 0.21):
             _follow_then_ctrl_c(sock, delay_s)
     finally:
@@ -250,8 +250,7 @@ def _follow_then_ctrl_c(sock: str, delay_s: float) -> None:
     time.sleep(delay_s)
     os.write(fd, b"\x03")  # Ctrl-C, through the terminal
     # ...which, like a terminal, goes on showing what the panel writes until it ends: a
-    # pty nobody reads fills, and the panel's writer blocks (a hang of this test on
-    # 2026-12-17, the panel stuck in its last write).
+    # pty nobody reads fills, and the panel's writer blocks in its last write.
     status, end = None, time.monotonic() + 30
     while status is None and time.monotonic() < end:
         if select.select([fd], [], [], 0.2)[0]:

@@ -172,8 +172,7 @@ def test_a_bus_that_never_runs_dry_never_holds_up_the_cycle(short_cfg: HilctlCon
     from hilctl.io.demodulators import make_demodulator
 
     # What this tries is that the loop comes back from the bus, not the 20 ms silence
-    # rules: in CI a 20 ms drive-status silence stopped it once (2026-12-17), a stall of
-    # the VM, as in the pause tests.
+    # rules, which a stall of a shared VM can trip, as in the pause tests.
     cfg = _stall_tolerant(_bench_config(short_cfg, 3.0), 60.0)
 
     def hung(signum: int, frame: Any) -> None:
@@ -251,11 +250,27 @@ def test_the_realtime_bench_says_how_much_of_its_floor_is_firmware_sims(
         assert 0.0 <= r["fwsim_answer_wait_us_p50"] <= r["latency_us_p50"], r
     for q in ("p50", "p99"):
         assert 0.0 < out[f"null_fwsim_share_{q}"] < 1.0, out
-    # the floor's own movement: the two null runs' difference
-    a, b = out["runs"][0], out["runs"][2]
-    assert out["null_missed_spread_pct"] == pytest.approx(
-        100.0 * abs(a["missed_cycles"] - b["missed_cycles"]) / out["null_frames"]
-    )
-    assert out["null_latency_us_max_spread"] == pytest.approx(
-        abs(a["latency_us_max"] - b["latency_us_max"])
-    )
+    assert [r["controller"] for r in out["runs"]] == ["null", "hilctl", "null"]
+
+
+def test_hilctls_run_is_set_against_the_floor_of_the_null_runs() -> None:
+    """Known figures: null runs of 1000 frames missing 10 and 4 with p99 400 and 500 µs,
+    max 900 and 1200 µs; hilctl's 1000 frames missing 12 with p99 600 µs."""
+    from hilctl.devtools.realtime_bench import against_the_floor
+
+    def run(missed: int, p50: float, p99: float, most: float, wait: float) -> dict[str, float]:
+        return {
+            "frames": 1000, "missed_cycles": missed, "latency_us_p50": p50,
+            "latency_us_p99": p99, "latency_us_max": most, "host_stall_ms_max": most / 1000,
+            "fwsim_answer_wait_us_p50": wait, "fwsim_answer_wait_us_p99": 2 * wait,
+        }  # fmt: skip
+
+    out = against_the_floor(run(12, 300, 600, 2000, 50), (run(10, 200, 400, 900, 40),
+                                                          run(4, 200, 500, 1200, 60)))  # fmt: skip
+    assert out["null_missed_cycles"] == 7 and out["null_latency_us_p99"] == 450
+    assert out["overhead_us_p50"] == 100 and out["overhead_us_p99"] == 150
+    assert out["missed_over_null_pct"] == pytest.approx(0.5)  # (12 − 7) of 1000
+    assert out["null_missed_spread_pct"] == pytest.approx(0.6)  # |10 − 4| of 1000
+    assert out["null_latency_us_max_spread"] == 300
+    assert out["host_stall_ms_max"] == pytest.approx(1.2)
+    assert out["null_fwsim_share_p50"] == pytest.approx(50 / 200)

@@ -218,7 +218,7 @@ def test_an_absent_demodulator_is_retried_only_after_the_retry_period() -> None:
 
 
 def test_a_demodulator_lost_and_found_again_is_read_again() -> None:
-    """firmware_sim restarted under an idle daemon (seen 2026-12-17): the Hyperion
+    """firmware_sim restarted under an idle daemon: the Hyperion
     demodulator closes its socket when the stream ends, so its entry in the selector must
     go by the number it had. Left behind, it refused the next connection's socket, which
     the kernel gives the same number (KeyError), and the daemon waited for good."""
@@ -289,7 +289,7 @@ def test_an_internal_error_is_logged_with_its_traceback(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     """The daemon's "internal error in the daemon's loop" as a JSON line (journald): the
-    traceback is in it, not only ``"exc_info": true`` (as it was until 2026-12-17)."""
+    traceback is in it, not only ``"exc_info": true``."""
     import json
 
     import structlog
@@ -320,3 +320,48 @@ def test_privileges_say_what_was_asked_for_and_what_was_obtained() -> None:
         gc.unfreeze()
     assert got == {"sched": "SCHED_OTHER (realtime_priority = 0)", "gc": "frozen after start-up"}
     json.dumps(got)  # it goes into status as it is
+
+
+# --------------------------------------------------------------------------- the CLI client
+STATUS = {
+    "ok": True, "state": "running", "detail": "paper-2025 (lockstep)", "pid": 4242,
+    "session_dir": "/runs/paper-2025-x", "pending": None, "run": "PID 2/5 [6/15]",
+    "last_session": {"dir": "/runs/old", "result": "complete"},
+    "end_effector": {"seen": True, "drive_state": "enabled", "latched_faults": []},
+    "run_now": {"depth_mm": 41.25}, "live": {"enabled": False},
+}  # fmt: skip
+
+
+def test_session_status_is_a_summary_at_a_terminal_and_json_when_piped(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import sys
+
+    import hilctl.service.control_socket
+    from hilctl.cli import main
+
+    monkeypatch.setattr(hilctl.service.control_socket, "request", lambda sock, req: STATUS)
+    assert main(["session", "status", "--socket", "/nowhere.sock"]) == 0
+    assert json.loads(capsys.readouterr().out) == STATUS  # not a terminal: JSON
+    monkeypatch.setattr(sys.stdout, "isatty", lambda: True)
+    assert main(["session", "status", "--socket", "/nowhere.sock"]) == 0
+    text = capsys.readouterr().out
+    assert text.splitlines() == [
+        "hilctl daemon (pid 4242): running (paper-2025 (lockstep))",
+        "  end effector: drive enabled, latched faults: none",
+        "  running: /runs/paper-2025-x PID 2/5 [6/15], depth 41.2 mm",
+        "  last session: /runs/old: complete",
+        "  live view: off",
+    ]
+    assert main(["session", "status", "--socket", "/nowhere.sock", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == STATUS  # --json at a terminal too
+
+
+def test_a_latched_end_effector_says_how_to_reset_it() -> None:
+    from hilctl.cli.service import status_summary
+
+    latched = {**STATUS, "end_effector": {"seen": True, "drive_state": "fault",
+                                          "latched_faults": ["HEARTBEAT_LOST"]}}  # fmt: skip
+    assert "latched faults: HEARTBEAT_LOST (hilctl fault-reset" in status_summary(latched)
+    silent = {**STATUS, "end_effector": {"seen": False}}
+    assert "end effector: not heard on the bus" in status_summary(silent)

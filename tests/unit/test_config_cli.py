@@ -15,7 +15,8 @@ from hilctl.cli import main
 from hilctl.config import SIMULATOR_SECTIONS
 from hilctl.errors import ConfigError
 
-NOMINAL = Path(__file__).resolve().parents[2] / "config" / "nominal.toml"
+ROOT = Path(__file__).resolve().parents[2]
+NOMINAL = ROOT / "config" / "scenarios" / "nominal.toml"
 
 
 def _write(tmp_path: Path, text: str) -> Path:
@@ -176,9 +177,10 @@ def test_bad_fbg_config(
     assert message in err and err.count("\n") == 1
 
 
-def test_bench_fbg_json(capsys: pytest.CaptureFixture[str]) -> None:
+def test_bench_fbg_decodes_every_frame_it_made(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "fbg", "--frames", "500", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["decode_frames_per_s"] > 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["frames"] == 500 and set(out) == {"frames", "seconds", "decode_frames_per_s"}
 
 
 #: Each value the DBC cannot carry, or that would hide a safety stop: (TOML, the key named,
@@ -240,13 +242,22 @@ def test_a_relative_path_in_a_config_resolves_against_the_file(tmp_path: Path) -
     assert load_config(_write(sub, '[daemon]\nout_dir = "/abs"\n')).daemon.out_dir == "/abs"
 
 
-SHIPPED = sorted(
-    p
-    for p in (NOMINAL.parent).rglob("*.toml")
-    if "studies" not in p.parts
-    and ("sessions" not in p.parts or "[session]" not in p.read_text(encoding="utf-8"))
-)
-STUDIES = sorted((NOMINAL.parent / "studies").glob("*.toml"))
+CONFIG = ROOT / "config"
+#: Every shipped config: the scenarios and the daemon's; each kind of file in its folder.
+SHIPPED = sorted([*(CONFIG / "scenarios").glob("*.toml"), CONFIG / "daemon.toml"])
+STUDIES = sorted((CONFIG / "studies").glob("*.toml"))
+SESSIONS = sorted((CONFIG / "sessions").glob("*.toml"))
+
+
+def test_each_kind_of_config_file_is_in_its_own_folder() -> None:
+    """A session file holds [session], a study [study], a scenario neither."""
+    for p in SESSIONS:
+        assert "[session]" in p.read_text(encoding="utf-8"), p
+    for p in STUDIES:
+        assert "[study]" in p.read_text(encoding="utf-8"), p
+    for p in (CONFIG / "scenarios").glob("*.toml"):
+        text = p.read_text(encoding="utf-8")
+        assert "[session]" not in text and "[study]" not in text, p
 
 
 @pytest.mark.parametrize("path", STUDIES, ids=lambda p: p.name)
@@ -329,7 +340,7 @@ def test_config_show_of_a_bad_file_is_one_line(
 
 
 def _uncommented(text: str) -> str:
-    """config/nominal.toml with its reference lines (``# key = value`` and the lines of a
+    """config/scenarios/nominal.toml with its reference lines (``# key = value`` and the lines of a
     multi-line array) made active."""
     return "\n".join(
         re.sub(r"^# (?=\w+ = |\s+\[|\]\s*(#.*)?$)", "", line) for line in text.split("\n")
@@ -361,6 +372,19 @@ def test_nominal_toml_lists_every_key_with_the_codes_default() -> None:
         for k, v in keys.items()
         if v is not None and k not in data.get(s, {})
     ]
-    assert not missing, f"config/nominal.toml does not list {missing}"
+    assert not missing, f"config/scenarios/nominal.toml does not list {missing}"
     data["force_profile"] = {}
     assert resolved_dump(parse_config(data)) == defaults
+
+
+def test_a_study_without_a_terminal_prints_a_line_every_few_percent(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from hilctl.cli.study import PROGRESS_LINE_EVERY, _progress_lines
+
+    progress = _progress_lines("small", arms=4)
+    for done in range(401):  # 100 patients × 4 arms
+        progress(done, 400, 60.0)
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == round(1 / PROGRESS_LINE_EVERY) + 1  # 0 %, every 5 %, 100 %
+    assert lines[-1] == "[400/400] small: 100 of 100 patients, 100.0 patients/min"

@@ -26,7 +26,7 @@ from hilctl.core.needle import ForceProfile, depth_grid
 CFG = HilctlConfig()
 LAYOUT = CFG.fbg.layout()
 EI = CFG.needle.flexural_rigidity_n_mm2
-NOMINAL = Path(__file__).resolve().parents[2] / "config" / "nominal.toml"
+NOMINAL = Path(__file__).resolve().parents[2] / "config" / "scenarios" / "nominal.toml"
 
 
 def test_curvatures_round_trip_without_common_mode() -> None:

@@ -109,7 +109,7 @@ def test_stiffness_grid_must_increase(tmp_path: Path) -> None:
 
 def test_the_force_reference_slews_and_the_removal_acts_at_once() -> None:
     cfg = with_overrides(
-        load_config(ROOT / "config" / "nominal.toml"),
+        load_config(ROOT / "config" / "scenarios" / "nominal.toml"),
         insertion={"depth_mm": 14.0},
         seeds={"depths_mm": [7.0, 14.0]},
         plan={"force_stop_depth_mm": 10.0},
@@ -129,7 +129,7 @@ def test_the_force_reference_slews_and_the_removal_acts_at_once() -> None:
 
 def test_identification_runs_in_the_loop_and_can_be_switched_off() -> None:
     base = with_overrides(
-        load_config(ROOT / "config" / "sessions" / "mismatch-30pct.toml"),
+        load_config(ROOT / "config" / "scenarios" / "mismatch-30pct.toml"),
         insertion={"depth_mm": 20.0},
         seeds={"depths_mm": [10.0, 20.0]},
         plan={"force_stop_depth_mm": 15.0},
@@ -150,7 +150,7 @@ def test_a_failed_model_run_gives_no_force_and_no_exception(monkeypatch) -> None
     import hilctl.control.replanner as replanner_module
 
     cfg = with_overrides(
-        load_config(ROOT / "config" / "nominal.toml"),
+        load_config(ROOT / "config" / "scenarios" / "nominal.toml"),
         insertion={"depth_mm": 8.0},
         seeds={"depths_mm": [8.0]},
         plan={"force_stop_depth_mm": 6.0},

@@ -89,7 +89,7 @@ Distribution = Annotated[Uniform | Normal | LogNormal | Choice, Field(discrimina
 
 class StudySection(_Model):
     name: str = Field(min_length=1)
-    scenario: str = "../nominal.toml"
+    scenario: str = "../scenarios/nominal.toml"
     patients: int = Field(ge=1, le=100_000)
     seed: int = 1
 
