@@ -18,7 +18,6 @@ import sys
 import tarfile
 import tempfile
 from pathlib import Path
-from types import TracebackType
 
 from hilctl.errors import HilctlError
 
@@ -108,10 +107,7 @@ class Worker:
     def __enter__(self) -> Worker:
         return self
 
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:  # fmt: skip
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 

@@ -19,7 +19,6 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from types import TracebackType
 from typing import Any
 
 from hilctl.recording.rings import Sizes
@@ -77,12 +76,7 @@ class RecorderProcess:
     def __enter__(self) -> RecorderProcess:
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def _reply(self, timeout_s: float) -> tuple[Any, ...] | None:

@@ -39,37 +39,28 @@ def test_the_crc_is_crc8_autosar_with_its_check_value() -> None:
     assert crc8_autosar(b"123456789") == 0xDF
 
 
-@pytest.mark.parametrize(("name", "signals", "first", "sixth"), KNOWN, ids=[k[0] for k in KNOWN])
-def test_the_codec_sends_the_known_bytes(
-    name: str, signals: dict[str, float], first: str, sixth: str
-) -> None:
+@pytest.mark.parametrize("case", KNOWN, ids=[k[0] for k in KNOWN])
+def test_the_codec_sends_the_known_bytes(case: tuple[str, dict[str, float], str, str]) -> None:
+    name, signals, first, sixth = case
     codec = Codec.load()
     frames = [codec.encode(name, signals) for _ in range(6)]
     assert bytes(frames[0].data).hex(" ").upper() == first
     assert bytes(frames[5].data).hex(" ").upper() == sixth
 
 
-@pytest.mark.parametrize(("name", "signals", "first", "sixth"), KNOWN, ids=[k[0] for k in KNOWN])
-def test_the_codec_reads_the_known_bytes(
-    name: str, signals: dict[str, float], first: str, sixth: str
+@pytest.mark.parametrize("case", KNOWN, ids=[k[0] for k in KNOWN])
+def test_the_codec_reads_the_known_bytes_and_refuses_one_bit_flipped(
+    case: tuple[str, dict[str, float], str, str],
 ) -> None:
-    sender = Codec.load()
-    frame = sender.encode(name, signals)
+    name, signals, first, _ = case
+    frame = Codec.load().encode(name, signals)
     frame.data = bytearray(bytes.fromhex(first))
-    got = Codec.load().receive(frame)
+    receiver = Codec.load()
+    got = receiver.receive(frame)
     assert got is not None
     assert got[0] == name and got[1]["Counter"] == 0
     for key, value in signals.items():
         assert got[1][key] == pytest.approx(value, abs=1e-9), key
-
-
-@pytest.mark.parametrize(("name", "signals", "first", "sixth"), KNOWN, ids=[k[0] for k in KNOWN])
-def test_a_known_frame_with_one_bit_flipped_is_refused(
-    name: str, signals: dict[str, float], first: str, sixth: str
-) -> None:
-    codec = Codec.load()
-    frame = codec.encode(name, signals)
-    data = bytearray(bytes.fromhex(first))
-    data[3] ^= 0x01
-    frame.data = data
-    assert codec.receive(frame) is None and codec.counters.bad_crc == 1
+    frame.data[3] ^= 0x01  # a bit flipped on the wire (a fresh receiver: no counter check)
+    fresh = Codec.load()
+    assert fresh.receive(frame) is None and fresh.counters.bad_crc == 1
