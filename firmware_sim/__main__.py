@@ -11,9 +11,11 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import secrets
 import signal
 import sys
 from dataclasses import asdict
+from pathlib import Path
 
 from firmware_sim.config import load_scenario
 from firmware_sim.demodulator import HyperionServer
@@ -21,8 +23,11 @@ from firmware_sim.faults import FaultInjector
 from firmware_sim.node import SimNode
 from firmware_sim.plant import EndEffectorPlant
 from firmware_sim.scenario import plant_params
+from hilctl.config import read_text
+from hilctl.dbc import ProtocolIdentity
 from hilctl.errors import HilctlError
 from hilctl.io.bus import make_bus
+from hilctl.io.protocol import Codec
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,8 +38,15 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         cfg, sim = load_scenario(args.config)
+        # The DBC this end effector was built with (``[end_effector] dbc``): its codec and
+        # the identity it gives.
+        dbc = read_text(Path(sim.end_effector.dbc)) if sim.end_effector.dbc else None
+        codec = Codec.load(sim.end_effector.dbc or None, strict=False)
         server = HyperionServer(
-            lambda: [], port=cfg.demodulator.tcp_port, channels=cfg.demodulator.hyperion_channels
+            lambda: [],
+            port=cfg.demodulator.tcp_port,
+            channels=cfg.demodulator.hyperion_channels,
+            blocking=args.clock == "lockstep",
         )
         bus = make_bus(cfg.can)
     except (HilctlError, OSError) as err:
@@ -66,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
         seed_depths_mm=tuple(cfg.seeds.depths_mm),
         plant_factory=fresh_plant,
         injector=injector,
+        codec=codec,
+        identity=ProtocolIdentity.of(dbc) if dbc is not None else None,
+        boot_id=secrets.randbits(8),
     )
     gc.collect()
     gc.freeze()  # start-up objects out of the collector's way: no long pauses at 1 kHz
@@ -99,12 +114,15 @@ def main(argv: list[str] | None = None) -> int:
             "watchdog_trip_own_stall_ms": node.stats.trip_own_stall_ms,
             "enabled": node.enabled,
             "disabled_at_monotonic": node.stats.disabled_at_monotonic,
+            "disables_at_monotonic": list(node.stats.disables_at_monotonic),
             "faults": int(node.faults),
             "rx": asdict(node.codec.counters),
             "depth_mm": node.plant.depth_mm,
             "tip_mm": node.plant.true_tip_mm(),
             "seed_tips_mm": node.seed_tips_mm,
             "latency": node.latency.summary(),
+            "latency_by_track": node.latency.by_track(),
+            "fbg_frames_dropped": server.dropped,
             "faults_injected": injector.report() if injector is not None else None,
         }
         print(json.dumps(report), flush=True)

@@ -19,7 +19,13 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from hilctl.config import SIMULATOR_SECTIONS, HilctlConfig, load_config, validated
+from hilctl.config import (
+    SIMULATOR_SECTIONS,
+    HilctlConfig,
+    config_from_text,
+    load_config,
+    validated,
+)
 from hilctl.errors import ConfigError
 
 
@@ -86,6 +92,9 @@ FaultKind = Literal[
     "fbg_out_of_band",
     "temperature_step",
     "error_frame",
+    "error_passive",
+    "fbg_sequence_wrap",
+    "fbg_clock_back",
 ]
 FAULT_KINDS: tuple[str, ...] = FaultKind.__args__  # type: ignore[attr-defined]
 
@@ -105,6 +114,7 @@ class EndEffectorConfig(_Section):
 
     watchdog_ms: float = Field(20.0, gt=0)  # no valid DriveCommand this long while moving
     heartbeat_timeout_ms: float = Field(300.0, gt=0)  # hilctl's heartbeat silent this long
+    dbc: str = ""  # the DBC this end effector was built with ("": the one hilctl ships)
 
 
 class SimConfig(_Section):
@@ -135,6 +145,13 @@ def load_scenario(path: str | Path) -> tuple[HilctlConfig, SimConfig]:
     return cfg, sim_config(cfg, str(path))
 
 
+def scenario_from_text(text: str, source: str) -> tuple[HilctlConfig, SimConfig]:
+    """A scenario's text (what a client sent the daemon), both sides validated; errors name
+    ``source`` (its path at the client, never opened here: see ``config_from_text``)."""
+    cfg = config_from_text(text, source)
+    return cfg, sim_config(cfg, source)
+
+
 def resolved_dump(cfg: HilctlConfig) -> dict[str, Any]:
     """The whole scenario, both sides, every default included (JSON types): what ``hilctl
     config show`` prints and a run's config.json holds."""
@@ -152,5 +169,6 @@ __all__ = [
     "SimConfig",
     "load_scenario",
     "resolved_dump",
+    "scenario_from_text",
     "sim_config",
 ]

@@ -95,6 +95,11 @@ class PtySerialServer(_Streamer):
                 os.close(fd)
 
 
+#: What a Hyperion client that does not read may have queued before frames are dropped:
+#: about two seconds of frames at 1 kHz.
+PUSH_QUEUE_BYTES = 1 << 20
+
+
 class HyperionServer(_Streamer):
     """A Hyperion-compatible peak stream on 127.0.0.1 (``port`` 0 picks a free one)."""
 
@@ -105,13 +110,19 @@ class HyperionServer(_Streamer):
         port: int = 0,
         channels: int = 4,
         serial_number: int = 1234,
+        blocking: bool = False,
     ) -> None:
         super().__init__(rate_hz)
         self.source, self.channels, self.serial_number = source, channels, serial_number
+        #: push() waits for its client (lockstep: the controller reads every frame before
+        #: the next Sync, and waits for this one).
+        self.blocking = blocking
         self._listener = socket.create_server(("127.0.0.1", port))
         self.port = self._listener.getsockname()[1]
         self._client: socket.socket | None = None
         self._closed = False
+        self._pending = bytearray()  # what push() could not send yet (whole messages)
+        self.dropped = 0  # frames push() dropped because the client did not read
 
     def start(self) -> HyperionServer:
         self._start(self._send)
@@ -141,9 +152,11 @@ class HyperionServer(_Streamer):
         return True
 
     def push(self, frame: WavelengthFrame) -> None:
-        """Send one frame now, from the caller's thread (lockstep); accepts a waiting client
-        first. Frames pushed while no client is connected are dropped, as a real
-        interrogator's would be."""
+        """Send one frame now, from the caller's thread (the node's tick); accepts a waiting
+        client first. Never blocks the tick: a client that does not read has its frames
+        queued up to :data:`PUSH_QUEUE_BYTES`, then dropped whole (``dropped``), as a real
+        interrogator keeps sampling whoever listens. Frames pushed while no client is
+        connected are dropped too."""
         if self._closed:
             return  # closed (unplugged): frames go nowhere
         if self._client is None:
@@ -152,19 +165,31 @@ class HyperionServer(_Streamer):
                 self._client, _ = self._listener.accept()
             except (BlockingIOError, OSError):
                 return
-            self._client.setblocking(True)
+            self._client.setblocking(self.blocking)
             self._client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._pending.clear()
         peaks = tuple(
             frame.wavelengths_nm[ch] if ch < frame.channels else np.empty(0)
             for ch in range(self.channels)
         )
+        message = encode_hyperion(PeakMessage(self.serial_number, frame.timestamp_ns, peaks))
+        if len(self._pending) + len(message) > PUSH_QUEUE_BYTES:
+            self.dropped += 1
+        else:
+            self._pending += message
         try:
-            self._client.sendall(
-                encode_hyperion(PeakMessage(self.serial_number, frame.timestamp_ns, peaks))
-            )
+            if self.blocking:
+                self._client.sendall(self._pending)
+                sent = len(self._pending)
+            else:
+                sent = self._client.send(self._pending)
+        except (BlockingIOError, InterruptedError):
+            return
         except OSError:
             self._client.close()
             self._client = None
+            return
+        del self._pending[:sent]
 
     def close(self) -> None:
         if self._closed:

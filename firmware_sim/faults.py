@@ -14,6 +14,9 @@ fbg_nan                one wavelength of every frame is NaN
 fbg_out_of_band        one wavelength of every frame is 3 nm off its grating
 temperature_step       a ``temperature_step_k`` step of the needle's temperature
 error_frame            one CAN error frame (bus-off class) on the bus
+error_passive          one CAN error frame (controller class: error passive) on the bus
+fbg_sequence_wrap      the frames' u32 sequence runs from just below 2³² through its wrap
+fbg_clock_back         the frames' timestamps jump back by ``delay_ms`` once, then go on
 =====================  ===============================================================
 
 SIGKILL of firmware_sim and a vcan bus going down are done from outside (the tests).
@@ -32,10 +35,16 @@ import numpy as np
 
 from firmware_sim.config import FaultsConfig
 from hilctl.core.frames import WavelengthFrame
+from hilctl.io.can_errors import (
+    CAN_ERR_BUSOFF,
+    CAN_ERR_CRTL,
+    CAN_ERR_CRTL_RX_PASSIVE,
+    CAN_ERR_CRTL_TX_PASSIVE,
+)
 
 _STATUS = frozenset({"DriveStatus", "StageStatus"})
-#: CAN_ERR_BUSOFF in an error frame's ID (linux/can/error.h).
-CAN_ERR_BUSOFF = 0x00000040
+#: fbg_sequence_wrap: the first sequence after the injection (the wrap comes 8 frames on).
+WRAP_START = (1 << 32) - 8
 
 
 class FaultInjector:
@@ -48,6 +57,7 @@ class FaultInjector:
         self._delayed: deque[tuple[float, can.Message]] = deque()
         self._last: dict[str, can.Message] = {}
         self._error_sent = False
+        self._frames_since = 0  # FBG frames since the injection
         #: Called once at injection for demod_vanish (firmware_sim closes its stream).
         self.on_vanish: Callable[[], None] | None = None
 
@@ -89,14 +99,18 @@ class FaultInjector:
         return [*out, msg]
 
     def extra_frames(self) -> list[can.Message]:
-        """Once, at injection: the error frame."""
-        if self.active and self.cfg.kind == "error_frame" and not self._error_sent:
+        """Once, at injection: the error frame (bus-off, or the controller error passive)."""
+        kind = self.cfg.kind
+        if self.active and kind in ("error_frame", "error_passive") and not self._error_sent:
             self._error_sent = True
-            return [
-                can.Message(
-                    arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, data=bytes(8), dlc=8
-                )
-            ]
+            if kind == "error_frame":
+                return [
+                    can.Message(
+                        arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, data=bytes(8), dlc=8
+                    )
+                ]
+            data = bytes([0, CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE, 0, 0, 0, 0, 0, 0])
+            return [can.Message(arbitration_id=CAN_ERR_CRTL, is_error_frame=True, data=data, dlc=8)]
         return []
 
     def _due(self) -> list[can.Message]:
@@ -115,7 +129,19 @@ class FaultInjector:
         )
 
     def frame(self, frame: WavelengthFrame) -> WavelengthFrame:
-        if not self.active or self.cfg.kind not in ("fbg_nan", "fbg_out_of_band"):
+        kind = self.cfg.kind
+        if not self.active:
+            return frame
+        if kind == "fbg_sequence_wrap":
+            self._frames_since += 1
+            seq = (WRAP_START + self._frames_since) % (1 << 32)
+            return WavelengthFrame(seq, frame.timestamp_ns, frame.wavelengths_nm)
+        if kind == "fbg_clock_back":
+            back_ns = int(self.cfg.delay_ms * 1e6)
+            return WavelengthFrame(
+                frame.sequence, frame.timestamp_ns - back_ns, frame.wavelengths_nm
+            )
+        if kind not in ("fbg_nan", "fbg_out_of_band"):
             return frame
         wl = np.array(frame.wavelengths_nm, dtype=np.float64)
         wl[0, 0] = np.nan if self.cfg.kind == "fbg_nan" else wl[0, 0] + 3.0

@@ -1,8 +1,10 @@
 """The firmware_sim CAN node: the end effector behind the protocol of the DBC (spec §3, §5).
 
-It consumes DriveCommand, StageCommand, EmergencyStop, HeartbeatHilctl and (lockstep) Sync;
-it produces DriveStatus and StageStatus every tick, its heartbeat every ``HEARTBEAT_TICKS``
-ticks, and FBG frames through ``fbg_sink`` (an in-memory queue, a pty or a TCP server).
+It consumes DriveCommand, StageCommand, EmergencyStop, HeartbeatHilctl, IdentityRequest and
+(lockstep) Sync; it produces DriveStatus and StageStatus every tick, its heartbeat every
+``HEARTBEAT_TICKS`` ticks, FBG frames through ``fbg_sink`` (an in-memory queue, a pty or a
+TCP server), and EndEffectorIdentity at boot and on request: the protocol it speaks (its
+DBC's version and CRC-32) and a number drawn at each boot, by which hilctl tells a reboot.
 
 Its own safety, independent of hilctl's, as a real device has it:
 
@@ -27,20 +29,26 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import can
+import numpy as np
 
 from firmware_sim.faults import FaultInjector
 from firmware_sim.plant import EndEffectorPlant
 from hilctl.core.frames import WavelengthFrame
-from hilctl.io.protocol import Codec, DriveFault, DriveState, HeartbeatState
+from hilctl.dbc import ProtocolIdentity, dbc_text
+from hilctl.io.protocol import Codec, DriveFault, DriveState, HeartbeatState, IdentityReason
 
 HEARTBEAT_TICKS = 100
 #: Speed at which the setpoint returns to zero on a watchdog or e-stop (mm/s).
 RAMP_MM_S = 20.0
-_CONSUMED = frozenset({"DriveCommand", "StageCommand", "EmergencyStop", "Sync", "HeartbeatHilctl"})
+_CONSUMED = frozenset(
+    {"DriveCommand", "StageCommand", "EmergencyStop", "Sync", "HeartbeatHilctl", "IdentityRequest"}
+)
 
 
 @dataclass
@@ -64,6 +72,8 @@ class NodeStats:
     #: CLOCK_MONOTONIC (system-wide) when an enabled drive was last disabled (by command or
     #: by a fault).
     disabled_at_monotonic: float | None = None
+    #: ... and the last 64 such times, oldest first (a session's several runs).
+    disables_at_monotonic: deque[float] = field(default_factory=lambda: deque(maxlen=64))
     first_zero_after_fault_tick: int | None = None  # when the ramp reached zero
 
 
@@ -80,6 +90,8 @@ class SimNode:
         seed_depths_mm: tuple[float, ...] = (),
         plant_factory: Callable[[int], EndEffectorPlant] | None = None,
         injector: FaultInjector | None = None,
+        identity: ProtocolIdentity | None = None,
+        boot_id: int = 0,
     ) -> None:
         self.bus = bus
         self.plant = plant
@@ -111,6 +123,10 @@ class SimNode:
         self.latency = LatencyStamps()
         #: ``[faults]``: what this end effector does wrong on purpose (None: nothing).
         self.injector = injector
+        #: Who this end effector says it is: the protocol of its DBC, and this boot's number.
+        self.identity = identity or ProtocolIdentity.of(dbc_text())
+        self.boot_id = boot_id & 0xFF
+        self._send_identity(IdentityReason.BOOT)
 
     # ------------------------------------------------------------------ receive
     def poll(self, timeout_s: float = 0.0) -> int:
@@ -144,7 +160,7 @@ class SimNode:
                 self._late_since_command_s = 0.0
             if not s["Enable"]:
                 if self.enabled:
-                    self.stats.disabled_at_monotonic = time.monotonic()
+                    self._disabled()
                     self.latency.pause()
                 self.enabled = False
                 self.commanded_mm = 0.0
@@ -168,10 +184,29 @@ class SimNode:
             self.stats.heartbeats += 1
             stopped = int(s["State"]) == HeartbeatState.STOPPED
             self._since_heartbeat = None if stopped else 0
+        elif name == "IdentityRequest":
+            self._send_identity(IdentityReason.REQUEST)
         elif name == "Sync" and self.lockstep:
             self.tick()
             return 1
         return 0
+
+    def _disabled(self) -> None:
+        """The enabled drive is disabled now (by command or by a fault): stamped."""
+        now = time.monotonic()
+        self.stats.disabled_at_monotonic = now
+        self.stats.disables_at_monotonic.append(now)
+
+    def _send_identity(self, reason: IdentityReason) -> None:
+        self._send(
+            "EndEffectorIdentity",
+            {
+                "Reason": int(reason),
+                "ProtocolVersion": self.identity.version,
+                "DbcCrc32": self.identity.crc32,
+                "BootId": self.boot_id,
+            },
+        )
 
     def _reset(self) -> None:
         """A fresh needle track: a new plant at depth 0. Latched faults stay latched.
@@ -181,6 +216,7 @@ class SimNode:
         self.stats.resets += 1
         self.plant = self.plant_factory(self.stats.resets)
         self.commanded_mm = 0.0
+        self.latency.new_track()
         self._seed_depths = list(self._all_seed_depths)
         self.seed_tips_mm = []
 
@@ -189,7 +225,7 @@ class SimNode:
         if not self.faults:
             self.stats.first_zero_after_fault_tick = None
         if self.enabled:
-            self.stats.disabled_at_monotonic = time.monotonic()
+            self._disabled()
         self.faults |= fault
         self.enabled = False
         self.plant.stage_enabled = False
@@ -325,13 +361,24 @@ class LatencyStamps:
     The part of it that is this node's own: ``answer_wait``, from the command's arrival at
     this host's socket (the kernel's receive stamp, CLOCK_REALTIME) to its stamp here, the
     time it waited for this node to wake, finish a tick or read the frames before it. The
-    frame's side has none: it is stamped once handed to the stream."""
+    frame's side has none: it is stamped once handed to the stream.
+
+    Memory stays bounded for a night of runs: the whole is kept as histograms of 1 µs bins
+    (:data:`HISTOGRAM_US`; a later answer counts in the last bin, its time in the maximum),
+    and each needle track (:meth:`new_track`) as its own summary, the last
+    :data:`TRACKS_KEPT` of them."""
+
+    HISTOGRAM_US = 100_000
+    TRACKS_KEPT = 4096
 
     def __init__(self) -> None:
         self._sent: dict[int, float] = {}
         self._last_key: int | None = None
-        self.latencies_s: list[float] = []
-        self.answer_waits_s: list[float] = []
+        self._latency = _Histogram(self.HISTOGRAM_US)
+        self._wait = _Histogram(self.HISTOGRAM_US)
+        self._track = _Histogram(self.HISTOGRAM_US)  # this track's latencies
+        self._track_frames = self._track_missed = 0
+        self.tracks: deque[dict[str, float | int]] = deque(maxlen=self.TRACKS_KEPT)
         self.frames = 0
         self.missed = 0
 
@@ -339,10 +386,12 @@ class LatencyStamps:
         key = tick_ms & 0xFFFF
         if self._last_key is not None and self._last_key in self._sent:
             self.missed += 1  # the previous frame got no command before this one
+            self._track_missed += 1
             del self._sent[self._last_key]
         self._sent[key] = time.monotonic()
         self._last_key = key
         self.frames += 1
+        self._track_frames += 1
 
     def pause(self) -> None:
         """The run ended: the last frame is not a missed cycle."""
@@ -354,28 +403,68 @@ class LatencyStamps:
         this host's socket (CLOCK_REALTIME; None where the bus does not say)."""
         t = self._sent.pop(frame_tick, None)
         if t is not None:
-            self.latencies_s.append(time.monotonic() - t)
+            latency = time.monotonic() - t
+            self._latency.add(latency)
+            self._track.add(latency)
             if arrived_s is not None:
                 wait = time.time() - arrived_s
                 if 0.0 <= wait < 1.0:  # a stamp of this clock (not a bus's own counter)
-                    self.answer_waits_s.append(wait)
+                    self._wait.add(wait)
 
-    def summary(self) -> dict[str, float | int]:
-        lat, waits = sorted(self.latencies_s), sorted(self.answer_waits_s)
+    @property
+    def answer_waits(self) -> int:
+        return self._wait.n
 
-        def q(values: list[float], p: float) -> float:
-            return values[min(len(values) - 1, int(p * len(values)))] * 1e6 if values else math.nan
+    def new_track(self) -> None:
+        """A fresh needle track: the last one's summary is kept (if it had frames)."""
+        if self._track_frames:
+            self.tracks.append(
+                {"frames": self._track_frames, "answered": self._track.n,
+                 "missed_cycles": self._track_missed, **self._track.summary("latency")}
+            )  # fmt: skip
+        self._track = _Histogram(self.HISTOGRAM_US)
+        self._track_frames = self._track_missed = 0
 
+    def summary(self) -> dict[str, Any]:
         return {
             "frames": self.frames,
-            "answered": len(lat),
+            "answered": self._latency.n,
             "missed_cycles": self.missed,
-            "latency_us_p50": q(lat, 0.5),
-            "latency_us_p99": q(lat, 0.99),
-            "latency_us_max": lat[-1] * 1e6 if lat else math.nan,
-            "answer_wait_us_p50": q(waits, 0.5),
-            "answer_wait_us_p99": q(waits, 0.99),
-            "answer_wait_us_max": waits[-1] * 1e6 if waits else math.nan,
+            **self._latency.summary("latency"),
+            **self._wait.summary("answer_wait"),
+        }
+
+    def by_track(self) -> list[dict[str, float | int]]:
+        """Each track's summary, the current one's too (it may not be over)."""
+        self.new_track()
+        return list(self.tracks)
+
+
+class _Histogram:
+    """Times in 1 µs bins up to ``bins`` µs, their count and their maximum."""
+
+    def __init__(self, bins: int) -> None:
+        self.counts = np.zeros(bins, dtype=np.int64)
+        self.n = 0
+        self.max_s = 0.0
+
+    def add(self, seconds: float) -> None:
+        self.counts[min(int(seconds * 1e6), len(self.counts) - 1)] += 1
+        self.n += 1
+        self.max_s = max(self.max_s, seconds)
+
+    def quantile_us(self, p: float) -> float:
+        """The bin (µs) of the ``p`` quantile (the same rank a sorted list gives)."""
+        if not self.n:
+            return math.nan
+        rank = min(self.n - 1, int(p * self.n))
+        return float(np.searchsorted(np.cumsum(self.counts), rank, side="right"))
+
+    def summary(self, name: str) -> dict[str, float]:
+        return {
+            f"{name}_us_p50": self.quantile_us(0.5),
+            f"{name}_us_p99": self.quantile_us(0.99),
+            f"{name}_us_max": self.max_s * 1e6 if self.n else math.nan,
         }
 
 

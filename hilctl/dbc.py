@@ -12,6 +12,9 @@ from __future__ import annotations
 import functools
 import importlib.resources
 import math
+import re
+import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import cantools
@@ -57,3 +60,27 @@ def signal_limits(message: str, signal: str) -> tuple[float, float]:
     lo = -math.inf if sig.minimum is None else float(sig.minimum)
     hi = math.inf if sig.maximum is None else float(sig.maximum)
     return lo, hi
+
+
+@dataclass(frozen=True)
+class ProtocolIdentity:
+    """Which protocol a DBC is: the number of its ``VERSION "hilctl N"`` line and the CRC-32
+    (zlib) of its text. Two ends speak the same protocol when both are equal: what the end
+    effector's EndEffectorIdentity frame says of the DBC it was built with."""
+
+    version: int
+    crc32: int
+
+    @classmethod
+    def of(cls, text: str) -> ProtocolIdentity:
+        m = re.search(r'^VERSION\s+"[^"]*?(\d+)"', text, re.MULTILINE)
+        return cls(int(m.group(1)) if m else 0, zlib.crc32(text.encode("utf-8")))
+
+    def __str__(self) -> str:
+        return f"protocol {self.version} (DBC CRC-32 {self.crc32:08x})"
+
+
+@functools.cache
+def shipped_identity() -> ProtocolIdentity:
+    """The protocol of the DBC shipped with this hilctl."""
+    return ProtocolIdentity.of(dbc_text())

@@ -21,6 +21,7 @@ class Events:
     def __init__(self, sink: EventSink | None = None, observer: EventSink | None = None) -> None:
         self.sink = sink
         self.observer = observer
+        self._frames_out_of_order = False
 
     def emit(self, name: str, fields: dict[str, object]) -> None:
         for sink in (self.sink, self.observer):
@@ -30,6 +31,16 @@ class Events:
                 sink(name, fields)
             except Exception:
                 _log.exception("event sink failed on %s", name)
+
+    def frame_fault(self, detail: str) -> None:
+        """An FBG frame out of order (its sequence or its timestamp): said once a burst."""
+        if not self._frames_out_of_order:
+            self.emit("fbg_fault", {"kind": "order", "detail": detail})
+        self._frames_out_of_order = True
+
+    def frame_in_order(self) -> None:
+        """A frame in order again: the burst is over."""
+        self._frames_out_of_order = False
 
     def can_fault(self, kind: str, text: str) -> None:
         """The codec's report of a frame it refused (bad CRC, counter, range...)."""

@@ -43,12 +43,18 @@ def run_figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
         "command_total_variation": m.total_variation if m else math.nan,
         "can_rejected_frames": loop.codec.counters.rejected(),
         "fbg_bad_frames": loop.counters["fbg_bad"],
+        # Frames out of order (repeated, back in sequence, a clock back or leaping ahead),
+        # and frames missing between two: counted, none a reason to stop.
+        "fbg_order_faults": loop.frame_order.faults,
+        "fbg_frames_lost": loop.frame_order.lost,
         "replans": loop.counters["replans"],
         # Cycles whose F* a removal rule zeroed before d_l2 (over F_max, not finite).
         "force_removals": loop.counters["removed"],
         "stiffness_estimate_n_per_mm2": loop.tissue_estimate.stiffness_n_per_mm2,
         "cutting_force_estimate_n": loop.tissue_estimate.cutting_force_n,
         "wall_s": wall_s,
+        # What the end effector said of itself (None: it did not, in this run).
+        "end_effector": loop.status.identity.as_dict() if loop.status.identity else None,
     }
 
 

@@ -37,10 +37,11 @@ import can
 
 from hilctl.config import HilctlConfig
 from hilctl.control.events import Events, EventSink
-from hilctl.control.observer import RunObserver
+from hilctl.control.observer import Observers, RunObserver, failure_reason
 from hilctl.control.pipeline import Pipeline
 from hilctl.control.recorder import Recorder, SeedTally
 from hilctl.control.status import EndEffectorStatus
+from hilctl.core.frame_order import FrameOrder
 from hilctl.core.frames import WavelengthFrame
 from hilctl.core.identify import TissueEstimate
 from hilctl.core.pid import ForceController
@@ -108,6 +109,7 @@ class ControlLoop:
         self.recorder = Recorder(cycles)
         self.seeds = SeedTally(list(cfg.seeds.depths_mm), cfg.seeds.lateral_mm)
         self.status = EndEffectorStatus()
+        self.frame_order = FrameOrder()  # the FBG frames' sequence and timestamps
         self.pipeline: Pipeline | None = None  # made in configure
         self.ticks = 0
         self.counters = {"fbg_frames": 0, "fbg_bad": 0, "replans": 0, "removed": 0}
@@ -218,6 +220,10 @@ class ControlLoop:
         except Exception as err:
             self.internal_error("supervisor", err)
 
+    def ask_identity(self) -> None:
+        """An IdentityRequest: the end effector's answer is in the run's trace and status."""
+        self._send("IdentityRequest", {})
+
     def send_sync(self, tick: int) -> None:
         """Lockstep: the Sync that advances the end effector one tick."""
         self._send("Sync", {"Tick": tick & 0xFFFFFFFF})
@@ -242,6 +248,10 @@ class ControlLoop:
         assert pipe is not None  # ACTIVE: configured
         self._last_frame_tick = self.ticks
         self.counters["fbg_frames"] += 1
+        if out_of_order := self.frame_order.check(frame.sequence, frame.timestamp_ns):
+            self.events.frame_fault(out_of_order)  # counted, said once a burst; still used
+        elif self.frame_order.faults:
+            self.events.frame_in_order()
         why, tip = pipe.measure(frame.wavelengths_nm, st.depth_mm, st.force_n)
         self.counters["fbg_bad"] += bool(why)
         self._bad_frames_in_row = self._bad_frames_in_row + 1 if why else 0
@@ -330,13 +340,18 @@ class ControlLoop:
 
     def _observe_event(self, name: str, fields: Mapping[str, object]) -> None:
         if self.observer is not None:
-            self.observer.on_event(self.ticks / self._tick_hz, name, fields)
+            try:
+                self.observer.on_event(self.ticks / self._tick_hz, name, fields)
+            except Exception as err:
+                self._observer_failed("event", err)
 
     def _observer_failed(self, what: str, err: Exception) -> None:
-        """An observer raised: it is dropped for the rest of the run, which goes on, and
-        the log says so."""
-        self.observer = None
-        self.events.internal_error(f"observer ({what})", f"{type(err).__name__}: {err}", err)
+        """An observer raised (its recording cannot go on): a safe stop with the reason. A
+        fan-out (:class:`~hilctl.control.observer.Observers`) has dropped the one that
+        raised and keeps the others, which record the stop; a single observer is dropped."""
+        if not isinstance(self.observer, Observers):
+            self.observer = None
+        self._stop_or_note(failure_reason(err, what), stop_in=_BEFORE_DONE)
 
     def _guard(self, reason: str) -> None:
         self._stop_or_note(reason, stop_in=(LoopState.ACTIVE,))

@@ -14,12 +14,16 @@ from typing import Any
 
 import can
 
+from hilctl.io import can_errors
 from hilctl.io.drive_link import SOURCE_HILCTL
+from hilctl.io.identity import EndEffectorIdentity
 from hilctl.io.protocol import Codec, DriveFault, DriveState
 
 #: The messages the loop acts on; every other frame on the bus (its own, looped back by
 #: udp_multicast, and Sync) is dropped before it is decoded.
-CONSUMED = frozenset({"DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop"})
+CONSUMED = frozenset(
+    {"DriveStatus", "StageStatus", "HeartbeatFwsim", "EmergencyStop", "EndEffectorIdentity"}
+)
 
 
 #: DriveStatus.State's values (the codec refuses one its DBC value table does not list).
@@ -35,6 +39,9 @@ class EndEffectorStatus:
     drive_count: int = 0  # DriveStatus frames accepted
     stage_count: int = 0  # StageStatus frames accepted
     drive_seen_tick: int = 0  # the tick of the last DriveStatus
+    #: What the end effector last said of itself (EndEffectorIdentity): its protocol and
+    #: this boot's number (None until it has said).
+    identity: EndEffectorIdentity | None = None
 
     def receive(
         self,
@@ -44,12 +51,12 @@ class EndEffectorStatus:
         trace: Callable[[can.Message], None] | None = None,
     ) -> str:
         """One frame off the bus at ``tick``; returns a reason to stop ("" if none). An error
-        frame is counted and is a reason; a frame the loop does not act on (its own, looped
-        back by udp_multicast) is dropped before it is decoded (and traced); an invalid one is
-        counted by the codec and not used."""
+        frame (bus-off, error passive, any class) is counted and is a reason, named; a frame
+        the loop does not act on (its own, looped back by udp_multicast) is dropped before it
+        is decoded (and traced); an invalid one is counted by the codec and not used."""
         if frame.is_error_frame:
             codec.receive(frame)  # counted
-            return "bus error frame"
+            return f"bus error frame ({can_errors.describe(frame)})"
         name = codec.name_of(frame.arbitration_id)
         if name and name not in CONSUMED:
             return ""
@@ -71,6 +78,12 @@ class EndEffectorStatus:
             self.depth_mm = float(signals["DepthMm"])
         elif name == "EmergencyStop" and int(signals["Source"]) != SOURCE_HILCTL:
             return "emergency stop from the end effector"
+        elif name == "EndEffectorIdentity":
+            said = EndEffectorIdentity.of(signals)
+            rebooted = said.rebooted_since(self.identity)
+            self.identity = said
+            if rebooted:
+                return f"the end effector rebooted (boot {said.boot_id})"
         return ""
 
     def drive_fault(self) -> str:

@@ -32,7 +32,7 @@ from hilctl.experiments.simulate import nominal_plan
 from hilctl.io.bus import make_bus
 from hilctl.io.demodulators import make_demodulator
 from hilctl.io.protocol import Codec, DriveFault
-from hilctl.service.control_socket import request
+from hilctl.service.control_socket import request, submit
 from hilctl.service.run_view import RunView
 
 #: Every fault of the suite: the [faults] kinds, and the ones done from outside.
@@ -220,7 +220,7 @@ def run_controller_kill(work_dir: str | Path, observe_s: float = 1.5) -> dict[st
                 text=True,
             )
             _wait(lambda: _status(request, sock).get("state") == "idle", 60.0, "daemon idle")
-            reply = request(sock, {"cmd": "submit", "session": str(session)})
+            reply = submit(sock, session)
             if not reply.get("ok"):
                 raise RuntimeError(f"submit refused: {reply}")
 

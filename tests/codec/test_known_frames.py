@@ -28,6 +28,11 @@ KNOWN = [
      "BC 20 00 00 00 00 00 00", "67 25 00 00 00 00 00 00"),
     ("HeartbeatFwsim", {"State": 1},
      "37 10 00 00 00 00 00 00", "EC 15 00 00 00 00 00 00"),
+    ("EndEffectorIdentity", {"Reason": 1, "ProtocolVersion": 1, "DbcCrc32": 0xDEADBEEF,
+                             "BootId": 42},
+     "68 10 01 EF BE AD DE 2A", "B3 15 01 EF BE AD DE 2A"),  # the CRC-32 little-endian
+    ("IdentityRequest", {},
+     "B8 00 00 00 00 00 00 00", "63 05 00 00 00 00 00 00"),
 ]  # fmt: skip
 
 

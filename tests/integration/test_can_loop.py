@@ -47,6 +47,13 @@ SAMPLES = {
     "StageStatus": {"State": 1, "DepthMm": 42.12345, "SpeedMmS": 5.0},
     "HeartbeatHilctl": {"State": 1},
     "HeartbeatFwsim": {"State": 2},
+    "EndEffectorIdentity": {
+        "Reason": 1,
+        "ProtocolVersion": 3,
+        "DbcCrc32": 0xDEADBEEF,
+        "BootId": 200,
+    },
+    "IdentityRequest": {},
 }
 
 

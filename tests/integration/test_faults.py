@@ -31,7 +31,8 @@ EXPECTED = {
     # Through the Hyperion path a peak 3 nm off is assigned to no grating: NaN there.
     "fbg_nan": r"non-finite wavelength",
     "fbg_out_of_band": r"non-finite wavelength|out of band",
-    "error_frame": r"bus error frame",
+    "error_frame": r"bus error frame \(bus-off\)",
+    "error_passive": r"bus error frame \(error passive\)",
     "sigkill": r"no drive status|no FBG frame|demodulator: .*closed",  # whichever is first
 }
 #: The loop's silence timeouts are 20 ms (drive status) and, in real time, 20 ms (FBG:
@@ -40,7 +41,8 @@ BOUND_MS = {k: 80.0 for k in EXPECTED}
 
 
 def test_the_suite_covers_every_fault_kind() -> None:
-    assert set(SUITE) == {*EXPECTED, "temperature_step"}
+    # The three that are no reason to stop: tested below and in test_process.py.
+    assert set(SUITE) == {*EXPECTED, "temperature_step", "fbg_sequence_wrap", "fbg_clock_back"}
 
 
 @pytest.mark.parametrize("kind", sorted(EXPECTED))

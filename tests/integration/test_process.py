@@ -201,3 +201,21 @@ def test_firmware_sim_that_cannot_start_is_one_line_for_simulate(
         assert main(["simulate", str(udp_config), "--controller", "pid"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("hilctl: error: firmware_sim exited") and err.count("\n") == 1
+
+
+@pytest.mark.parametrize(
+    ("kind", "order_faults"),
+    [("fbg_sequence_wrap", 0), ("fbg_clock_back", 1)],
+)
+def test_the_demodulator_s_sequence_wrap_is_no_fault_its_clock_going_back_is_one(
+    udp_config: Path, kind: str, order_faults: int
+) -> None:
+    """The serial frame's u32 sequence wraps in 50 days of 1 kHz frames: a run across it goes
+    on with nothing counted. A timestamp that goes back (the demodulator's clock set back)
+    is one counted fault, said once, and the run goes on with the frames."""
+    cfg = with_overrides(load_config(udp_config), faults={"kind": kind, "at_depth_mm": 1.0})
+    out = simulate(cfg, "pid", seed=2)
+    assert out["state"] == "done", out
+    assert out["fbg_order_faults"] == order_faults
+    assert out["fbg_frames_lost"] == 0
+    assert out["firmware_sim"]["faults_injected"]["injected_at_monotonic"] is not None

@@ -81,7 +81,7 @@ def test_an_error_frame_and_an_end_effector_estop_are_reasons_to_stop(
 ) -> None:
     st = EndEffectorStatus()
     error = can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8))
-    assert st.receive(error, hilctl_codec, tick=1) == "bus error frame"
+    assert st.receive(error, hilctl_codec, tick=1) == "bus error frame (bus-off)"
     assert hilctl_codec.counters.error_frames == 1
     ours = _from_end_effector("EmergencyStop", {"Source": SOURCE_HILCTL, "Reason": 2})
     assert st.receive(ours, hilctl_codec, tick=2) == ""  # our own e-stop, echoed

@@ -8,6 +8,7 @@ import subprocess
 import time
 
 import can
+import pytest
 
 from hilctl.config import CanConfig, HilctlConfig
 from hilctl.control.controllers import make_controller
@@ -67,17 +68,33 @@ def _active_loop(bus: can.BusABC) -> ControlLoop:
     return loop
 
 
-def test_error_frame_on_vcan0_stops_the_loop_safely() -> None:
+@pytest.mark.parametrize(
+    ("error", "reason"),
+    [
+        (can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8)), "bus-off"),
+        (
+            can.Message(
+                arbitration_id=0x04, is_error_frame=True, data=bytes([0, 0x30, 0, 0, 0, 0, 0, 0])
+            ),
+            "error passive",
+        ),
+    ],
+    ids=["bus-off", "error-passive"],
+)
+def test_error_frame_on_vcan0_stops_the_loop_safely(error: can.Message, reason: str) -> None:
+    """An error frame as SocketCAN delivers it (python-can's socketcan bus asks for every
+    error class): bus-off, or the controller gone error passive, names itself in the stop."""
     ctl, other = make_bus(VCAN), make_bus(VCAN)
     try:
         loop = _active_loop(ctl)
-        other.send(can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8)))  # bus-off
+        other.send(error)
         deadline = time.monotonic() + 5
         while loop.state == LoopState.ACTIVE and time.monotonic() < deadline:
             msg = ctl.recv(0.2)
             if msg is not None:
                 loop.handle_frame(msg)
-        assert loop.state == LoopState.SAFE_STOP and loop.stop_reason == "bus error frame"
+        assert loop.state == LoopState.SAFE_STOP
+        assert loop.stop_reason == f"bus error frame ({reason})"
         assert loop.codec.counters.error_frames == 1
     finally:
         ctl.shutdown()

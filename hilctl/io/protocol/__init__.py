@@ -10,7 +10,13 @@ message's precompiled frame path, and the codec that encodes and supervises fram
 
 from hilctl.io.protocol.codec import Codec, RxCounters
 from hilctl.io.protocol.e2e import DATA_IDS, profile2_crc
-from hilctl.io.protocol.states import DriveFault, DriveState, EstopReason, HeartbeatState
+from hilctl.io.protocol.states import (
+    DriveFault,
+    DriveState,
+    EstopReason,
+    HeartbeatState,
+    IdentityReason,
+)
 
 __all__ = [
     "DATA_IDS",
@@ -19,6 +25,7 @@ __all__ = [
     "DriveState",
     "EstopReason",
     "HeartbeatState",
+    "IdentityReason",
     "RxCounters",
     "profile2_crc",
 ]

@@ -3,8 +3,9 @@ supervision.
 
 Receiving is :meth:`Codec.receive`: an unknown ID, a short payload, a wrong CRC, a value out
 of the DBC's range, a value its value table does not list (a drive state this code does not
-know), a repeated counter or a counter that jumps too far is *counted* (by kind, in
-``counters``) and returns None: such a frame never reaches a control input, and every frame
+know), a repeated counter or a counter that jumps too far (save in the end effector's
+identity: :data:`UNSUPERVISED_COUNTER`) is *counted* (by kind, in ``counters``) and returns
+None: such a frame never reaches a control input, and every frame
 that passes is one the code can use. The first bad frame of a burst is reported through
 ``on_fault`` once; the burst ends at the next good frame.
 """
@@ -22,6 +23,11 @@ from cantools.database.can import Database, Message
 from hilctl.dbc import load_database
 from hilctl.io.protocol.e2e import MAX_COUNTER_DELTA
 from hilctl.io.protocol.frames import MessageSpec, compile_frame, message_spec
+
+#: Messages whose alive counter is not supervised (their CRC is): the end effector's
+#: identity is sent at its boot, when every counter starts again, and is the frame that says
+#: it rebooted; supervised, the one frame that tells of a reboot would be refused as stale.
+UNSUPERVISED_COUNTER = frozenset({"EndEffectorIdentity"})
 
 
 @dataclass
@@ -144,7 +150,7 @@ class Codec:
         counter = signals["Counter"]
         last = self._rx_counter.get(name)
         self._rx_counter[name] = counter
-        if last is not None:
+        if last is not None and name not in UNSUPERVISED_COUNTER:
             delta = (counter - last) & 0xF
             if delta == 0 or delta > MAX_COUNTER_DELTA:
                 kind = "repeated" if delta == 0 else "stale"

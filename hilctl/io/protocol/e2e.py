@@ -15,6 +15,7 @@ from __future__ import annotations
 DATA_IDS: dict[str, int] = {
     "EmergencyStop": 0x11, "Sync": 0x22, "DriveCommand": 0x33, "DriveStatus": 0x44,
     "StageCommand": 0x55, "StageStatus": 0x66, "HeartbeatHilctl": 0x77, "HeartbeatFwsim": 0x88,
+    "EndEffectorIdentity": 0x99, "IdentityRequest": 0xAA,
 }  # fmt: skip
 #: A counter may advance by at most this much (frames lost in between are tolerated).
 MAX_COUNTER_DELTA = 3

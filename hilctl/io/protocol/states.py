@@ -42,3 +42,10 @@ class HeartbeatState(enum.IntEnum):
     IDLE = 1
     RUNNING = 2
     STOPPED = 3
+
+
+class IdentityReason(enum.IntEnum):
+    """EndEffectorIdentity.Reason: why it was sent."""
+
+    BOOT = 0
+    REQUEST = 1
