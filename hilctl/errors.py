@@ -46,3 +46,14 @@ class SessionInterrupted(HilctlError):
 
 class DeviceLostError(HilctlError):
     """A device vanished (port closed, peer gone, end of a recording). Reconnect explicitly."""
+
+
+class DiskFullError(HilctlError):
+    """Too little free space where a run writes: refused before it starts, or stopped
+    safely while it runs (``[output] min_free_mb``). The CLI exits 1 on it: nothing is wrong
+    with what was asked."""
+
+
+class RunFailed(HilctlError):
+    """The command ran and a run of it ended on a fault (its files say why). The CLI exits
+    1 on it, not 2: nothing was wrong with what was asked."""

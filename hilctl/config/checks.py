@@ -78,6 +78,8 @@ def cross_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
         out.append(("fbg.calibration_per_mm", f"needs shape {n_gr} × 2 × {n_fib}"))
     if cfg.demodulator.kind == "replay" and not cfg.demodulator.replay_path:
         out.append(("demodulator.replay_path", 'is needed when kind = "replay"'))
+    if cfg.output.reserve_mb >= cfg.output.min_free_mb:
+        out.append(("output.reserve_mb", "must be below output.min_free_mb"))
     if cfg.rl_apid.sigma_min > cfg.rl_apid.sigma_max:
         out.append(("rl_apid.sigma_min", "must not exceed sigma_max"))
     if any(b <= a for a, b in zip(cfg.seeds.depths_mm, cfg.seeds.depths_mm[1:], strict=False)):

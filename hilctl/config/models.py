@@ -254,10 +254,22 @@ class LoopConfig(_Section):
     depth_margin_mm: float = Field(1.0, ge=0)
 
 
+class OutputConfig(_Section):
+    """[output]: the disk a run's files need (hilctl.experiments.session.record). A run
+    starts only with ``min_free_mb`` free where it writes, and stops safely when the free
+    space falls under it; each session holds ``reserve_mb`` back (a file in its directory),
+    given up at such a stop so that the run's last files (meta.json, cycles.csv, the end of
+    run.mcap) fit."""
+
+    min_free_mb: float = Field(64.0, gt=0)
+    reserve_mb: float = Field(8.0, ge=0)
+
+
 class DaemonConfig(_Section):
     """[daemon]: the service (hilctl/service/daemon.py)."""
 
     socket_path: str = "/run/hilctl/hilctl.sock"  # session requests; mode 0660
+    socket_group: str = ""  # the operators' group of the socket (a name or gid; "": ours)
     out_dir: str = "/var/lib/hilctl/runs"  # where sessions submitted without --out go
     demodulator_retry_ms: float = Field(500.0, gt=0)  # reconnect period while it is away
     realtime_priority: int = Field(50, ge=0, le=99)  # SCHED_FIFO priority, 0: do not ask
@@ -317,6 +329,7 @@ class HilctlConfig(_Section):
     loop: LoopConfig = LoopConfig()
     identify: IdentifyConfig = IdentifyConfig()
     live: LiveConfig = LiveConfig()
+    output: OutputConfig = OutputConfig()
     daemon: DaemonConfig = DaemonConfig()
     # The simulator's sections (SIMULATOR_SECTIONS), as written: firmware_sim validates them.
     plant: dict[str, Any] = Field(default_factory=dict)

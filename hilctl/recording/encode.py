@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -27,10 +28,13 @@ from hilctl.io.protocol import Codec
 from hilctl.recording import topics
 from hilctl.recording.live import Live
 from hilctl.recording.process import RunStart
-from hilctl.recording.rings import CYCLES, FBG, RX, TX, Cursor, Rings
+from hilctl.recording.rings import CYCLES, FBG, MARKS, RX, TX, Cursor, Rings
 
 #: The longest a written message waits in the MCAP writer's open chunk (s).
 FLUSH_S = 0.5
+#: The most cycles (and their frames) one step of a drain writes: a few hundred kB of
+#: messages, well within what :func:`room_left` keeps free.
+DRAIN_CYCLES = 500
 
 
 @dataclass
@@ -108,12 +112,15 @@ def _logger(run: RunFile, topic: str) -> Callable[[bytes, int, None], None]:
     return log
 
 
-def drain(run: RunFile, view: Live | None) -> None:
-    """Everything published since the last call, each column in order. (orjson writes a
-    NaN as null, which is what the topics' JSON says of a value the run does not have.)"""
+def drain(run: RunFile, view: Live | None) -> bool:
+    """What was published since the last call, each column in order, at most
+    :data:`DRAIN_CYCLES` cycles of it (so that the free space can be looked at between two
+    steps: :func:`room_left`); whether more is left. (orjson writes a NaN as null, which
+    is what the topics' JSON says of a value the run does not have.)"""
     rings, done = run.rings, run.done
     t0_ns, dumps = run.start.t0_ns, orjson.dumps
-    n = rings.count(CYCLES)
+    published = rings.count(CYCLES)
+    n = min(published, done.cycles + DRAIN_CYCLES)
     log = _logger(run, topics.CYCLE)
     for row in rings.cycles[done.cycles : n].tolist():
         t_s = row[0]
@@ -133,7 +140,8 @@ def drain(run: RunFile, view: Live | None) -> None:
         run.last_t_s = float(rings.cycles[n - 1, 0])
     done.cycles = n
 
-    can, block = rings.read(done)
+    marks_before = done.marks
+    can, block = rings.read(done, DRAIN_CYCLES)
     log = _logger(run, topics.CAN_FRAMES)
     # The payloads as 8 bytes each (numpy's S8 drops trailing zero bytes: read as bytes they
     # are padded again) and as the little-endian word the DBC's layout unpacks.
@@ -173,6 +181,7 @@ def drain(run: RunFile, view: Live | None) -> None:
     if now - run.flushed_at >= FLUSH_S:
         run.writer.flush()
         run.flushed_at = now
+    return n < published or rings.count(MARKS) > marks_before + DRAIN_CYCLES
 
 
 def _decoder(run: RunFile, frame_id: int) -> tuple[str, int, int, Any]:
@@ -229,18 +238,45 @@ def _shape(run: RunFile, t_s: float) -> Any:
     return topics.scene_update(points, run.start.t0_ns + int(t_s * 1e9))
 
 
-def finish(run: RunFile, view: Live | None) -> None:
-    if len(run.path_depth) > run.path_logged:  # the path's last points, at the last cycle
-        _log_path(run, view, run.last_t_s)
-    t_s = run.last_t_s  # the recorder's own notes, at the run's end
-    for column, name in ((TX, "can tx"), (RX, "can rx"), (FBG, "fbg")):
-        refused = run.rings.refused(column)
-        if refused:
-            full = {"t_s": t_s, "event": "recording_full", "column": name, "refused": refused}
-            log_message(run, view, topics.EVENTS, t_s, orjson.dumps(full))
-    if malformed := run.rings.malformed():
-        said = {"t_s": t_s, "event": "fbg_frames_without_wavelengths", "count": malformed}
-        log_message(run, view, topics.EVENTS, t_s, orjson.dumps(said))
-    run.writer.close()
-    run.rings.close()
-    Path(run.start.path).touch()  # its mtime: when it was complete
+def finish(run: RunFile, view: Live | None) -> tuple[bool, str]:
+    """The file's last messages (the path's last points, the recorder's own notes) and its
+    close (the summary and footer written): (whole, and why not)."""
+    note = ""
+    try:
+        if len(run.path_depth) > run.path_logged:  # the path's last points, at the last cycle
+            _log_path(run, view, run.last_t_s)
+        t_s = run.last_t_s  # the recorder's own notes, at the run's end
+        for column, name in ((TX, "can tx"), (RX, "can rx"), (FBG, "fbg")):
+            refused = run.rings.refused(column)
+            if refused:
+                full = {"t_s": t_s, "event": "recording_full", "column": name, "refused": refused}
+                log_message(run, view, topics.EVENTS, t_s, orjson.dumps(full))
+        if malformed := run.rings.malformed():
+            said = {"t_s": t_s, "event": "fbg_frames_without_wavelengths", "count": malformed}
+            log_message(run, view, topics.EVENTS, t_s, orjson.dumps(said))
+        run.writer.close()
+        Path(run.start.path).touch()  # its mtime: when it was complete
+    except Exception as err:  # a write that failed: the file has no summary
+        note = f"the file could not be closed whole: {err}"
+    finally:
+        run.rings.close()
+    return not note, note
+
+
+def room_left(run: RunFile) -> str:
+    """Why the file must be closed now for lack of room ("" while there is room): the
+    free space where it is below ``stop_below_bytes``."""
+    if run.start.stop_below_bytes <= 0:
+        return ""
+    where = Path(run.start.path).parent
+    try:
+        st = os.statvfs(where)
+    except OSError:
+        return ""
+    free = st.f_bavail * st.f_frsize
+    if free >= run.start.stop_below_bytes:
+        return ""
+    return (
+        f"disk full: {free / 1e6:.1f} MB free in {where}; the recording was closed at "
+        f"{run.last_t_s:.2f} s of the run"
+    )

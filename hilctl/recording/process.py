@@ -17,6 +17,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
@@ -41,6 +42,10 @@ class RunStart:
     t0_ns: int  # wall-clock time of the run's t = 0 (the messages' log times)
     attachments: dict[str, tuple[str, bytes]]  # name → (media type, data)
     metadata: dict[str, dict[str, str]]
+    #: The file is closed, whole, before the free space where it is falls under this: a
+    #: write that fails leaves an MCAP file without its summary (the seeking reader refuses
+    #: it), and no later close can mend that.
+    stop_below_bytes: int = 0
 
 
 class RecorderProcess:
@@ -66,6 +71,12 @@ class RecorderProcess:
         self.conn = Connection(ours.detach())
         self.live_port: int | None = None
         self.error = ""
+        #: What the process said of each run: why it stopped writing its file, and whether
+        #: it closed it whole (and a note if not).
+        self.failed: dict[str, str] = {}
+        self.closed: dict[str, tuple[bool, str]] = {}
+        self._synced = 0
+        self._gone = False  # the connection has reached its end
         if live:
             reply = self._reply(START_TIMEOUT_S)
             if reply is not None and reply[0] == "live":
@@ -80,18 +91,50 @@ class RecorderProcess:
         self.close()
 
     def _reply(self, timeout_s: float) -> tuple[Any, ...] | None:
+        """The next message from the process within ``timeout_s`` (None, and ``error``
+        set, if none came); a note of a run's file is filed on the way."""
         try:
             if self.conn.poll(timeout_s):
                 reply: tuple[Any, ...] = self.conn.recv()
+                if reply[0] == "failed":
+                    self.failed[reply[1]] = str(reply[2])
+                elif reply[0] == "closed":
+                    self.closed[reply[1]] = (bool(reply[2]), str(reply[3]))
+                elif reply[0] == "synced":
+                    self._synced += 1
                 return reply
         except (EOFError, OSError):
-            pass
+            self._gone = True  # the other end has closed: nothing more will come
         self.error = (
             f"the recorder process did not answer within {timeout_s:g} s"
             if self.alive
             else "the recorder process is gone"
         )
         return None
+
+    def failure(self, run: str) -> str:
+        """Why the process stopped writing ``run``'s file ("" if it has not), reading what
+        it has said without waiting; a process that is gone says so."""
+        while not self._gone and self._poll_now():
+            self._reply(0.0)
+        if run in self.failed:
+            return self.failed[run]
+        return "" if self.alive else "the recorder process is gone"
+
+    def _poll_now(self) -> bool:
+        try:
+            return not self.conn.closed and self.conn.poll(0.0)
+        except (EOFError, OSError):
+            return False
+
+    def wait_closed(self, run: str, timeout_s: float) -> tuple[bool, str]:
+        """Wait until the process says it has closed ``run``'s file: (whole, note)."""
+        deadline = time.monotonic() + timeout_s
+        while run not in self.closed:
+            left = deadline - time.monotonic()
+            if self._gone or left <= 0 or self._reply(left) is None:
+                return False, self.failed.get(run) or self.error
+        return self.closed.pop(run)
 
     @property
     def alive(self) -> bool:
@@ -111,8 +154,13 @@ class RecorderProcess:
         ended has its file finished); False if it is gone or did not answer in time."""
         if not self.send(("sync",)):
             return False
-        reply = self._reply(timeout_s)
-        return reply is not None and reply[0] == "synced"
+        wanted = self._synced + 1
+        deadline = time.monotonic() + timeout_s
+        while self._synced < wanted:
+            left = deadline - time.monotonic()
+            if self._gone or left <= 0 or self._reply(left) is None:
+                return False
+        return True
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Let it finish every open file, then end it. Idempotent."""

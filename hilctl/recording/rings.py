@@ -328,11 +328,14 @@ class Rings:
         return np.full(size, np.nan).tobytes()
 
     # ------------------------------------------------------------------ the reader's side
-    def read(self, cursor: Cursor) -> tuple[np.ndarray, np.ndarray]:
+    def read(self, cursor: Cursor, most: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """The CAN and FBG records published since ``cursor`` (which moves on), each at its
         cycle's time: CAN (:data:`CAN_DTYPE`) in order, what hilctl sent in a cycle before
-        what it received; FBG as ``(t, seq, stamp, wl)``."""
+        what it received; FBG as ``(t, seq, stamp, wl)``. ``most`` > 0: the records of at
+        most that many marks (cycles)."""
         m = self.count(MARKS)
+        if most > 0:
+            m = min(m, cursor.marks + most)
         marks = np.array(self.marks[cursor.marks : m])
         cursor.marks = m
         t = marks[:, 0]

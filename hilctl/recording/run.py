@@ -1,6 +1,8 @@
 """The run's side of a recording: a :class:`~hilctl.control.observer.RunObserver` that puts
 what the loop hands it into the run's shared columns (:mod:`.rings`) and tells the recorder
-process (:mod:`.process`) of each batch.
+process (:mod:`.process`) of each batch. A recorder that is gone, or that stopped writing
+the file (a full disk), raises :class:`RecordingLost` at the next batch: the loop stops the
+run safely. The file is complete only once the recorder has closed it and said so.
 
 It does as little as it can inside the cycle: a row is copied into the shared file, a CAN
 frame's ID, payload and length are taken (no frame object held), an FBG frame is kept for
@@ -24,6 +26,7 @@ from hilctl.control.recorder import COLUMNS
 from hilctl.core.frames import WavelengthFrame
 from hilctl.core.planner import Plan
 from hilctl.dbc import dbc_text
+from hilctl.errors import DiskFullError, HilctlError
 from hilctl.recording.process import RecorderProcess, RunStart
 from hilctl.recording.rings import Rings, Sizes, TakenFrames
 
@@ -38,6 +41,16 @@ BATCH_S = 0.02
 #: well inside the recorder's chunk (``writer.FLUSH_S``), which bounds what a crash loses
 #: anyway. A live view keeps the 20 ms batches: its viewer sees a batch's cycles at once.
 LOCKSTEP_BATCH_CYCLES = 512
+#: How long a run's end waits for the recorder to finish its file (s): a lockstep run goes
+#: faster than the recorder writes, so it has the run's tail left to write.
+CLOSE_TIMEOUT_S = 120.0
+#: The recorder closes a file whole before the free space under it falls below this share
+#: of ``[output] min_free_mb`` (and never below 1 MiB: a chunk and the summary).
+STOP_BELOW_SHARE, STOP_BELOW_MIN_BYTES = 0.5, 1 << 20
+
+
+class RecordingLost(HilctlError):
+    """The recording cannot go on: the recorder is gone, or stopped writing the file."""
 
 
 def run_cycles(cfg: HilctlConfig) -> int:
@@ -64,6 +77,7 @@ class Recording:
         self._batch_started = time.monotonic()
         self._t_s = 0.0  # the run time of the newest thing seen
         self._closed = False
+        self.dropped_events = 0  # events the recorder was too far behind to take
         self.note = ""  # why the recording is not whole ("" if it is)
 
     @classmethod
@@ -84,10 +98,11 @@ class Recording:
         sizes = Sizes(cycles, len(COLUMNS), cycles * 4, cycles * 2, fibres * gratings)
         rings = Rings(sizes)
         path = run_dir / "run.mcap"
+        stop_below = max(STOP_BELOW_MIN_BYTES, int(cfg.output.min_free_mb * 1e6 * STOP_BELOW_SHARE))
         start = RunStart(
             run_dir.name, str(path), rings.path, sizes, (fibres, gratings),
             cfg.geometry.guide_to_tissue_mm, time.time_ns(), _attachments(cfg, plan),
-            {"hilctl": metadata},
+            {"hilctl": metadata}, stop_below,
         )  # fmt: skip
         out = cls(process, rings, run_dir.name, path, lockstep)
         if not process.send(("start", start)):
@@ -116,7 +131,10 @@ class Recording:
         self._t_s = t_s
         if name == "internal_error":  # the traceback is the log's
             fields = {k: v for k, v in fields.items() if k != "traceback"}
-        self.process.send(("event", self.run, t_s, name, dict(fields)))
+        if not self.process.send(("event", self.run, t_s, name, dict(fields))):
+            if not self.process.alive:
+                raise RecordingLost("the recorder process is gone")
+            self.dropped_events += 1  # a recorder that does not read: it may catch up
 
     # ------------------------------------------------------------------ batches
     def _publish(self, n: int, t_end: float | None = None) -> None:
@@ -124,6 +142,7 @@ class Recording:
         mark for the frames after the last row, at that time)."""
         marks, k = self._marks, len(self._marks) // 3 - (t_end is not None)
         n = min(n, len(self.rings.cycles))  # beyond: rows the columns have no room for
+        failed: Exception | None = RecordingLost(self.note) if self.note else None
         if not self.note:
             try:
                 times = self.rings.cycles[max(n - k, 0) : n, 0]
@@ -132,6 +151,11 @@ class Recording:
                 self.rings.add_cycles(times, marks, self.sent, self.received, self._frames, n)
             except Exception as err:  # the recording stops, and says so
                 self.note = f"the recording stopped at cycle {n}: {type(err).__name__}: {err}"
+                failed = err
+            why = self.process.failure(self.run)
+            if why and not self.note:
+                self.note = why
+                failed = DiskFullError(why) if why.startswith("disk full") else RecordingLost(why)
         self.sent.clear()
         self.received.clear()
         self._frames.clear()
@@ -143,6 +167,8 @@ class Recording:
             rate = k / max(now - self._batch_started, 1e-6)
             self._flush_at = n + max(1, min(BATCH_CYCLES, int(rate * BATCH_S)))
         self._batch_started = now
+        if failed is not None:
+            raise failed
 
     # ------------------------------------------------------------------ end
     def close(self) -> dict[str, Any]:
@@ -152,16 +178,26 @@ class Recording:
         if not self._closed:
             self._closed = True
             self._marks += (len(self.sent.ids), len(self.received.ids), len(self._frames))
-            self._publish(self._n, t_end=self._t_s)
-            sent = self.process.send(("end", self.run))
-            if not sent and not self.note:
+            try:
+                self._publish(self._n, t_end=self._t_s)
+            except Exception as err:  # the note says it; the file is closed all the same
+                self.note = self.note or f"{type(err).__name__}: {err}"
+            if self.process.send(("end", self.run)):
+                whole, said = self.process.wait_closed(self.run, CLOSE_TIMEOUT_S)
+                if not whole and not self.note:
+                    self.note = said or "the recorder did not finish the file"
+            elif not self.note:
                 self.note = self.process.error
             if not self.process.alive and not self.note:
                 self.note = "the recorder process ended before it had finished this run's file"
             self.rings.close()
             if not self.process.alive:
                 self.rings.unlink()  # else the recorder removes it once it has it mapped
-        return {"file": self.path.name, "complete": not self.note, "note": self.note}
+        out: dict[str, Any] = {"file": self.path.name, "complete": not self.note}
+        out["note"] = self.note
+        if self.dropped_events:
+            out["dropped_events"] = self.dropped_events
+        return out
 
 
 def _attachments(cfg: HilctlConfig, plan: Plan) -> dict[str, tuple[str, bytes]]:

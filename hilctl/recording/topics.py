@@ -68,17 +68,20 @@ SHAPE_FRAME = "needle"
 
 _NUMBER = {"type": "number"}
 
-#: The events (``/hilctl/events``): the loop's (hilctl.control.loop, .events, .realtime)
-#: and the recorder's own two notes at a file's end.
+#: The events (``/hilctl/events``): the loop's (hilctl.control.loop, .events, .realtime),
+#: the recorder's own two notes at a file's end, and the daemon's record of who asked for
+#: the run and who stopped it (the control socket's peer credentials).
 EVENT_NAMES = (
     "activated",
     "done",
     "safe_stop",
     "overrun",
     "can_fault",
+    "fbg_fault",
     "internal_error",
     "recording_full",
     "fbg_frames_without_wavelengths",
+    "operator_request",
 )
 #: Every field an event carries besides ``t_s`` and ``event``, with its one JSON type (as
 #: Lichtblick's schema reader wants: one type per field, whichever event carries it).
@@ -90,13 +93,16 @@ EVENT_FIELDS: dict[str, str] = {
     "new_overruns": "integer",
     "new_late_frames": "integer",
     "longest_ms": "number",  # overrun: the longest lateness of a wake-up so far
-    "kind": "string",  # can_fault: what the codec refused (crc, counter, range, ...)
+    "kind": "string",  # can_fault: what the codec refused (crc, counter, range, ...); fbg_fault
     "detail": "string",
     "part": "string",  # internal_error: the loop's part and the error (the traceback goes
     "error": "string",  # to the daemon's log, not into the file)
     "column": "string",  # recording_full: the recording's column that filled ...
     "refused": "integer",  # ... and the frames it refused
     "count": "integer",  # fbg_frames_without_wavelengths
+    "request": "string",  # operator_request: submit or abort, from the process ...
+    "uid": "integer",  # ... of this user
+    "pid": "integer",
 }
 
 

@@ -27,7 +27,7 @@ import numpy as np
 import orjson
 
 from hilctl.recording import topics
-from hilctl.recording.encode import RunFile, drain, finish, log_message, open_run
+from hilctl.recording.encode import RunFile, drain, finish, log_message, open_run, room_left
 from hilctl.recording.live import Live
 from hilctl.recording.process import RunStart
 
@@ -40,55 +40,103 @@ def serve(conn: Connection, live: dict[str, Any] | None) -> None:
     view = Live(**live) if live else None
     if view is not None:
         conn.send(("live", view.port))
-    runs: dict[str, RunFile] = {}
+    recorder = _Recorder(conn, view)
     try:
         while True:
             closed = False
             try:
-                while conn.poll(POLL_S if not runs else 0):
+                while conn.poll(POLL_S if not recorder.runs else 0):
                     message = conn.recv()
                     if message[0] == "stop":
                         closed = True
                         break
                     if message[0] == "sync":
-                        conn.send(("synced",))
+                        recorder.say(("synced",))
                         continue
-                    _handle(message, runs, view)
+                    recorder.handle(message)
             except (EOFError, OSError):
                 closed = True  # the owner is gone: finish what there is
-            for name, run in list(runs.items()):
-                try:
-                    drain(run, view)
-                except Exception as err:  # a bug here must not take the other runs along
-                    print(f"hilctl recorder: {run.start.path}: {err!r}", file=sys.stderr)
-                    finish(runs.pop(name), view)
+            for name in list(recorder.runs):
+                recorder.drain(name)
             if closed:
                 break
-            if runs:
+            if recorder.runs:
                 time.sleep(POLL_S)
     finally:
-        for name in list(runs):
-            finish(runs.pop(name), view)
+        for name in list(recorder.runs):
+            finish(recorder.runs.pop(name), view)
         if view is not None:
             view.close()
 
 
-def _handle(message: tuple[Any, ...], runs: dict[str, RunFile], view: Live | None) -> None:
-    kind = message[0]
-    if kind == "start":
-        start: RunStart = message[1]
-        runs[start.run] = open_run(start)
-        if view is not None:
-            view.new_run()
-    elif kind == "event" and message[1] in runs:
-        _, name, t_s, event, fields = message
-        run = runs[name]
-        payload = orjson.dumps({"t_s": t_s, "event": event, **fields}, default=str)
-        log_message(run, view, topics.EVENTS, t_s, payload)
-    elif kind == "end" and message[1] in runs:
-        run = runs.pop(message[1])
-        drain(run, view)
-        finish(run, view)
+class _Recorder:
+    """The runs this process writes, and what it tells their owner of each: ``("failed",
+    run, why)`` when it stops writing a file before its end (a full disk, an error), and
+    ``("closed", run, whole, note)`` once the owner's ``("end", run)`` is carried out."""
+
+    def __init__(self, conn: Connection, view: Live | None) -> None:
+        self.conn, self.view = conn, view
+        self.runs: dict[str, RunFile] = {}
+        self.failed: dict[str, str] = {}
+
+    def say(self, message: tuple[Any, ...]) -> None:
+        with contextlib.suppress(OSError, ValueError):
+            self.conn.send(message)
+
+    def handle(self, message: tuple[Any, ...]) -> None:
+        kind, view = message[0], self.view
+        if kind == "start":
+            start: RunStart = message[1]
+            self.failed.pop(start.run, None)
+            try:
+                self.runs[start.run] = open_run(start)
+            except Exception as err:
+                self._fail(start.run, f"the recording could not start: {err}")
+                return
+            if view is not None:
+                view.new_run()
+        elif kind == "event" and message[1] in self.runs:
+            _, name, t_s, event, fields = message
+            payload = orjson.dumps({"t_s": t_s, "event": event, **fields}, default=str)
+            try:
+                log_message(self.runs[name], view, topics.EVENTS, t_s, payload)
+            except Exception as err:
+                self._stop(name, f"{type(err).__name__}: {err}")
+        elif kind == "end":
+            name = message[1]
+            if name in self.runs:
+                self.drain(name)
+            if name in self.runs:
+                whole, note = finish(self.runs.pop(name), view)
+                self.say(("closed", name, whole, note))
+            else:
+                why = self.failed.pop(name, "the recorder has no such file open")
+                self.say(("closed", name, False, why))
+
+    def drain(self, name: str) -> None:
+        """What ``name``'s columns hold now into its file, unless there is no room left
+        for it (then the file is closed whole, and the owner told)."""
+        run = self.runs[name]
+        more = True
+        while more:
+            why = room_left(run)
+            if why:
+                self._stop(name, why)
+                return
+            try:
+                more = drain(run, self.view)
+            except Exception as err:  # a bug, or a write refused: this file alone stops
+                print(f"hilctl recorder: {run.start.path}: {err!r}", file=sys.stderr)
+                self._stop(name, f"{type(err).__name__}: {err}")
+                return
+
+    def _stop(self, name: str, why: str) -> None:
+        whole, note = finish(self.runs.pop(name), self.view)
+        self._fail(name, why if whole else f"{why}; {note}")
+
+    def _fail(self, name: str, why: str) -> None:
+        self.failed[name] = why
+        self.say(("failed", name, why))
 
 
 def main(argv: list[str] | None = None) -> int:

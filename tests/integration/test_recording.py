@@ -49,7 +49,7 @@ def _given_as(form: str, msgs: list[can.Message]) -> Any:
 FORMS = ["messages", "taken"]
 
 
-def _session(tmp_path: Path, depth_mm: float, speed_mm_s: float = 5.0) -> Path:
+def _session(tmp_path: Path, depth_mm: float, speed_mm_s: float = 5.0, reps: int = 1) -> Path:
     (tmp_path / "scenario.toml").write_text(
         f"[insertion]\ndepth_mm = {depth_mm}\nspeed_mm_s = {speed_mm_s}\n"
         f"[seeds]\ndepths_mm = [{depth_mm / 2}, {depth_mm}]\n"
@@ -58,7 +58,7 @@ def _session(tmp_path: Path, depth_mm: float, speed_mm_s: float = 5.0) -> Path:
     )
     path = tmp_path / "session.toml"
     path.write_text(
-        '[session]\nname = "rec"\nconfig = "scenario.toml"\nrepetitions = 1\n'
+        f'[session]\nname = "rec"\nconfig = "scenario.toml"\nrepetitions = {reps}\n'
         '[[groups]]\nname = "RL-APID"\ncontroller = "rl-apid"\n',
         encoding="utf-8",
     )
@@ -303,26 +303,56 @@ def test_a_run_killed_mid_insertion_leaves_an_mcap_that_opens(tmp_path: Path, ki
         assert n[topics.CYCLE] == counts[topics.CYCLE]
 
 
-def test_a_recorder_that_dies_mid_run_costs_the_file_not_the_run(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    from hilctl.recording import Recording
+def test_a_recorder_killed_mid_run_stops_the_run_safely_and_says_so(tmp_path: Path) -> None:
+    """SIGKILL to the recorder while a session records: the run stops safely (an insertion
+    nobody records is not an experiment), the session ends there, meta.json says the file
+    is not complete and why, INCOMPLETE says why the run stopped. (What the file holds
+    after a kill: test_a_run_killed_mid_insertion_leaves_an_mcap_that_opens.)"""
+    from hilctl.config import HilctlConfig
+    from hilctl.control.observer import Observers
+    from hilctl.experiments.session import create_session_dir, lockstep_runner, run_prepared
+    from hilctl.recording import RecorderProcess
 
-    start = Recording.start
+    session = _session(tmp_path, 40.0, speed_mm_s=2.0, reps=2)  # 20 000 cycles
+    prepared = create_session_dir(session, tmp_path / "out")
+    with RecorderProcess() as recorder:
+        run = lockstep_runner(lambda: "")
 
-    def start_then_kill(*args: Any, **kwargs: Any) -> Recording:
-        rec = start(*args, **kwargs)
-        rec.process.proc.kill()
-        rec.process.proc.wait()
-        return rec
+        class KillAtCycle:  # an observer: the recorder killed at a cycle of the run
+            def __init__(self) -> None:
+                self.n = 0
+                self.killed_at = 0
 
-    monkeypatch.setattr(Recording, "start", start_then_kill)
-    assert main(["session", "run", str(_session(tmp_path, 4.0)), "--out", str(tmp_path)]) == 0
-    (run,) = tmp_path.glob("rec-*/rl-apid-01")
-    meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
-    assert meta["complete"] and meta["rows"] > 0  # the run itself is whole
-    assert meta["recording"]["complete"] is False
-    assert "recorder process" in meta["recording"]["note"]
+            def on_cycle(self, row: tuple[float, ...]) -> None:
+                self.n += 1
+                if self.n == 2000:
+                    self.killed_at = self.n
+                    recorder.proc.kill()
+                    recorder.proc.wait()  # dead before the run goes on
+
+            def on_can(self, *args: Any) -> None:
+                pass
+
+            on_fbg = on_event = on_can
+
+        killer = KillAtCycle()
+
+        def kill_mid_run(cfg: HilctlConfig, c: str, seed: int, plan: Any, observer: Any) -> Any:
+            return run(cfg, c, seed, plan, Observers(killer, observer))
+
+        ok, interrupted = run_prepared(prepared, kill_mid_run, recorder, lockstep=True)
+    assert (ok, interrupted) == (False, False)
+    runs = sorted(p.name for p in prepared.root.iterdir() if p.is_dir())
+    assert runs == ["rl-apid-01"]  # the session ended at the run that lost its recorder
+    run_dir = prepared.root / "rl-apid-01"
+    meta = json.loads((run_dir / "meta.json").read_text(encoding="utf-8"))
+    assert meta["result"]["state"] == "safe_stop" and meta["complete"] is False
+    assert "recording failed" in meta["result"]["stop_reason"], meta["result"]
+    assert "recorder process" in meta["result"]["stop_reason"]
+    assert meta["recording"]["complete"] is False and meta["recording"]["note"]
+    assert "recording failed" in (run_dir / "INCOMPLETE").read_text(encoding="utf-8")
+    # stopped at the next batch, every row kept in cycles.csv
+    assert killer.killed_at <= meta["rows"] <= killer.killed_at + 512
 
 
 @pytest.mark.parametrize("form", FORMS)
@@ -569,7 +599,7 @@ def test_a_recorder_that_stops_reading_never_blocks_its_sender() -> None:
         process.conn.close()
 
 
-def test_a_recording_that_fails_mid_run_stops_and_the_run_goes_on(
+def test_a_recording_that_fails_mid_run_stops_the_run_safely(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from hilctl.config import HilctlConfig
@@ -593,7 +623,11 @@ def test_a_recording_that_fails_mid_run_stops_and_the_run_goes_on(
         rec = Recording.start(recorder, tmp_path, cfg, plan, {"seed": "1"}, lockstep=True)
         out = run_lockstep(cfg, "rl-apid", seed=1, plan=plan, observer=rec).figures
         said = rec.close()
-    assert out["state"] == "done" and out["depth_final_mm"] == pytest.approx(3.0)
+    assert out["state"] == "safe_stop"
+    assert out["stop_reason"] == (
+        "recording failed (cycle): RuntimeError: injected into add_cycles"
+    ), out["stop_reason"]
+    assert 500 < out["cycles"] < 600  # stopped at that batch
     assert said["complete"] is False and "injected into add_cycles" in said["note"]
     assert calls["n"] == 2  # no batch handed over after the failure
 
@@ -644,10 +678,10 @@ def test_every_event_is_what_the_events_schema_says(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Each kind of event, through the code that makes it, into a file: a run's
-    activation and end, then (the loop kept) a stop, a CAN fault, an internal error and an
-    overrun warning, and the recorder's notes of a column too small for the run's frames and
-    of an FBG frame of the wrong shape.
-    Each message carries only its schema's fields, of its schema's types."""
+    activation and end, then (the loop kept) a stop, a CAN fault, an FBG frame out of
+    order, an internal error, an overrun warning and an operator's request, and the
+    recorder's notes of a column too small for the run's frames and of an FBG frame of the
+    wrong shape. Each message carries only its schema's fields, of its schema's types."""
     import hilctl.recording.run as recording
     from hilctl.config import HilctlConfig
     from hilctl.control.realtime import Overruns
@@ -668,6 +702,7 @@ def test_every_event_is_what_the_events_schema_says(
     events = run.loop.events
     run.loop.safe_stop("a test's stop")
     events.can_fault("crc", "DriveStatus: bad CRC")
+    events.frame_fault("timestamp went back 30.000 ms")
     events.sink = lambda name, fields: None  # internal_error goes to the sink and the observer
     events.internal_error("controller", "ValueError: a test's", ValueError("a test's"))
     lateness = Overruns()
@@ -675,6 +710,7 @@ def test_every_event_is_what_the_events_schema_says(
     warning = lateness.warning(1.0)
     assert warning is not None
     events.emit("overrun", warning)
+    rec.on_event(2.0, "operator_request", {"request": "abort", "uid": 1000, "pid": 4242})
     from hilctl.core.frames import WavelengthFrame
 
     rec.on_fbg(2.0, WavelengthFrame(10**6, 0, np.zeros((3, 5))))  # not the layout's shape

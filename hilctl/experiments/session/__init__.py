@@ -17,15 +17,17 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-from hilctl.errors import ConfigError, SessionInterrupted
+from hilctl.errors import ConfigError, RunFailed, SessionInterrupted
 from hilctl.experiments.report import write_report
 from hilctl.experiments.session.file import (
     GroupSection,
     PreparedSession,
     RunSpec,
     SessionFile,
+    Submission,
     create_session_dir,
     load_session,
+    prepare_submission,
     slug,
 )
 from hilctl.experiments.session.pool import run_parallel
@@ -59,19 +61,43 @@ def run_session(
     jobs = default_jobs() if jobs is None else jobs
     with StopSignals() as stop:
         if jobs > 1:
-            _, interrupted = run_parallel(prepared, jobs, stop, progress)
-            if progress is not None:
-                progress("report", len(prepared.runs()), len(prepared.runs()))
-            write_report(prepared.root)
+            try:
+                complete, interrupted = run_parallel(prepared, jobs, stop, progress)
+            finally:
+                if any(spec.run_dir.exists() for spec in prepared.runs()):
+                    if progress is not None:
+                        progress("report", len(prepared.runs()), len(prepared.runs()))
+                    write_report(prepared.root)
         else:
             with RecorderProcess() as recorder:
-                _, interrupted = run_prepared(
+                complete, interrupted = run_prepared(
                     prepared, lockstep_runner(stop), recorder, lockstep=True,
                     progress=progress, stop=stop,
                 )  # fmt: skip
     if interrupted:
         raise SessionInterrupted(f"interrupted: {stop() or 'SIGINT'}")
+    if not complete:
+        raise SessionFaulted(prepared.root)
     return prepared.root
+
+
+class SessionFaulted(RunFailed):
+    """A run of the session ended on a fault and the session there (its report is
+    written): the CLI says which run and why, and exits 1."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        where, why = faulted_run(root)
+        super().__init__(f"the session ended at {where}: {why} (report: {root / 'report.md'})")
+
+
+def faulted_run(root: Path) -> tuple[str, str]:
+    """The first run of the session in ``root`` that did not finish, and why (its
+    INCOMPLETE's text); the session's name and "?" if none says."""
+    first = next((d for d in sorted(root.iterdir()) if (d / INCOMPLETE).exists()), None)
+    if first is None:
+        return root.name, "?"
+    return first.name, (first / INCOMPLETE).read_text(encoding="utf-8").strip()
 
 
 __all__ = [
@@ -80,11 +106,15 @@ __all__ = [
     "PreparedSession",
     "RunOutcome",
     "RunSpec",
+    "SessionFaulted",
     "SessionFile",
+    "Submission",
     "create_session_dir",
     "default_jobs",
+    "faulted_run",
     "load_session",
     "lockstep_runner",
+    "prepare_submission",
     "record_run",
     "run_parallel",
     "run_prepared",

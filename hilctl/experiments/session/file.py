@@ -20,12 +20,21 @@ import datetime as dt
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from firmware_sim.config import load_scenario
-from hilctl.config import ControllerName, HilctlConfig, describe_error, first_error, read_toml
+from firmware_sim.config import load_scenario, scenario_from_text
+from hilctl.config import (
+    ControllerName,
+    HilctlConfig,
+    describe_error,
+    first_error,
+    parse_toml,
+    read_text,
+    read_toml,
+)
+from hilctl.config.models import OutputConfig
 from hilctl.errors import ConfigError, HilctlError
 
 
@@ -53,20 +62,76 @@ class SessionFile(_Section):
     groups: list[GroupSection] = Field(min_length=1)
 
 
-def load_session(path: str | Path) -> tuple[SessionFile, HilctlConfig]:
-    """The session and its scenario config; ConfigError (one line) on any problem."""
-    p = Path(path)
-    data = read_toml(p)
+def parse_session(data: dict[str, Any], source: str) -> SessionFile:
+    """A decoded session file, validated; ConfigError (one line, naming ``source``)."""
     try:
         session = SessionFile.model_validate(data)
     except ValidationError as err:
         key, msg = describe_error(first_error(err.errors()), SessionFile)
-        raise ConfigError(f"{p}: {key}: {msg}") from None
+        raise ConfigError(f"{source}: {key}: {msg}") from None
     names = [g.name for g in session.groups]
     if len(set(names)) != len(names):
-        raise ConfigError(f"{p}: groups: group names must be unique")
-    cfg, _ = load_scenario((p.parent / session.session.config).resolve())
+        raise ConfigError(f"{source}: groups: group names must be unique")
+    return session
+
+
+def scenario_path(path: Path, session: SessionFile) -> Path:
+    """The scenario file a session file names (relative to the session file)."""
+    return (path.parent / session.session.config).resolve()
+
+
+def load_session(path: str | Path) -> tuple[SessionFile, HilctlConfig]:
+    """The session and its scenario config; ConfigError (one line) on any problem."""
+    p = Path(path)
+    session = parse_session(read_toml(p), str(p))
+    cfg, _ = load_scenario(scenario_path(p, session))
     return session, cfg
+
+
+@dataclass(frozen=True)
+class Submission:
+    """A session as a client sends it to the daemon: the session file's and its scenario's
+    names and texts, read by the client. The daemon opens no path a client names."""
+
+    session_file: str
+    session_text: str
+    scenario_file: str
+    scenario_text: str
+
+    @classmethod
+    def read(cls, path: str | Path) -> Submission:
+        """Read and validate the session file and its scenario (ConfigError, one line)."""
+        p = Path(path).resolve()  # the names the daemon's errors and records give
+        session_text = read_text(p)
+        session = parse_session(parse_toml(session_text, str(p)), str(p))
+        scenario = scenario_path(p, session)
+        scenario_text = read_text(scenario)
+        scenario_from_text(scenario_text, str(scenario))
+        return cls(str(p), session_text, str(scenario), scenario_text)
+
+    def as_request(self) -> dict[str, Any]:
+        return {
+            "session": {"file": self.session_file, "text": self.session_text},
+            "scenario": {"file": self.scenario_file, "text": self.scenario_text},
+        }
+
+    @classmethod
+    def from_request(cls, req: dict[str, Any]) -> Submission:
+        """The submission in a request (ValueError, one line, if it is not one)."""
+        parts = []
+        for key in ("session", "scenario"):
+            part = req.get(key)
+            if not (isinstance(part, dict) and isinstance(part.get("file"), str)
+                    and isinstance(part.get("text"), str)):  # fmt: skip
+                raise ValueError(f'submit needs "{key}": {{"file": name, "text": its TOML}}')
+            parts += [part["file"], part["text"]]
+        return cls(*parts)
+
+    def parse(self) -> tuple[SessionFile, HilctlConfig]:
+        """Both validated, as ``load_session`` would (ConfigError naming the client's file)."""
+        session = parse_session(parse_toml(self.session_text, self.session_file), self.session_file)
+        cfg, _ = scenario_from_text(self.scenario_text, self.scenario_file)
+        return session, cfg
 
 
 def slug(text: str, default: str = "group") -> str:
@@ -90,11 +155,13 @@ class RunSpec:
 
 @dataclass(frozen=True)
 class PreparedSession:
-    """A validated session with its directory made: what runs."""
+    """A validated session with its directory made: what runs. ``submitted_by``: the peer
+    that submitted it to the daemon (uid, pid), recorded with each run."""
 
     session: SessionFile
     cfg: HilctlConfig
     root: Path
+    submitted_by: dict[str, int] | None = None
 
     def runs(self) -> list[RunSpec]:
         """Every group × repetition, in order (the directories are not made here)."""
@@ -110,6 +177,28 @@ def create_session_dir(path: str | Path, out_dir: str | Path) -> PreparedSession
     """Validate the session (ConfigError naming the bad key) and make its directory,
     ``OUT/<name>-<UTC time>/``, with the session file copied into it."""
     session, cfg = load_session(path)
+    return _make_dir(session, cfg, read_text(Path(path)), out_dir)
+
+
+def prepare_submission(
+    submission: Submission,
+    out_dir: str | Path,
+    by: dict[str, int] | None = None,
+    output: OutputConfig | None = None,
+) -> PreparedSession:
+    """A submitted session validated and its directory made under ``out_dir`` (the session
+    file's text copied into it): the daemon's ``create_session_dir``; ``by``, who sent it;
+    ``output``, the daemon's own ``[output]`` (its disk), in place of the scenario's."""
+    session, cfg = submission.parse()
+    if output is not None:
+        cfg = cfg.model_copy(update={"output": output})
+    prepared = _make_dir(session, cfg, submission.session_text, out_dir)
+    return PreparedSession(prepared.session, prepared.cfg, prepared.root, by)
+
+
+def _make_dir(
+    session: SessionFile, cfg: HilctlConfig, session_text: str, out_dir: str | Path
+) -> PreparedSession:
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     root = Path(out_dir) / f"{slug(session.session.name)}-{stamp}"
     n = 1
@@ -118,7 +207,7 @@ def create_session_dir(path: str | Path, out_dir: str | Path) -> PreparedSession
         root = Path(out_dir) / f"{slug(session.session.name)}-{stamp}-{n}"
     try:
         root.mkdir(parents=True, exist_ok=False)
-        (root / "session.toml").write_text(Path(path).read_text(encoding="utf-8"), encoding="utf-8")
+        (root / "session.toml").write_text(session_text, encoding="utf-8")
     except OSError as err:
         raise HilctlError(
             f"{root}: cannot create the session directory: {err.strerror or err}"

@@ -20,6 +20,8 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from hilctl.core.planner import Plan
+from hilctl.errors import DiskFullError
+from hilctl.experiments.session.disk import Reserve, check_room
 from hilctl.experiments.session.file import PreparedSession, RunSpec
 from hilctl.experiments.session.record import INCOMPLETE, RunOutcome, record_run
 from hilctl.experiments.session.serial import Progress, lockstep_runner
@@ -33,7 +35,7 @@ WAIT_S = 0.2
 JOIN_S = 60.0
 
 
-def _worker(conn: Connection, prepared: PreparedSession, plan: Plan) -> None:
+def _worker(conn: Connection, prepared: PreparedSession, plan: Plan, reserve: Reserve) -> None:
     """A worker's life: its runs, one at a time, until it is sent None."""
     with StopSignals() as stop, RecorderProcess() as recorder:
         runner = lockstep_runner(stop)
@@ -44,7 +46,9 @@ def _worker(conn: Connection, prepared: PreparedSession, plan: Plan) -> None:
                 return  # the parent is gone
             if spec is None:
                 return
-            outcome = record_run(prepared.cfg, spec, plan, runner, recorder, lockstep=True)
+            outcome = record_run(
+                prepared.cfg, spec, plan, runner, recorder, lockstep=True, reserve=reserve
+            )
             conn.send(outcome)
 
 
@@ -55,15 +59,20 @@ def run_parallel(
     progress: Progress | None = None,
 ) -> tuple[bool, bool]:
     """Every run of the session on ``jobs`` workers; returns (every run complete,
-    interrupted). The report is the caller's."""
+    interrupted). The report is the caller's. DiskFullError (the runs under way finished
+    first) when the disk has no room for the next run."""
     specs = prepared.runs()
     todo = list(reversed(specs))
     plan = nominal_plan(prepared.cfg)
+    output = prepared.cfg.output
+    reserve = Reserve(prepared.root, output)
+    full: DiskFullError | None = None
     context = multiprocessing.get_context("fork")
     workers: list[tuple[Any, Connection]] = []
     for _ in range(max(1, min(jobs, len(specs)))):
         ours, theirs = context.Pipe()
-        proc = context.Process(target=_worker, args=(theirs, prepared, plan), name="run-worker")
+        args = (theirs, prepared, plan, reserve)
+        proc = context.Process(target=_worker, args=args, name="run-worker")
         proc.start()
         theirs.close()
         workers.append((proc, ours))
@@ -74,7 +83,7 @@ def run_parallel(
         progress(f"{len(workers)} runs at a time", 0, len(specs))
     try:
         for _, conn in workers:
-            _dispatch(conn, todo, busy)
+            full = full or _dispatch(conn, todo, busy, prepared)
         while busy:
             if stop() and not told:
                 told = interrupted = True
@@ -91,8 +100,8 @@ def run_parallel(
                 ended = ended or not outcome.complete or outcome.interrupted
                 if progress is not None:
                     progress(f"{spec.label}/{reps}", done, len(specs))
-                if not (ended or told):
-                    _dispatch(conn, todo, busy)
+                if not (ended or told or full):
+                    full = _dispatch(conn, todo, busy, prepared)
     finally:
         for _, conn in workers:
             with contextlib.suppress(OSError):
@@ -103,16 +112,30 @@ def run_parallel(
                 proc.kill()
                 proc.join()
             conn.close()
+        reserve.release()
+    if full is not None:
+        raise full
     return complete and done == len(specs), interrupted
 
 
-def _dispatch(conn: Connection, todo: list[RunSpec], busy: dict[Connection, RunSpec]) -> None:
-    """The next run to this worker, its directory made now."""
-    if todo:
-        spec = todo.pop()
-        spec.run_dir.mkdir()
-        conn.send(spec)
-        busy[conn] = spec
+def _dispatch(
+    conn: Connection, todo: list[RunSpec], busy: dict[Connection, RunSpec],
+    prepared: PreparedSession,
+) -> DiskFullError | None:  # fmt: skip
+    """The next run to this worker, its directory made now; none on a full disk (the
+    error returned)."""
+    if not todo:
+        return None
+    try:
+        check_room(prepared.root, prepared.cfg.output)
+    except DiskFullError as err:
+        todo.clear()
+        return err
+    spec = todo.pop()
+    spec.run_dir.mkdir()
+    conn.send(spec)
+    busy[conn] = spec
+    return None
 
 
 def _answer(conn: Connection, spec: RunSpec) -> RunOutcome:

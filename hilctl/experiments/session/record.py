@@ -10,9 +10,10 @@ recorded up to the stop is on disk either way.
 
 from __future__ import annotations
 
+import errno
 import logging
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from hilctl.core.frames import WavelengthFrame
 from hilctl.core.planner import Plan
 from hilctl.errors import HilctlError
 from hilctl.experiments.report.runs import INCOMPLETE
+from hilctl.experiments.session.disk import DiskWatch, Reserve
 from hilctl.experiments.session.file import RunSpec
 from hilctl.io.asc_trace import AscTrace, CanTrace
 from hilctl.jsonout import write_json
@@ -80,10 +82,17 @@ def record_run(
     recorder: RecorderProcess | None,
     *,
     lockstep: bool,
+    submitted_by: dict[str, int] | None = None,
+    reserve: Reserve | None = None,
 ) -> RunOutcome:
     """Run ``spec`` through ``runner`` into its directory (made by the caller), recorded
     through ``recorder`` (None: no run.mcap). ``lockstep``: the run's CAN trace is stamped
-    in run time."""
+    in run time. ``submitted_by``: the daemon's client (uid, pid), in meta.json and, as an
+    ``operator_request`` event, in the recording. ``reserve``: the session's, given up if
+    the disk fills (:mod:`.disk`), so that the run's last files fit.
+
+    Every file is written whatever happened before it: a write that fails (a full disk)
+    is a fault in meta.json and INCOMPLETE, never an exception out of here."""
     run_dir = spec.run_dir
     (run_dir / INCOMPLETE).write_text("running\n", encoding="utf-8")
     write_json(run_dir / "config.json", resolved_dump(cfg))
@@ -92,14 +101,26 @@ def record_run(
         "session": run_dir.parent.name, "run": run_dir.name, "group": spec.group.name,
         "controller": spec.group.controller,
     }  # fmt: skip
+    if submitted_by is not None:
+        identity["submitted_by"] = f"uid {submitted_by['uid']}, pid {submitted_by['pid']}"
     trace = AscTrace(str(run_dir / "can.asc"))
     recording, why_not = _start_recording(recorder, run_dir, cfg, plan, identity, lockstep)
     cycles = CycleRows()
-    watching: list[RunObserver] = [cycles, CanTrace(trace, run_time=lockstep)]
+    watching: list[RunObserver] = [
+        cycles, DiskWatch(run_dir, cfg.output), CanTrace(trace, run_time=lockstep)
+    ]  # fmt: skip
     if recording is not None:
         watching.append(recording)
+        if submitted_by is not None:
+            recording.on_event(0.0, "operator_request", {"request": "submit", **submitted_by})
     observer = Observers(*watching)
     result = RunResult({})
+    if recorder is not None and recording is None:  # asked to record, and it cannot: no run
+        why = f"recording failed: {why_not}"
+        result = RunResult({"state": "not started", "stop_reason": why, "faults": [why]})
+        runner = _not_run(result)
+    unwritten: list[str] = []  # the run's files that could not be written (faults too)
+    rows = 0
     try:
         result = runner(cfg, spec.group.controller, spec.seed, plan, observer)
     except HilctlError:
@@ -109,35 +130,74 @@ def record_run(
         _log.exception("%s in the run %s", reason, run_dir)
         result = RunResult({"state": "safe_stop", "stop_reason": reason, "faults": [reason]})
     finally:
-        trace.stop()
-        rows = write_cycles(run_dir / "cycles.csv", cycles.rows)
+        if reserve is not None and str(result.figures.get("stop_reason", "")).startswith(
+            "disk full"
+        ):
+            reserve.release()  # room for what follows
+        unwritten += _attempt("can.asc", trace.stop)
+        try:
+            rows = write_cycles(run_dir / "cycles.csv", cycles.rows)
+        except OSError as err:
+            unwritten += _unwritten("cycles.csv", err)
         if recording is not None:
             recorded = recording.close()
         else:
             recorded = {"file": None, "complete": False, "note": why_not}
     figures = result.figures
-    complete = figures.get("state") == "done" and not result.interrupted
+    complete = figures.get("state") == "done" and not result.interrupted and not unwritten
+    if recorder is not None and not recorded["complete"]:  # asked to record: not whole
+        complete = False
+        unwritten.append(f"run.mcap not complete: {recorded['note']}")
+    faults: list[str] = [*figures.get("faults", []), *unwritten]
     meta = {
         "group": spec.group.name,
         "controller": spec.group.controller,
         "repetition": spec.rep + 1,
         "seed": spec.seed,
+        "submitted_by": submitted_by,
         "hilctl_version": identity["hilctl_version"],
         "git_revision": identity["git_revision"],
         "python": sys.version.split()[0],
         "rows": rows,
         "complete": complete,
-        "faults": figures.get("faults", []),
+        "faults": faults,
         "recording": recorded,
         "result": figures,
     }
-    write_json(run_dir / "meta.json", meta)
-    if complete:
+    unwritten += _attempt("meta.json", lambda: write_json(run_dir / "meta.json", meta))
+    if complete and not unwritten:
         (run_dir / INCOMPLETE).unlink()
     else:
-        reason = "; ".join(meta["faults"]) or "did not finish"
-        (run_dir / INCOMPLETE).write_text(reason + "\n", encoding="utf-8")
-    return RunOutcome(complete, result.interrupted)
+        said = [*faults, *(u for u in unwritten if u not in faults)]
+        reason = "; ".join(said) or "did not finish"
+        _attempt(INCOMPLETE, lambda: (run_dir / INCOMPLETE).write_text(reason + "\n", "utf-8"))
+    return RunOutcome(complete and not unwritten, result.interrupted)
+
+
+def _not_run(result: RunResult) -> Runner:
+    """A runner that runs nothing: the run could not be recorded."""
+
+    def run(
+        cfg: HilctlConfig, controller: str, seed: int, plan: Plan, observer: RunObserver | None
+    ) -> RunResult:
+        return result
+
+    return run
+
+
+def _attempt(what: str, write: Callable[[], object]) -> list[str]:
+    """``write()``; a failure of it as a fault to record ([] if it went well)."""
+    try:
+        write()
+    except OSError as err:
+        return _unwritten(what, err)
+    return []
+
+
+def _unwritten(what: str, err: OSError) -> list[str]:
+    _log.error("%s could not be written: %s", what, err)
+    kind = "disk full" if err.errno == errno.ENOSPC else "cannot write"
+    return [f"{kind}: {what} not written ({err.strerror or err})"]
 
 
 def _start_recording(

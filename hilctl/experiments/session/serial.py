@@ -4,12 +4,15 @@ daemon's sessions (lockstep or real time, by the runner they are given)."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 from hilctl.config import HilctlConfig
 from hilctl.control.observer import RunObserver
 from hilctl.control.run import Runner, RunResult
 from hilctl.core.planner import Plan
+from hilctl.errors import DiskFullError
 from hilctl.experiments.report import write_report
+from hilctl.experiments.session.disk import Reserve, check_room
 from hilctl.experiments.session.file import PreparedSession
 from hilctl.experiments.session.record import record_run
 from hilctl.experiments.simulate import nominal_plan, run_lockstep
@@ -40,29 +43,49 @@ def run_prepared(
     lockstep: bool,
     progress: Progress | None = None,
     stop: Callable[[], str] = lambda: "",
+    report: Callable[[Path], object] = write_report,
 ) -> tuple[bool, bool]:
     """The session's runs through ``runner``, recorded through ``recorder``, then the
-    report. A run that stops on a fault (or is interrupted) ends the session, and so does
-    a reason from ``stop`` between runs. Returns (every run complete, interrupted)."""
+    report (``report(root)``: the daemon writes it in a child process). A run that stops
+    on a fault (or is interrupted) ends the session, and so does a reason from ``stop``
+    between runs. Returns (every run complete, interrupted); DiskFullError, after the
+    report, when the disk had no room for the next run."""
     plan = nominal_plan(prepared.cfg)
     specs = prepared.runs()
+    reserve = Reserve(prepared.root, prepared.cfg.output)
     done, complete, interrupted = 0, True, False
-    for spec in specs:
-        if stop():
-            interrupted = True
-            break
-        spec.run_dir.mkdir()
-        if progress is not None:
-            progress(f"{spec.label}/{prepared.session.session.repetitions}", done, len(specs))
-        outcome = record_run(prepared.cfg, spec, plan, runner, recorder, lockstep=lockstep)
-        done += 1
-        complete = complete and outcome.complete
-        interrupted = outcome.interrupted
-        if interrupted or not complete:
-            break  # a fault ends the session: the rest would run on a stopped rig
+    full: DiskFullError | None = None
+    try:
+        for spec in specs:
+            if stop():
+                interrupted = True
+                break
+            try:
+                check_room(prepared.root, prepared.cfg.output)
+            except DiskFullError as err:  # no run starts on a full disk
+                full = err
+                break
+            spec.run_dir.mkdir()
+            if progress is not None:
+                label = f"{spec.label}/{prepared.session.session.repetitions}"
+                progress(label, done, len(specs))
+            outcome = record_run(
+                prepared.cfg, spec, plan, runner, recorder, lockstep=lockstep,
+                submitted_by=prepared.submitted_by, reserve=reserve,
+            )  # fmt: skip
+            done += 1
+            complete = complete and outcome.complete
+            interrupted = outcome.interrupted
+            if interrupted or not complete:
+                break  # a fault ends the session: the rest would run on a stopped rig
+    finally:
+        reserve.release()
     if progress is not None:
         progress("report", done, len(specs))
-    write_report(prepared.root)
+    if done:
+        report(prepared.root)
     if recorder is not None:
         recorder.sync()  # every run.mcap finished
+    if full is not None:
+        raise full
     return complete and not interrupted and done == len(specs), interrupted

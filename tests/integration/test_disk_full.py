@@ -1,0 +1,87 @@
+"""A full disk (issue: days on the lab PC), on a real 3 MB tmpfs as the output directory:
+a run stops safely with the reason "disk full" before anything it writes fails, the session
+ends there with one line, every run's meta.json and INCOMPLETE say why, the recording is
+closed whole (the seeking MCAP reader opens it), and no run starts on a disk without room.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from hilctl.cli import main
+
+
+@contextlib.contextmanager
+def small_disk(where: Path, size: str) -> Iterator[Path]:
+    """A tmpfs of ``size`` mounted at ``where`` for the block (root only)."""
+    where.mkdir(parents=True, exist_ok=True)
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    if mounted.returncode != 0:
+        pytest.skip(f"a tmpfs cannot be mounted here: {mounted.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+def _session(tmp_path: Path, reps: int = 2) -> Path:
+    (tmp_path / "scenario.toml").write_text(
+        "[insertion]\ndepth_mm = 40.0\n[seeds]\ndepths_mm = [20.0, 40.0]\n"
+        "[plan]\nforce_stop_depth_mm = 30.0\n"
+        "[output]\nmin_free_mb = 1.5\nreserve_mb = 0.6\n",
+        encoding="utf-8",
+    )
+    path = tmp_path / "session.toml"
+    path.write_text(
+        f'[session]\nname = "full"\nconfig = "scenario.toml"\nrepetitions = {reps}\n'
+        '[[groups]]\nname = "RL-APID"\ncontroller = "rl-apid"\n',
+        encoding="utf-8",
+    )
+    return path
+
+
+def test_a_disk_that_fills_mid_run_stops_it_safely_and_keeps_what_it_wrote(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with small_disk(tmp_path / "disk", "3m") as out:
+        rc = main(["session", "run", str(_session(tmp_path)), "--out", str(out), "--jobs", "1"])
+        err = capsys.readouterr().err.splitlines()  # the progress lines, then the error
+        assert rc == 1 and err[-1].startswith("hilctl: error: the session ended at "), err
+        assert "disk full" in err[-1] and not any("Traceback" in line for line in err)
+        (root,) = out.iterdir()
+        runs = sorted(p for p in root.iterdir() if p.is_dir())
+        assert [p.name for p in runs] == ["rl-apid-01"]  # no run started after it
+        run = runs[0]
+        meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
+        assert meta["result"]["state"] == "safe_stop" and meta["complete"] is False
+        assert meta["result"]["stop_reason"].startswith("disk full"), meta["result"]
+        assert 0 < meta["rows"] < 8000  # stopped mid-insertion, every row kept
+        assert "disk full" in (run / "INCOMPLETE").read_text(encoding="utf-8")
+        assert len((run / "cycles.csv").read_text().splitlines()) == meta["rows"] + 1
+        with (run / "run.mcap").open("rb") as f:  # whole: its summary is there
+            summary = make_reader(f).get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count > 0
+        assert not (root / ".reserve").exists()  # given up for the run's last files
+
+
+def test_no_run_starts_on_a_disk_without_room(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with small_disk(tmp_path / "disk", "1m") as out:
+        rc = main(["session", "run", str(_session(tmp_path)), "--out", str(out)])
+        err = capsys.readouterr().err.splitlines()
+        assert rc == 1 and err[-1].startswith("hilctl: error: disk full: "), err
+        assert "under output.min_free_mb = 1.5 MB" in err[-1]
+        (root,) = out.iterdir()
+        assert not [p for p in root.iterdir() if p.is_dir()]  # no run directory made
