@@ -39,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 from hilctl.config import HilctlConfig  # noqa: E402
 from hilctl.devtools.faultbench import fault_config  # noqa: E402
 from hilctl.experiments.fwsim_process import FirmwareSim  # noqa: E402
-from hilctl.service.control_socket import request  # noqa: E402
+from hilctl.service.control_socket import request, submit  # noqa: E402
 
 
 def _abuse(sock: str, stop: threading.Event) -> list[threading.Thread]:
@@ -116,7 +116,7 @@ def one_run(seconds: float, abused: bool) -> dict[str, Any]:
                 _until(lambda: _state(sock) == "idle", 60.0)
                 threads = _abuse(sock, stop) if abused else []
                 time.sleep(0.5 if abused else 0.0)
-                reply = request(sock, {"cmd": "submit", "session": str(session)})
+                reply = submit(sock, session)
                 assert reply["ok"], reply
                 _until(lambda: bool(_status(sock).get("last_session")), 10 * seconds + 60)
                 result = _status(sock)["last_session"]["result"]

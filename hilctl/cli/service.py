@@ -4,7 +4,6 @@ its clients."""
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import sys
 import threading
@@ -23,19 +22,16 @@ def cmd_session_client(args: argparse.Namespace) -> int:
     """``session submit|status|abort``: one request to the daemon's socket. ``status``
     prints a short summary at a terminal and the daemon's JSON with ``--json`` or when
     its output is not a terminal (a pipe, a file), as git and systemctl do."""
-    from hilctl.experiments.session import load_session  # lazy: loaded when the command runs
-    from hilctl.service.control_socket import request  # lazy: loaded when the command runs
+    from hilctl.service.control_socket import request, submit  # lazy: loaded when it runs
 
-    if args.session_command == "submit":
-        load_session(args.session)  # a mistake in the file is one line here (exit 2)
-        req = {"cmd": "submit", "session": os.path.abspath(args.session)}
-        if args.out:
-            req["out"] = os.path.abspath(args.out)
-    else:
-        req = {"cmd": args.session_command}
     if args.session_command == "status" and getattr(args, "follow", False):
         return follow(socket_path(args))
-    reply = request(socket_path(args), req)
+    if args.session_command == "submit":
+        # The files are read here, with the user's rights, and their texts sent: a mistake
+        # in one is a line and exit status 2, before the daemon is asked anything.
+        reply = submit(socket_path(args), args.session, args.out)
+    else:
+        reply = request(socket_path(args), {"cmd": args.session_command})
     if args.json or (args.session_command == "status" and not sys.stdout.isatty()):
         print_json(reply)
     elif args.session_command == "status" and reply.get("ok"):

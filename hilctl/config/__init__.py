@@ -6,10 +6,12 @@
 """
 
 from hilctl.config.load import (
+    config_from_text,
     describe_error,
     first_error,
     load_config,
     parse_config,
+    parse_toml,
     read_text,
     read_toml,
     validated,
@@ -32,10 +34,12 @@ __all__ = [
     "DaemonConfig",
     "HilctlConfig",
     "Strategy",
+    "config_from_text",
     "describe_error",
     "first_error",
     "load_config",
     "parse_config",
+    "parse_toml",
     "read_text",
     "read_toml",
     "validated",

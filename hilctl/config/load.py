@@ -83,10 +83,16 @@ def read_text(path: Path) -> str:
 
 def read_toml(path: Path) -> dict[str, Any]:
     """A TOML file, decoded; ConfigError (one line) on a read or syntax error."""
+    return parse_toml(read_text(path), str(path))
+
+
+def parse_toml(text: str, source: str) -> dict[str, Any]:
+    """TOML text (a file's, or what a client sent), decoded; ConfigError (one line) naming
+    ``source`` on a syntax error."""
     try:
-        return tomllib.loads(read_text(path))
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: TOML syntax: {err}") from None
+        raise ConfigError(f"{source}: TOML syntax: {err}") from None
 
 
 def parse_config(data: dict[str, Any], source: str = "<config>") -> HilctlConfig:
@@ -100,7 +106,12 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> HilctlConfig
 
 
 #: Keys that name a file or directory: relative to the config file that names them.
-PATH_KEYS = (("demodulator", "replay_path"), ("daemon", "socket_path"), ("daemon", "out_dir"))
+PATH_KEYS = (
+    ("demodulator", "replay_path"),
+    ("daemon", "socket_path"),
+    ("daemon", "out_dir"),
+    ("end_effector", "dbc"),
+)
 
 
 def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
@@ -118,10 +129,19 @@ def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
 def load_config(path: str | Path) -> HilctlConfig:
     """Read and validate a TOML config file; raises :class:`ConfigError` (one line)."""
     p = Path(path)
-    if p.suffix == ".json":  # what hilctl hands a process it starts (the resolved config)
+    return config_from_text(read_text(p), str(p.resolve()))
+
+
+def config_from_text(text: str, source: str) -> HilctlConfig:
+    """A config's text, as read from ``source`` (a path, maybe on a client's machine: it is
+    not opened): JSON if it ends in .json (what hilctl hands a process it starts, the
+    resolved config), else TOML whose relative paths are made absolute against its folder."""
+    if source.endswith(".json"):
         try:
-            data = json.loads(read_text(p))
+            data = json.loads(text)
         except json.JSONDecodeError as err:
-            raise ConfigError(f"{p}: JSON syntax: {err}") from None
-        return parse_config(data, str(p))
-    return parse_config(_resolve_paths(read_toml(p), p.resolve().parent), str(p))
+            raise ConfigError(f"{source}: JSON syntax: {err}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{source}: a config is a JSON object")
+        return parse_config(data, source)
+    return parse_config(_resolve_paths(parse_toml(text, source), Path(source).parent), source)

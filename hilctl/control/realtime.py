@@ -172,8 +172,10 @@ def run_insertion(
     period = 1.0 / cfg.drive.tick_hz
     # Everything alive now out of the cyclic collector's way: a full collection over a big
     # heap (numba, cantools, pytest...) is tens of ms, longer than the drive's watchdog.
-    # Given back after the run unless it was frozen already (the daemon freezes its own at
-    # start, the bench before each run).
+    # Given back after the run; where it was frozen already (the daemon freezes what it
+    # has at start), frozen again once the garbage of the run, and of what was alive at its
+    # start, is collected: frozen objects are never collected, so that what one run froze
+    # and later let go (a session's objects) would otherwise stay for the daemon's life.
     frozen_before = gc.get_freeze_count() > 0
     gc.collect()
     gc.freeze()
@@ -265,8 +267,10 @@ def run_insertion(
         loop.safe_stop("interrupted")
         raise
     finally:
-        if not frozen_before:
-            gc.unfreeze()
+        gc.unfreeze()
+        if frozen_before:
+            gc.collect()
+            gc.freeze()
     out = run_figures(loop, time.monotonic() - t0)
     out.update(lateness.as_dict())
     return RunResult(out, loop, interrupted)
@@ -283,6 +287,7 @@ def _fresh_track(
     False), or why not and whether it was ``stop`` that said so."""
     deadline = time.monotonic() + cfg.daemon.reset_timeout_ms / 1000.0
     seen = loop.status.stage_count
+    loop.ask_identity()  # who the run is against, in its trace and its figures
     resend = 0.0
     while time.monotonic() < deadline:
         if time.monotonic() >= resend:

@@ -8,32 +8,41 @@ client is dropped when it
 * sends a line longer than ``max_request_bytes`` (the line is not read to its end),
 * lets more than ``max_reply_bytes`` of replies pile up unread,
 * sends part of a line and nothing more for ``client_timeout_s``, or
-* is the longest idle of ``max_clients`` connections when another one arrives (a crowd of
-  idle connections evicts itself, not a client with a request under way; a new connection
-  is refused only when none is idle).
+* is the longest idle of ``max_clients`` connections when another one arrives, or, when
+  none is idle, the one that has sat longest on part of a line: a new connection is never
+  refused, so that a crowd of connections, held open or half-written, cannot lock the
+  operator out.
 
 A new connection's request is read as it is accepted, so that a client that connects and
 asks at once is answered even while a crowd of connections churns.
 
 Limits are per connection, so one misbehaving client cannot hold another's reply back, and
-nothing here waits on a client. The socket file is created 0660; :meth:`close` unlinks the
-path this server bound, whatever the config says by then.
+nothing here waits on a client. The socket file is created 0660 and given ``group`` (the
+operators': a client outside it is refused by the kernel); a directory made for it is 0750,
+of the same group. Each request reaches the handler with its peer's credentials
+(SO_PEERCRED: pid, uid, gid), which the daemon logs for every request that moves or resets
+anything. :meth:`close` unlinks the path this server bound, whatever the config says by
+then.
 """
 
 from __future__ import annotations
 
 import contextlib
+import grp
 import json
 import os
 import selectors
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from hilctl.errors import HilctlError
+from hilctl.experiments.session import Submission
 
 MAX_REQUEST_BYTES = 65_536
 MAX_REPLY_BYTES = 1 << 20
@@ -45,12 +54,34 @@ LISTEN_BACKLOG = 256
 #: A client that sends part of a line and then nothing for this long is dropped.
 CLIENT_TIMEOUT_S = 2.0
 
-Handler = Callable[[bytes], dict[str, Any]]
+
+@dataclass(frozen=True)
+class Peer:
+    """Who is at the other end of a connection, as the kernel says (SO_PEERCRED)."""
+
+    pid: int
+    uid: int
+    gid: int
+
+    @classmethod
+    def of(cls, sock: socket.socket) -> Peer:
+        creds = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+        return cls(*struct.unpack("3i", creds))
+
+    def as_dict(self) -> dict[str, int]:
+        return {"uid": self.uid, "pid": self.pid}
+
+
+Handler = Callable[[bytes, Peer], dict[str, Any]]
 
 
 class _Client:
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
+        try:
+            self.peer = Peer.of(sock)
+        except OSError:
+            self.peer = Peer(0, -1, -1)
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.since = time.monotonic()
@@ -73,8 +104,10 @@ class ControlServer:
         max_request_bytes: int = MAX_REQUEST_BYTES,
         max_reply_bytes: int = MAX_REPLY_BYTES,
         client_timeout_s: float = CLIENT_TIMEOUT_S,
+        group: str = "",
     ) -> None:
         self.path = Path(path)
+        self.group = group
         self.handler = handler
         self.log = log
         self.max_clients = max_clients
@@ -94,8 +127,13 @@ class ControlServer:
     def start(self) -> None:
         """Bind (HilctlError, one line, if it cannot) and serve from a daemon thread."""
         path = self.path
+        gid = _group_id(self.group)
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
+            if not path.parent.exists():  # an existing one is left as it is (/run/hilctl, /tmp)
+                path.parent.mkdir(parents=True, mode=0o750)
+                os.chmod(path.parent, 0o750)
+                if gid >= 0:
+                    os.chown(path.parent, -1, gid)
             if path.exists() or path.is_symlink():
                 _refuse_if_live(path)
                 path.unlink()
@@ -107,6 +145,8 @@ class ControlServer:
                 os.umask(old)
             self._bound = True
             os.chmod(path, 0o660)
+            if gid >= 0:
+                os.chown(path, -1, gid)
             sock.listen(LISTEN_BACKLOG)
             sock.setblocking(False)
         except OSError as err:
@@ -189,15 +229,8 @@ class ControlServer:
                 return
             conn.setblocking(False)
             if len(self._clients) >= self.max_clients:
-                idle = [c for c in self._clients.values() if c.idle()]
-                if not idle:
-                    self.dropped += 1
-                    with contextlib.suppress(OSError):
-                        conn.send(_line({"ok": False, "error": "too many connections"}))
-                    conn.close()
-                    continue
                 self.dropped += 1
-                self._drop(min(idle, key=lambda c: c.active))
+                self._drop(self._evictee())
             c = _Client(conn)
             self._clients[conn.fileno()] = c
             self._sel.register(conn, selectors.EVENT_READ, c)
@@ -223,7 +256,7 @@ class ControlServer:
             c.since = time.monotonic()
             c.active = time.monotonic()
             try:
-                reply = self.handler(line)
+                reply = self.handler(line, c.peer)
             except Exception as err:  # a bug in a request's handling: that request fails
                 self.log.exception("control request failed")
                 reply = {"ok": False, "error": f"internal error: {type(err).__name__}: {err}"}
@@ -239,6 +272,18 @@ class ControlServer:
             self._write(c)
         elif c.closing:
             self._drop(c)
+
+    def _evictee(self) -> _Client:
+        """The connection that makes room for a new one: the longest idle, else the one
+        longest on part of a line, else the one whose replies have waited longest."""
+        clients = list(self._clients.values())
+        idle = [c for c in clients if c.idle()]
+        if idle:
+            return min(idle, key=lambda c: c.active)
+        partial = [c for c in clients if c.inbuf]
+        if partial:
+            return min(partial, key=lambda c: c.since)
+        return min(clients, key=lambda c: c.active)
 
     def _queue(self, c: _Client, reply: dict[str, Any]) -> None:
         c.outbuf += _line(reply)
@@ -276,6 +321,18 @@ class ControlServer:
 
 def _line(obj: dict[str, Any]) -> bytes:
     return (json.dumps(obj, default=str) + "\n").encode()
+
+
+def _group_id(group: str) -> int:
+    """The gid of ``group`` (a name or a number; "": none, -1); HilctlError if unknown."""
+    if not group:
+        return -1
+    if group.isdigit():
+        return int(group)
+    try:
+        return grp.getgrnam(group).gr_gid
+    except KeyError:
+        raise HilctlError(f"daemon.socket_group: no group {group!r} on this machine") from None
 
 
 def _refuse_if_live(path: Path) -> None:
@@ -346,3 +403,13 @@ def _request_once(socket_path: str, obj: dict[str, Any], timeout_s: float) -> di
     if not isinstance(reply, dict):
         raise HilctlError(f"{socket_path}: no valid reply from the daemon")
     return reply
+
+
+def submit(socket_path: str, session: str | Path, out: str | Path | None = None) -> dict[str, Any]:
+    """``session submit``: the session file and its scenario read here, their texts sent
+    (the daemon opens no path a client names); the daemon's reply. ConfigError (one line)
+    for a mistake in either file."""
+    req: dict[str, Any] = {"cmd": "submit", **Submission.read(session).as_request()}
+    if out is not None:
+        req["out"] = os.path.abspath(out)
+    return request(socket_path, req)

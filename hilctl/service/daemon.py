@@ -46,12 +46,13 @@ from hilctl.config import HilctlConfig, load_config
 from hilctl.control.observer import Observers, RunObserver
 from hilctl.control.run import Runner, RunResult
 from hilctl.core.planner import Plan
-from hilctl.errors import ConfigError
+from hilctl.errors import ConfigError, DiskFullError
 from hilctl.experiments.session import lockstep_runner
+from hilctl.experiments.session.disk import check_room
 from hilctl.io.protocol import Codec, HeartbeatState
 from hilctl.recording import RecorderProcess
 from hilctl.service import logs, privileges, requests, runners
-from hilctl.service.control_socket import ControlServer
+from hilctl.service.control_socket import ControlServer, Peer
 from hilctl.service.devices import Devices
 from hilctl.service.end_effector import EndEffectorView
 from hilctl.service.notify import Notifier
@@ -60,6 +61,8 @@ from hilctl.service.requests import Reply, refused
 from hilctl.service.run_view import RunView
 from hilctl.service.states import STATES_TO_START, DaemonEvent, DaemonState, next_state
 
+#: How often a lockstep session in the daemon reads the devices meanwhile (s).
+DEVICES_EVERY_S = 0.05
 #: What ``status`` says of the last realtime run's lateness (realtime.Overruns).
 LATENESS_KEYS = (
     "overruns", "late_ticks", "late_frames", "longest_overrun_ms", "longest_overrun_cpu_ms"
@@ -79,8 +82,11 @@ class Daemon:
         self.devices = Devices(self.codec, self.log)
         self._terminate, self._abort = "", ""
         self._view: RunView | None = None  # the running or last run, as status shows it
+        self._watched: RunObserver | None = None  # the running run's observers
+        self._abort_by: dict[str, int] | None = None  # the abort's peer, until recorded
         self._lateness: dict[str, Any] | None = None  # the last realtime run's overruns
         self._reload = self._fault_reset = False
+        self._devices_read_at = 0.0
         self.sessions = SessionQueue(self.log, self.notifier)
         self.privileges: dict[str, str] = {}
         #: The recorder process of every run, serving the live view when [live] asks.
@@ -95,7 +101,10 @@ class Daemon:
         """Run until SIGTERM/SIGINT; returns the exit status (0)."""
         try:
             self.devices.install_signals(self._on_signal)
-            self.control = ControlServer(self.cfg.daemon.socket_path, self.handle_request, self.log)
+            d = self.cfg.daemon
+            self.control = ControlServer(
+                d.socket_path, self.handle_request, self.log, group=d.socket_group
+            )
             self.control.start()
             self.devices.open_bus(self.cfg, self._heartbeat_state)
             self._start_recorder()
@@ -113,6 +122,7 @@ class Daemon:
 
     def _turn(self) -> None:
         self.notifier.watchdog()
+        self.devices.ask_identity()
         lost = self.devices.service(0.1)
         if lost:
             self._lose_demodulator(lost)
@@ -206,17 +216,28 @@ class Daemon:
         self.log.info("reloaded", config=str(self.config_path))
 
     # ------------------------------------------------------------------ requests
-    def handle_request(self, line: bytes) -> Reply:
-        """One request line → one reply (never raises). Runs in the control thread."""
+    def handle_request(self, line: bytes, peer: Peer | None = None) -> Reply:
+        """One request line from ``peer`` → one reply (never raises). Runs in the control
+        thread. Every request that moves or resets anything is logged with the peer's uid
+        and pid, refused or not."""
         parsed = requests.parse(line)
         if isinstance(parsed, dict):
             return parsed
         cmd, req = parsed
         if cmd == "status":
             return {"ok": True, **self.status()}
+        who = peer.as_dict() if peer is not None else {"uid": -1, "pid": 0}
+        reply = self._act(cmd, req, who)
+        log = self.log.info if reply.get("ok") else self.log.warning
+        log("request", cmd=cmd, ok=bool(reply.get("ok")), error=reply.get("error", ""), **who)
+        return reply
+
+    def _act(self, cmd: str, req: dict[str, Any], who: dict[str, int]) -> Reply:
         if cmd == "submit":
-            paths = requests.submit_paths(req, self.cfg.daemon.out_dir)
-            return paths if isinstance(paths, dict) else self.sessions.submit(*paths, self._refusal)
+            got = requests.submission(req, self.cfg.daemon.out_dir)
+            if isinstance(got, dict):
+                return got
+            return self.sessions.submit(*got, self._refusal, by=who, output=self.cfg.output)
         if cmd == "fault_reset":
             if self.state == DaemonState.RUNNING:
                 return refused("a session is running: abort it first")
@@ -224,11 +245,17 @@ class Daemon:
             return {"ok": True, "latched_faults": self.end_effector.latched()}
         if self.state != DaemonState.RUNNING:  # cmd == "abort"
             return refused(f"nothing to abort (state {self.state})")
-        self._abort = "aborted by the operator"
+        self._abort_by = who
+        self._abort = f"aborted by the operator (uid {who['uid']}, pid {who['pid']})"
         return {"ok": True, "aborting": str(self.sessions.session_dir)}
 
     def _refusal(self, clock: str) -> str:
-        """Why a session of ``clock`` cannot be accepted now ("" if it can)."""
+        """Why a session of ``clock`` cannot be accepted now ("" if it can): a realtime
+        one on a rig that is not ready, either on a disk without room for a run."""
+        try:
+            check_room(Path(self.cfg.daemon.out_dir), self.cfg.output)
+        except DiskFullError as err:
+            return str(err)
         return self._not_ready_for_realtime() if clock == "realtime" else ""
 
     def _not_ready_for_realtime(self) -> str:
@@ -251,12 +278,24 @@ class Daemon:
                 "clients": control.clients if control else 0,
                 "dropped": control.dropped if control else 0,
             },
-            "privileges": self.privileges,
+            "privileges": {**self.privileges, "heartbeat": self._heartbeat_sched()},
             "realtime": self._realtime_counts(),
             "run_now": self._run_now(),
             "live": self._live_status(),
+            "recorder": self._recorder_status(),
             "pid": os.getpid(),
         }
+
+    def _heartbeat_sched(self) -> str:
+        heartbeat = self.devices.heartbeat
+        return heartbeat.sched if heartbeat is not None else ""
+
+    def _recorder_status(self) -> dict[str, Any]:
+        """The recorder process (it is started again before the next session if gone)."""
+        rec = self.recorder
+        if rec is None:
+            return {"alive": False, "pid": None}
+        return {"alive": rec.alive, "pid": rec.proc.pid}
 
     def _live_status(self) -> dict[str, Any]:
         live, rec = self.cfg.live, self.recorder
@@ -281,6 +320,11 @@ class Daemon:
 
     # ------------------------------------------------------------------ sessions
     def _run_pending(self) -> None:
+        if self.recorder is not None and not self.recorder.alive:
+            self.log.error("the recorder process was gone: started again")
+            self.recorder.close()
+            self._start_recorder()
+
         def start(session: Any) -> str:  # under the queue's lock
             clock = session.session.clock
             why = self._refusal(clock)
@@ -290,7 +334,11 @@ class Daemon:
             return why
 
         self.sessions.run(
-            start, self._runner_for, self.recorder, lambda: self._terminate or self._abort
+            start,
+            self._runner_for,
+            self.recorder,
+            lambda: self._terminate or self._abort,
+            service=self._lockstep_poll,
         )
         up = self.devices.demod is not None
         self._event(DaemonEvent.SESSION_ENDED if up else DaemonEvent.SESSION_ENDED_WAITING, "")
@@ -301,7 +349,7 @@ class Daemon:
         inner = (
             self._realtime_runner
             if clock == "realtime"
-            else lockstep_runner(self._stop_reason, self.notifier.watchdog)
+            else lockstep_runner(self._stop_reason, self._lockstep_poll)
         )
 
         def run(
@@ -309,13 +357,37 @@ class Daemon:
         ) -> RunResult:
             self._view = view = RunView()  # the status reads the run from it
             watched = Observers(view, observer) if observer is not None else view
-            return inner(cfg, controller, seed, plan, watched)
+            self._watched = watched
+            try:
+                return inner(cfg, controller, seed, plan, watched)
+            finally:
+                self._watched = None
 
         return run
 
+    def _lockstep_poll(self) -> None:
+        """A lockstep run's poll (and the session report's wait): systemd's watchdog, and,
+        every :data:`DEVICES_EVERY_S`, the devices read as when idle. The end effector goes
+        on streaming its FBG frames and statuses while the daemon simulates: unread, they
+        fill the sockets, and an end effector held up by its own full stream cannot keep
+        its time."""
+        self.notifier.watchdog()
+        now = time.monotonic()
+        if now - self._devices_read_at >= DEVICES_EVERY_S:
+            self._devices_read_at = now
+            lost = self.devices.service(0.0)
+            if lost:
+                self._lose_demodulator(lost)
+
     def _stop_reason(self) -> str:
+        """Why the running insertion is to stop ("" if it is not); the first time an
+        operator's abort is seen, it goes into the run's recording with who asked."""
         if self._terminate:
             return f"{self._terminate} received: the daemon is stopping"
+        if self._abort and self._abort_by is not None and self._watched is not None:
+            by, self._abort_by = self._abort_by, None
+            t_s = self._view.row[0] if self._view is not None and self._view.row else 0.0
+            self._watched.on_event(t_s, "operator_request", {"request": "abort", **by})
         return self._abort
 
     def _realtime_runner(
@@ -326,16 +398,19 @@ class Daemon:
         plan: Plan,
         observer: RunObserver | None,
     ) -> RunResult:
-        result = runners.realtime(
-            cfg,
-            controller,
-            plan,
-            observer,
-            devices=self.devices,
-            log=self.log,
-            poll=self.notifier.watchdog,
-            stop=self._stop_reason,
-        )
+        # SCHED_FIFO for the insertion alone (hilctl.service.privileges).
+        fifo = self.privileges.get("sched", "").startswith("SCHED_FIFO")
+        with privileges.realtime(self.cfg.daemon.realtime_priority if fifo else 0):
+            result = runners.realtime(
+                cfg,
+                controller,
+                plan,
+                observer,
+                devices=self.devices,
+                log=self.log,
+                poll=self.notifier.watchdog,
+                stop=self._stop_reason,
+            )
         self._lateness = {k: result.figures.get(k) for k in LATENESS_KEYS}
         demod = self.devices.demod
         if demod is not None and not demod.is_open:

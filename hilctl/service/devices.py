@@ -25,10 +25,13 @@ from hilctl.io.drive_link import DriveLink
 from hilctl.io.protocol import Codec, HeartbeatState
 from hilctl.service.end_effector import EndEffectorView
 from hilctl.service.heartbeat import HeartbeatProducer
+from hilctl.service.privileges import HEARTBEAT_ABOVE
 
 #: The frames the idle view follows; everything else on the bus (our own frames looped
 #: back, heartbeats, ...) is dropped.
-_IDLE_VIEW = ("DriveStatus", "StageStatus")
+_IDLE_VIEW = ("DriveStatus", "StageStatus", "EndEffectorIdentity")
+#: While idle the end effector is asked who it is this often (s).
+IDENTITY_ASK_S = 1.0
 
 
 class Devices:
@@ -43,6 +46,7 @@ class Devices:
         self._demod_fd = -1  # the number the demodulator is in the selector under
         self._signal_pipe = socket.socketpair()
         self._signals_installed = False
+        self._asked_identity_at = -IDENTITY_ASK_S
 
     def install_signals(self, on_signal: Callable[[int], None]) -> None:
         """SIGTERM, SIGINT and SIGHUP to ``on_signal``, in the main thread; a self-pipe
@@ -67,7 +71,9 @@ class Devices:
         self.sel.register(self.bus.fileno(), selectors.EVENT_READ, "bus")
         self.log.info("bus up", interface=cfg.can.interface, channel=cfg.can.channel)
         period_s = cfg.can.heartbeat_period_ms / 1000.0
-        self.heartbeat = HeartbeatProducer(self.bus, self.codec, period_s, state)
+        prio = cfg.daemon.realtime_priority
+        above = prio + HEARTBEAT_ABOVE if prio > 0 else 0
+        self.heartbeat = HeartbeatProducer(self.bus, self.codec, period_s, state, above)
         self.heartbeat.start()
 
     def connect_demodulator(self, cfg: HilctlConfig) -> str | None:
@@ -110,7 +116,8 @@ class Devices:
         return lost
 
     def send_fault_reset(self) -> bool:
-        """The operator's fault reset on the bus (DriveCommand Enable 0, FaultReset 1)."""
+        """The operator's fault reset on the bus (DriveCommand Enable 0, FaultReset 1); the
+        daemon's own latch of a reboot goes with it."""
         if self.bus is None:
             return False
         try:
@@ -118,7 +125,21 @@ class Devices:
         except (can.CanError, OSError) as err:
             self.log.error("fault reset not sent", error=str(err))
             return False
+        self.end_effector.fault_reset()
         return True
+
+    def ask_identity(self) -> None:
+        """An IdentityRequest, at most every :data:`IDENTITY_ASK_S` while idle. The end
+        effector says who it is at boot, which the daemon may miss (the bus busy, the daemon
+        writing a report): asked again, a reboot shows as a new boot number."""
+        now = time.monotonic()
+        if self.bus is None:
+            return
+        if now - self._asked_identity_at < IDENTITY_ASK_S:
+            return
+        self._asked_identity_at = now
+        with contextlib.suppress(can.CanError, OSError):
+            self.bus.send(self.codec.encode("IdentityRequest", {}))
 
     @contextlib.contextmanager
     def lent(self) -> Iterator[tuple[can.BusABC, Demodulator]]:
@@ -176,6 +197,12 @@ class Devices:
                     continue
                 decoded = self.codec.receive(frame)
                 if decoded is not None:
-                    self.end_effector.update(*decoded, now)
+                    ee = self.end_effector
+                    before = ee.faults, ee.rebooted
+                    ee.update(*decoded, now)
+                    if ee.faults != before[0]:
+                        self.log.warning("end effector faults", latched=ee.latched() or "none")
+                    if ee.rebooted and not before[1]:
+                        self.log.warning("end effector rebooted", detail=ee.rebooted)
         except (can.CanError, OSError) as err:
             self.log.error("bus error while idle", error=str(err))

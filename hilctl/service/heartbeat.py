@@ -4,9 +4,11 @@ heartbeat_period_ms``, from a thread of its own.
 The end effector consumes it (firmware_sim/node.py): from the first heartbeat heard, silence
 for its heartbeat timeout latches HEARTBEAT_LOST, so a controller that dies while nothing
 moves still leaves the rig in a state that needs the operator. A thread, because the daemon's
-main thread blocks for seconds at times (a session's plan, its report's plots) and a heartbeat
+main thread blocks for seconds at times (a session's plan, a lockstep session) and a heartbeat
 says "this process is alive", not "this loop is on time": the control loop's own timeliness
-is watched by the end effector's command timeout and by systemd's watchdog. :meth:`close`
+is watched by the end effector's command timeout and by systemd's watchdog. The thread runs
+at a real-time priority above the loop's (:mod:`hilctl.service.privileges`), so that no work
+of the daemon's can starve it. :meth:`close`
 sends a last heartbeat with State STOPPED, which ends the monitoring on a clean exit.
 """
 
@@ -18,6 +20,7 @@ from collections.abc import Callable
 import can
 
 from hilctl.io.protocol import Codec, HeartbeatState
+from hilctl.service.privileges import raise_this_thread
 
 
 class HeartbeatProducer:
@@ -29,8 +32,12 @@ class HeartbeatProducer:
         codec: Codec,
         period_s: float,
         state: Callable[[], HeartbeatState],
+        priority: int = 0,
     ) -> None:
         self.bus, self.codec, self.period_s, self.state = bus, codec, period_s, state
+        #: SCHED_FIFO priority of the thread (0: none), and what the thread got.
+        self.priority = priority
+        self.sched = ""
         self.sent = 0
         self.failed = 0  # sends the bus refused (it is down: the end effector will notice)
         self._stop = threading.Event()
@@ -41,6 +48,7 @@ class HeartbeatProducer:
         self._thread.start()
 
     def _run(self) -> None:
+        self.sched = raise_this_thread(self.priority)
         while not self._stop.wait(self.period_s):
             self._send(self.state())
 

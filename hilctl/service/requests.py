@@ -2,10 +2,15 @@
 (docs/control-socket.md). Parsing and the checks of a request's fields are here; what a
 request does is the daemon's.
 
-    {"cmd": "submit", "session": "/abs/path.toml", "out": "/abs/dir"}  (out optional)
+    {"cmd": "submit", "session": {"file": NAME, "text": TOML},
+                      "scenario": {"file": NAME, "text": TOML}, "out": "/abs/dir"}
     {"cmd": "status"}
     {"cmd": "abort"}
     {"cmd": "fault_reset"}
+
+A submit carries the files' texts, read by the client (``Submission.read``): the daemon
+opens no path a client names, and writes only under its ``[daemon] out_dir`` (``out``, if
+given, must lie there).
 
 A malformed request gets ``{"ok": false, "error": "..."}``, never an exception.
 """
@@ -15,6 +20,8 @@ from __future__ import annotations
 import json
 import os
 from typing import Any
+
+from hilctl.experiments.session import Submission
 
 COMMANDS = ("submit", "status", "abort", "fault_reset")
 Reply = dict[str, Any]
@@ -38,13 +45,17 @@ def parse(line: bytes) -> tuple[str, dict[str, Any]] | Reply:
     return str(cmd), req
 
 
-def submit_paths(req: dict[str, Any], default_out: str) -> tuple[str, str] | Reply:
-    """A submit's session file and output directory, or the reply that refuses them."""
-    path, out = req.get("session"), req.get("out") or default_out
-    if not isinstance(path, str) or not path:
-        return refused('submit needs "session": the session file\'s path')
-    if not isinstance(out, str):
-        return refused('"out" must be a directory path')
-    if not os.path.isabs(path):
-        return refused(f"session path {path!r} must be absolute")
-    return path, out
+def submission(req: dict[str, Any], out_dir: str) -> tuple[Submission, str] | Reply:
+    """A submit's session and the directory its runs go to, or the reply that refuses
+    them: ``out`` must lie within ``out_dir`` (the one tree the daemon writes)."""
+    try:
+        sub = Submission.from_request(req)
+    except ValueError as err:
+        return refused(str(err))
+    out = req.get("out") or out_dir
+    if not isinstance(out, str) or not os.path.isabs(out):
+        return refused(f'"out" must be an absolute directory path (got {out!r})')
+    root, wanted = os.path.realpath(out_dir), os.path.realpath(out)
+    if os.path.commonpath([root, wanted]) != root:
+        return refused(f"out {out!r} is outside the daemon's out_dir ({out_dir})")
+    return sub, wanted

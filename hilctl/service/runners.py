@@ -68,6 +68,9 @@ def realtime(
     finally:
         codec.on_fault = None  # the run's loop reported its CAN faults; it is over
     if result.loop is not None:
-        devices.end_effector.drive_state = int(result.loop.status.drive_state)
-        devices.end_effector.faults = int(result.loop.status.drive_faults)
+        status, view = result.loop.status, devices.end_effector
+        view.drive_state = int(status.drive_state)
+        view.faults = int(status.drive_faults)
+        if status.identity is not None:  # a reboot the run saw is latched as one seen idle
+            view.identify(status.identity)
     return result

@@ -22,7 +22,8 @@ from pathlib import Path
 import pytest
 
 from hilctl.experiments.fwsim_process import wait_ready
-from hilctl.service.control_socket import request
+from hilctl.experiments.session import Submission
+from hilctl.service.control_socket import request, submit
 from hilctl.service.daemon import Daemon
 from hilctl.service.notify import Notifier
 
@@ -220,14 +221,27 @@ def test_control_socket_refuses_malformed_requests_clearly(lab: dict, tmp_path: 
     assert [r["ok"] for r in replies] == [False] * 6 + [True]  # the connection stays usable
     errors = [r["error"] for r in replies[:6]]
     assert "not JSON" in errors[0] and "JSON object" in errors[1]
-    assert "unknown cmd 'dance'" in errors[2] and "session" in errors[3]
-    assert "absolute" in errors[4] and "nothing to abort" in errors[5]
-    # A bad session file: the reply names the bad key, and the daemon carries on.
+    assert "unknown cmd 'dance'" in errors[2]
+    assert 'submit needs "session"' in errors[3] and 'submit needs "session"' in errors[4]
+    assert "nothing to abort" in errors[5]
+    # A bad session file's text: the reply names the file and the bad key, and the daemon
+    # carries on.
     bad = tmp_path / "bad.toml"
     bad.write_text('[session]\nname = "x"\nrepetitons = 3\n[[groups]]\nname = "a"\n'
                    'controller = "pid"\n', encoding="utf-8")  # fmt: skip
-    reply = request(lab["sock"], {"cmd": "submit", "session": str(bad)})
-    assert not reply["ok"] and "session.repetitons" in reply["error"]
+    good = Submission.read(_session(lab["tmp"], lab["cfg"], clock="lockstep"))
+    sent = {**good.as_request(), "session": {"file": "bad.toml", "text": bad.read_text()}}
+    reply = request(lab["sock"], {"cmd": "submit", **sent})
+    assert not reply["ok"] and reply["error"].startswith("bad.toml: session.repetitons")
+    # The daemon writes only under its out_dir: an out elsewhere is refused, and a session
+    # name cannot climb out of it either (it is slugged).
+    elsewhere = request(lab["sock"], {"cmd": "submit", **good.as_request(), "out": "/tmp"})
+    assert not elsewhere["ok"] and "outside the daemon's out_dir" in elsewhere["error"]
+    escaping = good.session_text.replace('name = "t-lockstep"', 'name = "../../../etc/x"')
+    sent = {**good.as_request(), "session": {"file": "s.toml", "text": escaping}}
+    reply = request(lab["sock"], {"cmd": "submit", **sent})
+    assert reply["ok"] and Path(reply["dir"]).parent == lab["tmp"] / "runs", reply
+    _wait_session_end(lab["sock"], Path(reply["dir"]), 60.0)
     # The CLI client reads the file first: a mistake in it is one line on stderr and exit
     # status 2, as from `session run`, before the daemon is asked anything; so is a file
     # that is not there.
@@ -247,7 +261,7 @@ def test_lockstep_session_through_the_daemon_and_sighup_reload(lab: dict) -> Non
     lab["procs"].append(daemon)
     _wait_state(lab["sock"], "waiting", 60.0)  # lockstep needs no end effector
     session = _session(lab["tmp"], lab["cfg"], clock="lockstep", reps=2)
-    reply = request(lab["sock"], {"cmd": "submit", "session": str(session)})
+    reply = submit(lab["sock"], session)
     assert reply["ok"], reply
     root = Path(reply["dir"])
     end = time.monotonic() + 120
@@ -279,7 +293,7 @@ def test_lockstep_session_through_the_daemon_and_sighup_reload(lab: dict) -> Non
 def test_sigterm_mid_insertion_stops_safely_and_keeps_the_recording(lab: dict) -> None:  # type: ignore[type-arg]
     cfg = _write_config(lab["tmp"], depth_mm=8.0, speed_mm_s=1.0, stall_tolerant=True)
     sim, daemon = _lab_up(lab, cfg)
-    reply = request(lab["sock"], {"cmd": "submit", "session": str(_session(lab["tmp"], cfg))})
+    reply = submit(lab["sock"], _session(lab["tmp"], cfg))
     assert reply["ok"], reply
     run = Path(reply["dir"]) / "rl-apid-01"
     end = time.monotonic() + 60
@@ -336,9 +350,7 @@ def test_abort_and_a_fault_end_the_session_never_the_daemon(lab: dict) -> None: 
     daemon = _start_daemon(cfg)
     lab["procs"].append(daemon)
     _wait_state(lab["sock"], "idle", 60.0)
-    reply = request(
-        lab["sock"], {"cmd": "submit", "session": str(_session(lab["tmp"], cfg, reps=3))}
-    )
+    reply = submit(lab["sock"], _session(lab["tmp"], cfg, reps=3))
     assert reply["ok"], reply
     # Idle says nothing yet: the daemon is idle before it takes the session up, too. The
     # session is over once the status names it as the last one.
@@ -355,7 +367,7 @@ def test_abort_and_a_fault_end_the_session_never_the_daemon(lab: dict) -> None: 
                     .replace("force_stop_depth_mm = 4.5", "force_stop_depth_mm = 45.0"),
                     encoding="utf-8")  # fmt: skip
     lock.write_text(lock.read_text(encoding="utf-8").replace(str(cfg), str(slow)), encoding="utf-8")
-    reply = request(lab["sock"], {"cmd": "submit", "session": str(lock)})
+    reply = submit(lab["sock"], lock)
     assert reply["ok"], reply
     _wait_state(lab["sock"], "running", 30.0)
     time.sleep(1.0)
@@ -394,7 +406,7 @@ def test_a_realtime_session_completes_with_its_report_and_the_daemon_goes_on(lab
     cfg = _write_config(lab["tmp"], depth_mm=4.0, speed_mm_s=2.0, stall_tolerant=True)
     sim, daemon = _lab_up(lab, cfg)
     session = _session(lab["tmp"], cfg)
-    reply = request(lab["sock"], {"cmd": "submit", "session": str(session)})
+    reply = submit(lab["sock"], session)
     assert reply["ok"], reply
     root = Path(reply["dir"])
     status = _wait_session_end(lab["sock"], root, 60.0)
@@ -440,7 +452,7 @@ def test_a_realtime_session_completes_with_its_report_and_the_daemon_goes_on(lab
             break
         time.sleep(0.05)
     assert ee["latched_faults"] == ["ESTOP"], ee
-    refused = request(lab["sock"], {"cmd": "submit", "session": str(session)})
+    refused = submit(lab["sock"], session)
     assert not refused["ok"] and "latched faults (ESTOP)" in refused["error"], refused
     reset = subprocess.run(
         [sys.executable, "-m", "hilctl", "fault-reset", "--socket", lab["sock"], "--json"],
@@ -448,7 +460,7 @@ def test_a_realtime_session_completes_with_its_report_and_the_daemon_goes_on(lab
     )  # fmt: skip
     assert reset.returncode == 0, reset.stderr
     assert json.loads(reset.stdout) == {"ok": True, "cleared": ["ESTOP"], "latched_faults": []}
-    reply = request(lab["sock"], {"cmd": "submit", "session": str(session)})
+    reply = submit(lab["sock"], session)
     assert reply["ok"], reply
     status = _wait_session_end(lab["sock"], Path(reply["dir"]), 60.0)
     assert status["last_session"]["result"] == "complete", status
@@ -473,7 +485,7 @@ def test_status_answers_within_a_second_through_a_session_start(lab: dict) -> No
     lab["procs"].append(daemon)
     _wait_state(lab["sock"], "waiting", 60.0)
     session = _session(lab["tmp"], lab["cfg"], clock="lockstep", reps=2)
-    reply = request(lab["sock"], {"cmd": "submit", "session": str(session)})
+    reply = submit(lab["sock"], session)
     assert reply["ok"], reply
     root = Path(reply["dir"])
     # The start (plan, warm-up of every kernel, the first replan) blocks the main thread
@@ -577,3 +589,52 @@ def test_a_daemon_on_a_virtual_bus_is_refused_in_one_line(tmp_path: Path) -> Non
     errors = [ln for ln in out.stderr.splitlines() if ln.startswith("hilctl: error:")]
     assert len(errors) == 1 and "can.interface" in errors[0] and "virtual" in errors[0]
     assert not (tmp_path / "d.sock").exists()  # the socket it had bound is gone
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO and the memory lock need root")
+def test_the_readme_service_example_never_starves_the_heartbeat(tmp_path: Path) -> None:
+    """The README's lab on one machine, as root: the daemon at config/daemon.toml's
+    real-time priority with its memory locked, firmware_sim at SCHED_FIFO above it. A
+    lockstep session first: it runs at the ordinary priority, and the daemon goes on
+    sending its heartbeat and reading the FBG stream. Then the shipped real-time session is
+    taken (nothing latched) and runs; the end effector never missed a heartbeat."""
+    from hilctl.config import HilctlConfig, load_config
+    from hilctl.devtools.lab import Lab, free_tcp_port
+
+    root = Path(__file__).resolve().parents[2]
+    data = load_config(root / "config" / "daemon.toml").model_dump()
+    data["can"]["udp_port"] = random.randint(40000, 60000)
+    data["demodulator"]["tcp_port"] = free_tcp_port()
+    data["daemon"].update(socket_path=str(tmp_path / "d.sock"), out_dir=str(tmp_path / "runs"))
+    cfg = HilctlConfig.model_validate(data)
+    assert cfg.daemon.realtime_priority > 0 and cfg.daemon.lock_memory
+    with Lab(tmp_path, cfg, sim_prefix=["chrt", "-f", "60"]) as lab:
+        assert lab.daemon is not None
+        lockstep = lab.submit(lab.session("lockstep", repetitions=2, clock="lockstep"))
+        assert lockstep["ok"], lockstep
+        lab.wait_state("running", 30.0)
+        policies = set()
+        while lab.status()["state"] == "running":
+            policies.add(os.sched_getscheduler(lab.daemon.pid))  # the main thread
+            time.sleep(0.2)
+        assert policies == {os.SCHED_OTHER}, policies
+        status = lab.wait_session_end(lockstep, 300.0)
+        assert status["last_session"]["result"] == "complete", status
+        assert status["end_effector"]["latched_faults"] == [], status
+        assert "SCHED_FIFO" in status["privileges"]["heartbeat"], status["privileges"]
+        realtime = lab.submit(root / "config" / "sessions" / "realtime-demo.toml")
+        assert realtime["ok"], realtime
+        lab.wait_state("running", 30.0)
+
+        def running() -> bool:
+            now = lab.status()
+            run = now.get("run_now") or {}
+            mine = now["session_dir"] == realtime["dir"]
+            return mine and run.get("state") == "active" and run.get("cycles", 0) > 1000
+
+        lab.wait(running, "a second of the real-time run")
+        assert os.sched_getscheduler(lab.daemon.pid) == os.SCHED_FIFO  # real time: FIFO
+        status = lab.wait_session_end(realtime, 300.0)
+    fw = lab.sim_report
+    print(f"realtime-demo beside FIFO firmware_sim: {status['last_session']['result']}")
+    assert fw["heartbeat_trips"] == 0 and fw["heartbeats"] > 0, fw

@@ -13,6 +13,7 @@ import contextlib
 import json
 import os
 import random
+import re
 import shutil
 import signal
 import socket
@@ -49,9 +50,12 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     # files a later wheel would carry. Its .git goes along: the build takes the version and
     # the revision from it, as a build from the lab's clone does.
     source = base / "source"
+    # symlinks=True: config/can/hilctl.dbc is a link in git, and a copy that followed it
+    # would be a type change, which makes the build's revision "dirty".
     shutil.copytree(
         ROOT,
         source,
+        symlinks=True,
         ignore=shutil.ignore_patterns(".venv", "build", "dist", "*.egg-info", "runs",
                                       "__pycache__", ".*_cache", ".hypothesis"),
     )  # fmt: skip
@@ -225,3 +229,14 @@ def test_the_systemd_unit_verifies_against_the_install(installed: Path, tmp_path
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
     assert "hilctl.service" not in out.stderr, out.stderr  # no warning about the unit
+    # Locked down: a dedicated user with two capabilities, the filesystem read-only but its
+    # state, the system calls of a service, its address families, and the rest that does
+    # not break it. systemd's own score of the unit (0 best, 10 worst).
+    score = subprocess.run(
+        [analyze, "security", "--offline=yes", str(tmp_path / "hilctl.service")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    overall = re.search(r"Overall exposure level for hilctl\.service: ([0-9.]+)", score.stdout)
+    assert overall is not None, score.stdout[-2000:] + score.stderr
+    print(f"systemd-analyze security: {overall.group(1)}")
+    assert float(overall.group(1)) <= 2.5, score.stdout

@@ -27,7 +27,7 @@ from mcap.reader import make_reader
 from hilctl.config import load_config
 from hilctl.errors import ConfigError
 from hilctl.recording import topics
-from hilctl.service.control_socket import request
+from hilctl.service.control_socket import request, submit
 
 ROOT = Path(__file__).resolve().parents[2]
 RATE_HZ = 20.0
@@ -115,14 +115,57 @@ async def _subscribe(url: str) -> tuple[Any, dict[int, str]]:
     return ws, channels
 
 
-async def _watch(url: str, seconds: float) -> dict[str, list[float]]:
+#: What a client may try to send a Foxglove server: publish on a channel of its own, set a
+#: parameter, call a service, fetch an asset, and what is no message at all.
+MEDDLING: list[str | bytes] = [
+    json.dumps(
+        {
+            "op": "advertise",
+            "channels": [
+                {"id": 1, "topic": "/hilctl/command", "encoding": "json", "schemaName": "x"}
+            ],
+        }
+    ),
+    bytes([1]) + struct.pack("<I", 1) + b'{"Enable": 1, "SetpointMm": 5.0}',
+    json.dumps({"op": "setParameters", "parameters": [{"name": "force_limit", "value": 99}]}),
+    json.dumps({"op": "subscribeParameterUpdates", "parameterNames": ["force_limit"]}),
+    bytes([2]) + struct.pack("<II", 1, 7) + b"abort",  # a service call request
+    json.dumps({"op": "fetchAsset", "uri": "file:///etc/shadow", "requestId": 1}),
+    json.dumps({"op": "subscribeConnectionGraph"}),
+    json.dumps({"op": "no such op"}),
+    "not json at all",
+    bytes(range(256)) * 64,
+]
+
+
+async def _meddle(url: str) -> tuple[list[str], list[str]]:
+    """Send every message of :data:`MEDDLING`; the server's capabilities, and what it
+    answered in words (status messages), as a meddler would see them."""
+    ws = await websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None)
+    info = json.loads(await asyncio.wait_for(ws.recv(), 20))
+    assert info["op"] == "serverInfo", info
+    for message in MEDDLING:
+        await ws.send(message)
+    said: list[str] = []
+    with contextlib.suppress(asyncio.TimeoutError, websockets.ConnectionClosed):
+        while True:
+            data = await asyncio.wait_for(ws.recv(), 1.0)
+            if isinstance(data, str):
+                said.append(json.loads(data)["op"])
+    await ws.close()
+    return list(info.get("capabilities", [])), said
+
+
+async def _watch(url: str, seconds: float) -> tuple[dict[str, list[float]], list[str]]:
     """What a reading client receives: arrival times per topic, over ``seconds`` from the
-    first /hilctl/cycle message. Meanwhile a second client subscribes and never reads, and a
-    third subscribes and vanishes."""
+    first /hilctl/cycle message. Meanwhile a second client subscribes and never reads, a
+    third subscribes and vanishes, and a fourth sends what a client may try to change
+    something with (:data:`MEDDLING`): the server's capabilities are returned."""
     ws, channels = await _subscribe(url)
     stalled, _ = await _subscribe(url)  # never read again
     gone, _ = await _subscribe(url)
     gone.transport.abort()  # type: ignore[attr-defined]
+    meddler = asyncio.create_task(_meddle(url))
     seen: dict[str, list[float]] = {}
     start = None
     while start is None or time.monotonic() - start < seconds:
@@ -138,13 +181,16 @@ async def _watch(url: str, seconds: float) -> dict[str, list[float]]:
                     json.loads(data[13:])  # a whole cycle message
     await ws.close()
     stalled.transport.abort()  # type: ignore[attr-defined]
-    return seen
+    capabilities, _ = await meddler
+    return seen, capabilities
 
 
 @pytest.mark.slow
-def test_the_live_view_serves_a_run_at_its_rate_and_a_stalled_viewer_changes_nothing(
+def test_the_live_view_serves_a_run_at_its_rate_and_no_viewer_changes_anything(
     tmp_path: Path,
 ) -> None:
+    """One viewer reads at the view's rate; one stalls, one vanishes, one tries every way a
+    Foxglove client has to change something: the run, its file and the daemon go on."""
     cfg = _daemon_config(tmp_path)
     sock = str(tmp_path / "d.sock")
     daemon = subprocess.Popen(
@@ -161,9 +207,11 @@ def test_the_live_view_serves_a_run_at_its_rate_and_a_stalled_viewer_changes_not
             '[[groups]]\nname = "RL-APID"\ncontroller = "rl-apid"\n',
             encoding="utf-8",
         )
-        reply = request(sock, {"cmd": "submit", "session": str(session)})
+        reply = submit(sock, session)
         assert reply["ok"], reply
-        seen = asyncio.run(_watch(url, 3.0))
+        seen, capabilities = asyncio.run(_watch(url, 3.0))
+        # Read-only: the server offers a client nothing to publish, set, call or fetch with.
+        assert capabilities == [], capabilities
         rate = len(seen[topics.CYCLE]) / 3.0
         assert 0.5 * RATE_HZ <= rate <= 1.2 * RATE_HZ, rate
         assert topics.SHAPE in seen and topics.CAN_FRAMES in seen and topics.FBG_FRAMES in seen
@@ -185,6 +233,11 @@ def test_the_live_view_serves_a_run_at_its_rate_and_a_stalled_viewer_changes_not
             for i, n in summary.statistics.channel_message_counts.items()
         }
         assert counts[topics.CYCLE] == rows == 60_000
+        # Nothing a client sent reached the file, nor the run (it is whole, as planned).
+        assert {c.topic for c in summary.channels.values()} == set(topics.SCHEMAS) | {topics.SHAPE}
+        meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
+        assert meta["result"]["faults"] == []
+        assert meta["result"]["depth_final_mm"] == pytest.approx(60.0, abs=1e-6)
     finally:
         daemon.send_signal(signal.SIGTERM)
         _, err = daemon.communicate(timeout=60)
@@ -215,7 +268,7 @@ def test_session_status_follow_is_a_live_panel_and_ctrl_c_ends_it(tmp_path: Path
             'clock = "lockstep"\n[[groups]]\nname = "RL-APID"\ncontroller = "rl-apid"\n',
             encoding="utf-8",
         )
-        assert request(sock, {"cmd": "submit", "session": str(session)})["ok"]
+        assert submit(sock, session)["ok"]
         _wait(sock, lambda s: (s.get("run_now") or {}).get("cycles", 0) > 100, 60.0)
         # Ctrl-C at several moments of the panel's refresh: raised as KeyboardInterrupt into
         # rich's Live, it can leave Live's lock held and the panel hung; it must end every

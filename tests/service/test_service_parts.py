@@ -14,11 +14,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+import can
 import pytest
 
 import hilctl.service.queue
 from hilctl.config import HilctlConfig
+from hilctl.dbc import shipped_identity
 from hilctl.errors import DeviceLostError, HilctlError
+from hilctl.experiments.session import Submission
 from hilctl.experiments.simulate import with_overrides
 from hilctl.io.bus import make_bus
 from hilctl.io.protocol import Codec, DriveFault, DriveState, HeartbeatState
@@ -54,36 +57,53 @@ def test_a_good_request_parses_to_its_command() -> None:
     assert requests.parse(b'{"cmd": "status"}\n') == ("status", {"cmd": "status"})
 
 
+GOOD = {"session": {"file": "s.toml", "text": ""}, "scenario": {"file": "c.toml", "text": ""}}
+
+
 @pytest.mark.parametrize(
     ("req", "says"),
     [
         ({}, 'submit needs "session"'),
-        ({"session": ""}, 'submit needs "session"'),
-        ({"session": 3}, 'submit needs "session"'),
-        ({"session": "rel/s.toml"}, "must be absolute"),
-        ({"session": "/abs/s.toml", "out": 5}, '"out" must be a directory path'),
+        ({"session": "/abs/s.toml"}, 'submit needs "session"'),  # a path: never opened
+        ({"session": {"file": "s.toml"}}, 'submit needs "session"'),
+        ({**GOOD, "scenario": {"file": 3, "text": ""}}, 'submit needs "scenario"'),
+        ({**GOOD, "out": 5}, '"out" must be an absolute directory path'),
+        ({**GOOD, "out": "rel"}, '"out" must be an absolute directory path'),
+        ({**GOOD, "out": "/var/lib/hilctl/other"}, "outside the daemon's out_dir"),
+        ({**GOOD, "out": "/var/lib/hilctl/runs/../../../etc"}, "outside the daemon's out_dir"),
     ],
 )
-def test_a_submits_paths_are_checked(req: dict[str, Any], says: str) -> None:
-    reply = requests.submit_paths(req, "/var/lib/hilctl/runs")
+def test_a_submit_is_checked(req: dict[str, Any], says: str) -> None:
+    reply = requests.submission(req, "/var/lib/hilctl/runs")
     assert isinstance(reply, dict) and says in reply["error"]
 
 
-def test_a_submit_without_out_goes_to_the_default() -> None:
-    assert requests.submit_paths({"session": "/a/s.toml"}, "/runs") == ("/a/s.toml", "/runs")
-    assert requests.submit_paths({"session": "/a/s.toml", "out": "/o"}, "/runs") == (
-        "/a/s.toml",
-        "/o",
-    )
+def test_a_submit_goes_to_the_out_dir_or_below_it() -> None:
+    sub, out = requests.submission(GOOD, "/runs")  # type: ignore[misc]
+    assert out == "/runs" and sub.session_file == "s.toml"
+    _, below = requests.submission({**GOOD, "out": "/runs/mine"}, "/runs")  # type: ignore[misc]
+    assert below == "/runs/mine"
 
 
 # --------------------------------------------------------------------------- end effector
+
+
+def _identity(boot_id: int, reason: int = 1, crc32: int | None = None) -> dict[str, int]:
+    ours = shipped_identity()
+    return {
+        "Reason": reason,
+        "ProtocolVersion": ours.version,
+        "DbcCrc32": ours.crc32 if crc32 is None else crc32,
+        "BootId": boot_id,
+    }
 
 
 def test_the_idle_view_refuses_a_silent_or_latched_end_effector() -> None:
     view = EndEffectorView()
     assert "no DriveStatus" in view.refusal(now=100.0)
     view.update("DriveStatus", {"State": int(DriveState.FAULT), "Faults": 8 | 1}, now=100.0)
+    assert "has not said who it is" in view.refusal(now=100.5)
+    view.update("EndEffectorIdentity", _identity(boot_id=7), now=100.5)
     why = view.refusal(now=100.5)
     assert "latched faults" in why and DriveFault(8).name in why and "fault-reset" in why
     view.update("DriveStatus", {"State": int(DriveState.DISABLED), "Faults": 0}, now=101.0)
@@ -91,6 +111,28 @@ def test_the_idle_view_refuses_a_silent_or_latched_end_effector() -> None:
     assert "no DriveStatus" in view.refusal(now=101.0 + END_EFFECTOR_SILENT_S + 0.01)
     view.update("StageStatus", {"DepthMm": 7.5}, now=102.0)
     assert view.as_dict(102.0)["depth_mm"] == 7.5
+
+
+def test_a_reboot_is_latched_until_the_fault_reset_and_another_dbc_refused() -> None:
+    """A rebooted end effector has lost the state a run relied on: the daemon refuses until
+    the operator's fault reset, however quiet the end effector is after it."""
+    view = EndEffectorView()
+    view.update("DriveStatus", {"State": int(DriveState.DISABLED), "Faults": 0}, now=10.0)
+    view.update("EndEffectorIdentity", _identity(boot_id=7, reason=0), now=10.0)
+    assert view.refusal(now=10.0) == ""  # the first boot heard says nothing of a reboot
+    view.update("EndEffectorIdentity", _identity(boot_id=7), now=10.5)  # asked again: same
+    assert view.refusal(now=10.5) == ""
+    view.update("EndEffectorIdentity", _identity(boot_id=7, reason=0), now=10.6)  # a boot
+    assert "rebooted (boot 7 after boot 7)" in view.refusal(now=10.6)
+    view.update("EndEffectorIdentity", _identity(boot_id=9), now=10.7)  # a new boot number
+    assert "rebooted (boot 9 after boot 7)" in view.refusal(now=10.7)
+    assert view.as_dict(10.7)["rebooted"] == "boot 9 after boot 7"
+    view.fault_reset()
+    assert view.refusal(now=10.7) == ""
+    view.update("EndEffectorIdentity", _identity(boot_id=9, crc32=0x1234), now=10.8)
+    why = view.refusal(now=10.8)
+    assert "the end effector speaks" in why and "update one of them" in why
+    assert view.as_dict(10.8)["identity"]["matches"] is False
 
 
 # --------------------------------------------------------------------------- queue
@@ -116,11 +158,24 @@ def _queue() -> SessionQueue:
 
 
 def test_the_queue_holds_one_session_and_refuses_a_second(tmp_path: Path) -> None:
-    q, path = _queue(), _session_file(tmp_path)
-    first = q.submit(str(path), str(tmp_path / "out"), lambda clock: "")
+    q, sub = _queue(), Submission.read(_session_file(tmp_path))
+    first = q.submit(sub, str(tmp_path / "out"), lambda clock: "")
     assert first["ok"] and Path(first["dir"]).is_dir() and q.waiting_clock() == "lockstep"
-    second = q.submit(str(path), str(tmp_path / "out"), lambda clock: "")
-    assert not second["ok"] and "busy" in second["error"]
+    second = q.submit(sub, str(tmp_path / "out"), lambda clock: "")
+    assert not second["ok"] and "busy" in second["error"] and first["dir"] in second["error"]
+
+
+def test_a_session_runs_what_was_submitted_whatever_its_files_become(tmp_path: Path) -> None:
+    """The daemon never reads the session's files: they are read once, by the client.
+    Changed on disk after the submit, the run and its config.json are what was sent."""
+    path = _session_file(tmp_path)
+    sub = Submission.read(path)
+    (tmp_path / "c.toml").write_text("[insertion]\ndepth_mm = 9.0\n", encoding="utf-8")
+    path.unlink()
+    q = _queue()
+    assert q.submit(sub, str(tmp_path / "out"), lambda clock: "")["ok"]
+    assert q.pending is not None and q.pending.cfg.insertion.depth_mm == 4.0
+    assert (q.pending.root / "session.toml").read_text(encoding="utf-8") == sub.session_text
 
 
 def test_the_queue_asks_the_daemon_with_the_sessions_clock(tmp_path: Path) -> None:
@@ -130,18 +185,19 @@ def test_the_queue_asks_the_daemon_with_the_sessions_clock(tmp_path: Path) -> No
         asked.append(clock)
         return "not ready: waiting"
 
-    reply = q.submit(str(path), str(tmp_path / "out"), refuse)
+    reply = q.submit(Submission.read(path), str(tmp_path / "out"), refuse)
     assert asked == ["lockstep"] and reply == {"ok": False, "error": "not ready: waiting"}
     assert q.pending is None
-    bad = q.submit(str(tmp_path / "missing.toml"), str(tmp_path / "out"), lambda c: "")
-    assert not bad["ok"] and "missing.toml" in bad["error"]
+    broken = Submission("s.toml", "[session]\nname = 3\n", "c.toml", "")
+    bad = q.submit(broken, str(tmp_path / "out"), lambda c: "")
+    assert not bad["ok"] and bad["error"].startswith("s.toml: ")
 
 
 @pytest.mark.parametrize(
     ("outcome", "result"),
     [
         ((True, False), "complete"),
-        ((False, False), "ended by a fault (see the runs' INCOMPLETE)"),
+        ((False, False), "fault at rl-apid-01: disk full: 3.0 MB free"),
         ((False, True), "interrupted: SIGTERM"),
         (HilctlError("disk full"), "failed: disk full"),
         (ZeroDivisionError("bug"), "failed: internal error: ZeroDivisionError: bug"),
@@ -150,14 +206,17 @@ def test_the_queue_asks_the_daemon_with_the_sessions_clock(tmp_path: Path) -> No
 def test_every_ending_of_a_session_is_recorded_and_the_queue_is_free_again(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, outcome: Any, result: str
 ) -> None:
-    def run_prepared(*args: Any, **kwargs: Any) -> tuple[bool, bool]:
+    def run_prepared(prepared: Any, *args: Any, **kwargs: Any) -> tuple[bool, bool]:
         if isinstance(outcome, BaseException):
             raise outcome
+        if outcome == (False, False):  # the run that faulted says why, as record_run leaves it
+            (prepared.root / "rl-apid-01").mkdir()
+            (prepared.root / "rl-apid-01" / "INCOMPLETE").write_text("disk full: 3.0 MB free\n")
         return outcome  # type: ignore[no-any-return]
 
     monkeypatch.setattr(hilctl.service.queue, "run_prepared", run_prepared)
     q = _queue()
-    q.submit(str(_session_file(tmp_path)), str(tmp_path / "out"), lambda c: "")
+    q.submit(Submission.read(_session_file(tmp_path)), str(tmp_path / "out"), lambda c: "")
     q.run(lambda session: "", lambda clock: lambda *a: {}, None, lambda: "SIGTERM")  # type: ignore[arg-type,return-value]
     assert q.last_session is not None and q.last_session["result"] == result
     assert q.pending is None and q.session_dir is None and q.run_label == ""
@@ -165,7 +224,7 @@ def test_every_ending_of_a_session_is_recorded_and_the_queue_is_free_again(
 
 def test_a_session_that_may_not_start_is_recorded_as_not_started(tmp_path: Path) -> None:
     q = _queue()
-    q.submit(str(_session_file(tmp_path)), str(tmp_path / "out"), lambda c: "")
+    q.submit(Submission.read(_session_file(tmp_path)), str(tmp_path / "out"), lambda c: "")
     q.run(lambda session: "latched faults", lambda clock: pytest.fail, None, lambda: "")  # type: ignore[arg-type,return-value]
     assert q.last_session is not None
     assert q.last_session["result"] == "not started: latched faults"
@@ -320,6 +379,73 @@ def test_privileges_say_what_was_asked_for_and_what_was_obtained() -> None:
         gc.unfreeze()
     assert got == {"sched": "SCHED_OTHER (realtime_priority = 0)", "gc": "frozen after start-up"}
     json.dumps(got)  # it goes into status as it is
+
+
+def test_the_main_thread_is_real_time_only_inside_the_block() -> None:
+    """SCHED_FIFO for a real-time insertion, given back after it (a lockstep session or a
+    report after it must not run at real-time priority); refused where not permitted."""
+    import os
+
+    before = os.sched_getscheduler(0)
+    try:
+        with privileges.realtime(10):
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO
+            assert os.sched_getparam(0).sched_priority == 10
+    except PermissionError:
+        pytest.skip("SCHED_FIFO is not permitted here")
+    assert os.sched_getscheduler(0) == before
+
+
+def test_a_daemon_started_real_time_is_ordinary_between_insertions() -> None:
+    """Started at SCHED_FIFO (a unit's CPUSchedulingPolicy, chrt), the main thread is made
+    ordinary: it takes FIFO for each real-time insertion only."""
+    import os
+    import threading
+
+    got: list[int] = []
+
+    def started_fifo() -> None:  # a thread of its own: the test's policy is left alone
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))
+        except PermissionError:
+            got.append(-1)
+            return
+        privileges.ordinary()
+        got.append(os.sched_getscheduler(0))
+
+    t = threading.Thread(target=started_fifo)
+    t.start()
+    t.join()
+    if got == [-1]:
+        pytest.skip("SCHED_FIFO is not permitted here")
+    assert got == [os.SCHED_OTHER]
+
+
+def test_the_heartbeat_runs_above_the_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The heartbeat's thread takes its own real-time priority, so that nothing the main
+    thread does can starve it (it did: a lockstep session at SCHED_FIFO latched the end
+    effector's HEARTBEAT_LOST)."""
+    import os
+
+    from hilctl.service.heartbeat import HeartbeatProducer
+
+    bus = can.Bus(interface="virtual", channel="hb-prio")
+    seen: list[int] = []
+
+    def state() -> HeartbeatState:
+        seen.append(os.sched_getscheduler(0))
+        return HeartbeatState.IDLE
+
+    hb = HeartbeatProducer(bus, Codec.load(), 0.01, state, priority=11)
+    try:
+        hb.start()
+        time.sleep(0.2)
+    finally:
+        hb.close()
+        bus.shutdown()
+    if hb.sched.startswith("SCHED_OTHER (SCHED_FIFO refused"):
+        pytest.skip("SCHED_FIFO is not permitted here")
+    assert hb.sched == "SCHED_FIFO 11" and seen and set(seen) == {os.SCHED_FIFO}
 
 
 # --------------------------------------------------------------------------- the CLI client
