@@ -20,7 +20,7 @@ from hilctl.cli.service import cmd_daemon, cmd_fault_reset, cmd_session_client
 from hilctl.cli.simulation import cmd_report, cmd_session_run, cmd_simulate
 from hilctl.cli.study import cmd_study_run
 from hilctl.config import CONTROLLER_NAMES
-from hilctl.errors import HilctlError, SessionInterrupted
+from hilctl.errors import DiskFullError, HilctlError, RunFailed, SessionInterrupted
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -85,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="REV",
         help="pair each insertion with one on another revision (git) of hilctl: the ratio",
     )
+    q = bench("soak", "the daemon beside firmware_sim, real-time sessions back to back")
+    q.add_argument("--minutes", type=float, default=20.0, help="how long (default 20)")
     q = bench("controller", "per-cycle update cost of PID and RL-APID")
     q.add_argument("--cycles", type=int, default=100_000, help="timed cycles (default 100000)")
 
@@ -195,6 +197,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (KeyboardInterrupt, SessionInterrupted):
         print("hilctl: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except (DiskFullError, RunFailed) as err:  # it ran (or found no room) and failed
+        print(f"hilctl: error: {err}", file=sys.stderr)
+        return 1
     except HilctlError as err:
         print(f"hilctl: error: {err}", file=sys.stderr)
         return EXIT_USAGE

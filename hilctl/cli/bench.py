@@ -6,6 +6,7 @@ import argparse
 
 from hilctl.cli.common import load_scenario, print_json, table
 from hilctl.config import HilctlConfig
+from hilctl.errors import HilctlError
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -13,6 +14,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         bench,
         lockstep_bench,
         realtime_bench,
+        soak,
     )
 
     cfg = load_scenario(args.config) if args.config else HilctlConfig()
@@ -31,6 +33,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
             against=args.against,
             config_path=args.config,
         )
+    elif args.bench_command == "soak":
+        if args.minutes <= 0:
+            raise HilctlError("bench soak: --minutes must be above 0")
+        out = soak.bench_soak(cfg, minutes=args.minutes)
     else:
         out = bench.bench_controller(cfg, cycles=args.cycles)
     if args.json:
