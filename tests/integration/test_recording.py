@@ -861,9 +861,11 @@ def test_a_recorder_synced_has_finished_the_file_of_every_run_that_ended(tmp_pat
         os.kill(process.proc.pid, signal.SIGSTOP)
         try:
             out = run_lockstep(cfg, "rl-apid", seed=1, plan=plan, observer=rec).figures
-            rec.close()
         finally:
             os.kill(process.proc.pid, signal.SIGCONT)
+        # Closed once it runs again: close() waits for the recorder to say the file is whole.
+        closed = rec.close()
+        assert closed["complete"], closed
         assert process.sync(), process.error
         with (tmp_path / "run.mcap").open("rb") as f:
             summary = make_reader(f).get_summary()

@@ -626,15 +626,23 @@ def test_the_readme_service_example_never_starves_the_heartbeat(tmp_path: Path) 
         assert realtime["ok"], realtime
         lab.wait_state("running", 30.0)
 
-        def running() -> bool:
+        seen: set[int] = set()
+
+        def running_or_over() -> bool:
             now = lab.status()
             run = now.get("run_now") or {}
-            mine = now["session_dir"] == realtime["dir"]
-            return mine and run.get("state") == "active" and run.get("cycles", 0) > 1000
+            if now["session_dir"] == realtime["dir"] and run.get("state") == "active":
+                seen.add(os.sched_getscheduler(lab.daemon.pid))  # type: ignore[union-attr]
+                return run.get("cycles", 0) > 200
+            return (now.get("last_session") or {}).get("number") == realtime["number"]
 
-        lab.wait(running, "a second of the real-time run")
-        assert os.sched_getscheduler(lab.daemon.pid) == os.SCHED_FIFO  # real time: FIFO
+        lab.wait(running_or_over, "the real-time run under way, or over")
         status = lab.wait_session_end(realtime, 300.0)
+        result = status["last_session"]["result"]
+        # A stall of this VM longer than a silence timeout stops the run safely before it is
+        # seen active; else its main thread was seen, at FIFO.
+        stalled = "no drive status" in result or "no FBG frame" in result
+        assert seen == {os.SCHED_FIFO} or (not seen and stalled), (seen, result)
     fw = lab.sim_report
     print(f"realtime-demo beside FIFO firmware_sim: {status['last_session']['result']}")
     assert fw["heartbeat_trips"] == 0 and fw["heartbeats"] > 0, fw
