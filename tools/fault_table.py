@@ -2,7 +2,8 @@
 """The fault-injection figures (issues 7 and 12): every fault of the suite, N runs each,
 against the daemon's real-time loop and firmware_sim as separate processes over
 udp_multicast; and the controller SIGKILLed mid-insertion, timed on the bus at the end
-effector. Writes docs/faults.md (and prints it).
+effector. Writes its section of docs/faults.md (and prints it); tools/lab_faults.py writes the lab
+PC's.
 
 Usage: python tools/fault_table.py [--runs 3] [--out docs/faults.md]
 """
@@ -17,13 +18,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-from hilctl.devtools.docs import generated_by
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from hilctl.devtools.faultbench import (  # noqa: E402
+from hilctl.devtools.docs import generated_by, replace_section
+from hilctl.devtools.faultbench import (
     AT_DEPTH_MM,
+    FAULTS_DOC_TITLE,
     FORCE_ZERO_N,
     KILL_DEPTH_MM,
     SUITE,
@@ -32,11 +30,18 @@ from hilctl.devtools.faultbench import (  # noqa: E402
     run_fault_retrying,
 )
 
+ROOT = Path(__file__).resolve().parents[1]
+
+
+#: The faults a run must live through (not stopping is their expected outcome): a
+#: temperature step, an FBG sequence that wraps, an FBG clock that goes back (counted).
+RUN_THROUGH = ("temperature_step", "fbg_sequence_wrap", "fbg_clock_back")
+
 
 def _run(kind: str) -> dict:  # type: ignore[type-arg]
-    """One figure. A temperature step must run to its end (not stopping is its expected
-    outcome): one run with stall-tolerant silence timeouts."""
-    if kind == "temperature_step":
+    """One figure. A fault the run must live through runs once, with stall-tolerant
+    silence timeouts."""
+    if kind in RUN_THROUGH:
         r = run_fault(kind, tolerant=True)
         r["attempts"] = 1
         return r
@@ -54,6 +59,8 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--out", default=str(ROOT / "docs" / "faults.md"))
     args = ap.parse_args()
+    if args.runs < 1:
+        ap.error("--runs must be at least 1")
     rows, raw = [], {}
     for kind in SUITE:
         results = [_run(kind) for _ in range(args.runs)]
@@ -76,6 +83,9 @@ def main() -> int:
         if kind == "temperature_step":
             errs = [abs(r["tip_estimate_final_mm"] - r["true_tip_final_mm"]) for r in results]
             extra = f"final tip estimate error ≤ {max(errs):.3f} mm"
+        elif kind in ("fbg_sequence_wrap", "fbg_clock_back"):
+            faults = sorted({r["fbg_order_faults"] for r in results})
+            extra = f"FBG order faults counted: {'/'.join(map(str, faults))}"
         rows.append(
             (
                 kind,
@@ -97,7 +107,7 @@ def main() -> int:
         kills.append(k)
     raw["controller_sigkill"] = kills
     lines = [
-        "# Faults: injection → zero-force command, and the end effector on its own",
+        "## On the bus: injection → zero-force command",
         "",
         generated_by(f"python tools/fault_table.py --runs {args.runs}") + " Each run: a 4 mm "
         "insertion at 2 mm/s in real time (1 kHz), the daemon's loop "
@@ -108,6 +118,10 @@ def main() -> int:
         "The time is from the injection to the first DriveCommand with Enable = 0 received by "
         "firmware_sim's drive, both stamped on CLOCK_MONOTONIC; for `sigkill` firmware_sim is "
         "dead, so it is the loop's own (kill → safe stop sent).",
+        "",
+        "The faults a run lives through (a temperature step, an FBG sequence that wraps "
+        "from 2³²−1 to 0, an FBG timestamp that goes back) run once each and must end `done`; "
+        "a wrap counts no fault, a clock that goes back counts one.",
         "",
         "| fault | end state | stop reason | median ms | max ms | measured at "
         "| data complete to the stop | re-runs (stall before injection) | note |",
@@ -148,7 +162,7 @@ def main() -> int:
     ]
     text = "\n".join(lines)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(text, encoding="utf-8")
+    replace_section(Path(args.out), "bus", text, title=FAULTS_DOC_TITLE)
     Path(args.out).with_suffix(".json").write_text(
         json.dumps(raw, indent=1, default=str), encoding="utf-8"
     )

@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """Regenerate every figure file in docs/ and config/, each by the tool that owns it, in turn:
 the closed-loop results, the paper's strategy, the population study (docs/results.md,
-docs/paper-strategy.md), the faults (docs/faults.md, faults.json), the control socket under
-abuse (docs/control-socket.md), the speed figures (docs/performance.md) and the Foxglove
-layout (config/foxglove/hilctl-layout.json).
+docs/paper-strategy.md), the faults on the bus and on the lab PC with the soak
+(docs/faults.md, faults.json, faults-lab.json), the control socket under abuse
+(docs/control-socket.md), the speed figures (docs/performance.md) and the Foxglove layout
+(config/foxglove/hilctl-layout.json).
 
 The whole set takes a few hours on 2 cores, most of it the 200-patient study; ``--only``
 picks some. Each tool's own options are its defaults; run a tool by hand for others.
@@ -27,6 +28,7 @@ TOOLS = {
     "paper": ["tools/paper_strategy.py"],
     "population": ["tools/population_results.py"],
     "faults": ["tools/fault_table.py"],
+    "lab": ["tools/lab_faults.py"],
     "socket": ["tools/control_socket_load.py"],
     "performance": ["tools/performance.py"],
     "layout": ["tools/foxglove_layout.py"],

@@ -36,6 +36,9 @@ from hilctl.service.control_socket import request, submit
 from hilctl.service.run_view import RunView
 
 #: Every fault of the suite: the [faults] kinds, and the ones done from outside.
+#: docs/faults.md's title: tools/fault_table.py writes its bus sections, tools/lab_faults.py
+#: the lab PC's and the soak's.
+FAULTS_DOC_TITLE = "# Faults: on the bus, the end effector on its own, and the lab PC"
 SUITE: tuple[str, ...] = (*[k for k in FAULT_KINDS if k != "none"], "sigkill")
 #: Where the fault starts (early: 0.25 s in, so that few runs meet a VM stall first), and
 #: the insertion (4 mm at 2 mm/s: 2 s of real time).
@@ -148,6 +151,7 @@ def run_fault(
         "last_recorded_depth_mm": float(depth_col[-1]) if rec.n else None,
         "can_counters": {k: v for k, v in vars(loop.codec.counters).items() if v and k != "good"},
         "fbg_bad_frames": loop.counters["fbg_bad"],
+        "fbg_order_faults": loop.frame_order.faults,
         "drive_enabled_at_end": fw.get("enabled"),
         "true_tip_final_mm": fw.get("tip_mm"),
         "sim_max_tick_late_ms": fw.get("max_tick_late_ms"),

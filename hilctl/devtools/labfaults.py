@@ -6,7 +6,7 @@ Each scenario returns its figures: the time from the fault to the zero-force com
 end effector, from firmware_sim's CLOCK_MONOTONIC stamp of the first DriveCommand with
 Enable = 0, where firmware_sim lives through the fault; else hilctl's own, from its log),
 what the run's files hold afterwards, and what the daemon says. Used by
-``tests/service/test_lab_faults.py`` and ``tools/fault_table.py``.
+``tests/service/test_lab_faults.py`` and ``tools/lab_faults.py``.
 """
 
 from __future__ import annotations
@@ -183,6 +183,46 @@ def disk_full_realtime(work: Path) -> dict[str, Any]:
     }
 
 
+def disk_full_lockstep(work: Path) -> dict[str, Any]:
+    """``hilctl session run`` (lockstep, two runs) with its out dir a 3 MB tmpfs that the
+    first run fills: the run stops safely at the cycle the free space falls under
+    ``[output] min_free_mb``, the session with it, and the CLI says so in one line."""
+    import sys  # lazy: only this scenario starts the CLI
+
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "scenario.toml").write_text(
+        "[insertion]\ndepth_mm = 40.0\n[seeds]\ndepths_mm = [20.0, 40.0]\n"
+        "[plan]\nforce_stop_depth_mm = 30.0\n[output]\nmin_free_mb = 1.5\nreserve_mb = 0.6\n",
+        encoding="utf-8",
+    )
+    session = work / "session.toml"
+    session.write_text(
+        '[session]\nname = "full"\nconfig = "scenario.toml"\nrepetitions = 2\n'
+        '[[groups]]\nname = "RL-APID"\ncontroller = "rl-apid"\n',
+        encoding="utf-8",
+    )
+    with small_disk(work / "disk", 3) as disk:
+        out = subprocess.run(
+            [sys.executable, "-m", "hilctl", "session", "run", str(session), "--out", str(disk),
+             "--jobs", "1"],
+            capture_output=True, text=True, timeout=600, check=False,
+        )  # fmt: skip
+        (root,) = disk.iterdir()
+        runs = sorted(p.name for p in root.iterdir() if p.is_dir())
+        files = _files(root / runs[0])
+    lines = out.stderr.strip().splitlines()
+    return {
+        "fault": "disk full (lockstep)",
+        "zero_force_ms": 0.0,  # lockstep: the zero-force command goes in the stopping cycle
+        "measured_at": "the stopping cycle (lockstep)",
+        "session_result": lines[-1] if lines else "",
+        "exit_code": out.returncode,
+        "tracebacks": out.stderr.count("Traceback"),
+        "runs": runs,
+        "files": files,
+    }
+
+
 def _disabled_after_ms(fw: dict[str, Any], at: float) -> float | None:
     """The time (ms) from ``at`` (CLOCK_MONOTONIC) to firmware_sim's first disable of its
     drive after it, from its exit report (None: none came)."""
@@ -236,6 +276,20 @@ def recorder_killed(work: Path, written_bytes: int = 600_000) -> dict[str, Any]:
         "next_files": next_files,
         "recorder_restarted": restarted and new != old,
     }
+
+
+def other_dbc_revision(where: Path) -> Path:
+    """A DBC file with the same messages as hilctl's and one comment changed, in ``where``:
+    another revision of the protocol file, whose CRC-32 differs."""
+    from hilctl.dbc import dbc_text  # lazy: only this scenario needs the file's text
+
+    where.mkdir(parents=True, exist_ok=True)
+    other = where / "other.dbc"
+    revised = dbc_text().replace('CM_ BO_ 1796 "', 'CM_ BO_ 1796 "A later revision. ')
+    if revised == dbc_text():
+        raise RuntimeError("the DBC has no comment on IdentityRequest (1796) to revise")
+    other.write_text(revised, encoding="utf-8")
+    return other
 
 
 def end_effector_reboot(work: Path, other_dbc: Path | None = None) -> dict[str, Any]:

@@ -268,7 +268,8 @@ def _figures(
         "latency_us_p99_first10": statistics.median(first) if first else None,
         "latency_us_p99_first10_range": [lo, hi],
         "latency_us_p99_last10": last_median,
-        "latency_last10_within_first10": bool(first and lo <= last_median <= hi),
+        # Within the spread, or under it: a soak looks for what gets worse.
+        "latency_last10_within_first10": bool(first and last_median <= hi),
         "firmware_sim_heartbeat_trips": fw.get("heartbeat_trips"),
         "firmware_sim_watchdog_trips": fw.get("watchdog_trips"),
         "firmware_sim_missed_cycles": (fw.get("latency") or {}).get("missed_cycles"),

@@ -3,7 +3,7 @@ the daemon, separate processes): a disk that fills mid-insertion, the recorder k
 end effector rebooting (and coming back with another DBC), a crowd on the control socket,
 the operator's mistakes. Each ends in a safe stop with its reason, files that say what
 happened, and a daemon that is up and says why it refuses what it refuses. The figures:
-``python tools/fault_table.py`` (hilctl/devtools/labfaults.py)."""
+``python tools/lab_faults.py`` (hilctl/devtools/labfaults.py)."""
 
 from __future__ import annotations
 
@@ -83,10 +83,8 @@ def test_an_end_effector_back_with_another_dbc_is_refused_after_the_reset_too(
 ) -> None:
     """Same messages, another revision of the file (a comment changed): its CRC-32 differs,
     and hilctl drives no end effector built against a DBC it was not."""
-    other = tmp_path / "other.dbc"
-    revised = dbc_text().replace('CM_ BO_ 1796 "', 'CM_ BO_ 1796 "A later revision. ')
-    assert revised != dbc_text()
-    other.write_text(revised, encoding="utf-8")
+    other = labfaults.other_dbc_revision(tmp_path)
+    assert other.read_text(encoding="utf-8") != dbc_text()
     r = labfaults.end_effector_reboot(tmp_path / "lab", other_dbc=other)
     assert r["end_effector"]["identity"]["matches"] is False, r
     assert "the end effector speaks" in r["refused"], r
