@@ -1,8 +1,8 @@
 """The firmware_sim CAN node: the end effector behind the protocol of the DBC (spec §3, §5).
 
 It consumes DriveCommand, StageCommand, EmergencyStop, HeartbeatHilctl, IdentityRequest and
-(lockstep) Sync; it produces DriveStatus and StageStatus every tick, its heartbeat every
-``HEARTBEAT_TICKS`` ticks, FBG frames through ``fbg_sink`` (an in-memory queue, a pty or a
+(lockstep) Sync; it produces DriveStatus and StageStatus every tick, its heartbeat at the
+DBC's period (HeartbeatFwsim's GenMsgCycleTime), FBG frames through ``fbg_sink`` (an in-memory queue, a pty or a
 TCP server), and EndEffectorIdentity at boot and on request: the protocol it speaks (its
 DBC's version and CRC-32) and a number drawn at each boot, by which hilctl tells a reboot.
 
@@ -43,7 +43,8 @@ from hilctl.core.frames import WavelengthFrame
 from hilctl.dbc import ProtocolIdentity, dbc_text
 from hilctl.io.protocol import Codec, DriveFault, DriveState, HeartbeatState, IdentityReason
 
-HEARTBEAT_TICKS = 100
+#: The heartbeat's period where the DBC gives none (ms).
+HEARTBEAT_MS = 100
 #: Speed at which the setpoint returns to zero on a watchdog or e-stop (mm/s).
 RAMP_MM_S = 20.0
 _CONSUMED = frozenset(
@@ -102,6 +103,8 @@ class SimNode:
         self.codec = codec or Codec.load(strict=False)  # statuses clipped to the DBC
         self.watchdog_ticks = max(1, round(watchdog_ms / (plant.p.tick_s * 1000.0)))
         self.heartbeat_ticks = max(1, round(heartbeat_timeout_ms / (plant.p.tick_s * 1000.0)))
+        period_ms = self.codec.message("HeartbeatFwsim").cycle_time or HEARTBEAT_MS
+        self.heartbeat_every = max(1, round(period_ms / (plant.p.tick_s * 1000.0)))
         #: Ticks since hilctl's last heartbeat; None: not monitoring (none heard yet, or
         #: its last one said STOPPED).
         self._since_heartbeat: int | None = None
@@ -309,7 +312,7 @@ class SimNode:
                 "SpeedMmS": p.speed_mm_s if p.stage_enabled else 0.0,
             },
         )
-        if self.stats.ticks % HEARTBEAT_TICKS == 0:
+        if self.stats.ticks % self.heartbeat_every == 0:
             self._send("HeartbeatFwsim", {"State": int(state)})
         # The FBG frame goes out last: the statuses are on the bus before the cycle it starts
         # needs them, and nothing here delays receiving the command that answers it.

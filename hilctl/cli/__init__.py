@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 from hilctl import __version__
 from hilctl.cli.bench import cmd_bench
 from hilctl.cli.common import EXIT_INTERRUPTED, EXIT_USAGE
+from hilctl.cli.doctor import cmd_doctor
 from hilctl.cli.fbg import cmd_fbg
 from hilctl.cli.model import cmd_config_show, cmd_model_insert, cmd_plan
 from hilctl.cli.service import cmd_daemon, cmd_fault_reset, cmd_session_client
@@ -150,6 +151,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_fault_reset)
 
+    p = sub.add_parser("doctor", help="check the rig before a needle moves: bus, end effector, "
+                       "demodulator, calibration, real time, disk")  # fmt: skip
+    p.add_argument("--config", metavar="CONFIG", help="the rig's config (default: /etc/hilctl)")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_doctor)
+
     p = sub.add_parser("daemon", help="the service: sessions over a UNIX socket, sd_notify")
     p.add_argument("--config", required=True, metavar="CONFIG")
     p.set_defaults(func=cmd_daemon)
@@ -183,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("FRAMES", "KX", "KY"),
         help="frames at a known curvature (1/mm), repeatable",
     )
+    q.add_argument("--needle-id", default="", help="the needle calibrated (else [fbg] needle_id)")
     q.add_argument("--json", action="store_true", help="one JSON object on stdout")
     q.set_defaults(func=cmd_fbg)
     return parser

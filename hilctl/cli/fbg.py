@@ -20,7 +20,7 @@ def cmd_fbg(args: argparse.Namespace) -> int:
         out = fbg_tools.record(cfg, args.seconds, args.out)
     else:
         curved = [(p, float(kx), float(ky)) for p, kx, ky in (args.curved or [])]
-        out = fbg_tools.calibrate(cfg, args.frames, curved)
+        out = fbg_tools.calibrate(cfg, args.frames, curved, args.needle_id)
     if args.json:
         print_json(out)
         return 0
@@ -47,7 +47,10 @@ def cmd_fbg(args: argparse.Namespace) -> int:
         if out["device_lost"]:
             return 1
     else:
-        print("[fbg]\ncenter_wavelengths_nm = [")
+        print("[fbg]")
+        print(f'calibration_needle_id = "{out["calibration_needle_id"]}"')
+        print(f'calibrated_utc = "{out["calibrated_utc"]}"')
+        print("center_wavelengths_nm = [")
         for row in out["center_wavelengths_nm"]:
             print("  [" + ", ".join(f"{v:.6f}" for v in row) + "],")
         print("]")

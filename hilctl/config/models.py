@@ -155,6 +155,9 @@ class FbgConfig(_Section):
     temperature_sensitivity_pm_per_k: float = 10.0
     band_nm: float = Field(2.5, gt=0)
     calibration_per_mm: list[list[list[float]]] | None = None
+    needle_id: str = ""  # the needle mounted (its serial number): the lab sets it
+    calibration_needle_id: str = ""  # the needle the calibration was made for
+    calibrated_utc: str = ""  # when (ISO 8601); hilctl fbg calibrate writes both
 
     def layout(self) -> FbgLayout:
         return FbgLayout(
@@ -178,6 +181,7 @@ class DemodulatorConfig(_Section):
     hyperion_channels: int = Field(4, ge=1, le=64)
     replay_path: str = ""
     replay_rate_hz: float = Field(0.0, ge=0)  # 0: at the recorded timestamps
+    frame_rate_hz: float = Field(1000.0, gt=0)  # its acquisition rate: one loop cycle a frame
     timeout_ms: float = Field(100.0, gt=0)
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import replace
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -126,10 +127,15 @@ def record(cfg: HilctlConfig, seconds: float, out: str | Path) -> dict[str, Any]
 
 
 def calibrate(
-    cfg: HilctlConfig, rest: str | Path, curved: list[tuple[str, float, float]]
+    cfg: HilctlConfig,
+    rest: str | Path,
+    curved: list[tuple[str, float, float]],
+    needle_id: str = "",
 ) -> dict[str, Any]:
     """λ₀ per grating from frames at rest; with frames at known curvatures (κₓ, κ_y, 1/mm,
-    the same at every grating), also a per-grating matrix from centred strains to κ."""
+    the same at every grating), also a per-grating matrix from centred strains to κ. Says
+    when, and for which needle (``needle_id``, else the config's), so that ``hilctl doctor``
+    can tell a calibration of another needle."""
     layout = cfg.fbg.layout()
     frames, _ = _read_frames(rest)
     good = [
@@ -141,6 +147,8 @@ def calibrate(
         raise HilctlError(f"{rest}: no good frame to calibrate from")
     lam0 = np.mean(np.stack(good), axis=0)
     out: dict[str, Any] = {
+        "calibration_needle_id": needle_id or cfg.fbg.needle_id,
+        "calibrated_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "rest_frames": len(good),
         "center_wavelengths_nm": lam0.tolist(),
         "rest_noise_pm": float(np.std(np.stack(good), axis=0).mean() * 1e3),
