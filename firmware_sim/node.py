@@ -2,9 +2,10 @@
 
 It consumes DriveCommand, StageCommand, EmergencyStop, HeartbeatHilctl, IdentityRequest and
 (lockstep) Sync; it produces DriveStatus and StageStatus every tick, its heartbeat at the
-DBC's period (HeartbeatFwsim's GenMsgCycleTime), FBG frames through ``fbg_sink`` (an in-memory queue, a pty or a
-TCP server), and EndEffectorIdentity at boot and on request: the protocol it speaks (its
-DBC's version and CRC-32) and a number drawn at each boot, by which hilctl tells a reboot.
+DBC's period (HeartbeatFwsim's GenMsgCycleTime), FBG frames through ``fbg_sink`` (an
+in-memory queue, a pty or a TCP server), and EndEffectorIdentity at boot and on request:
+the protocol it speaks (its DBC's version and CRC-32) and a number drawn at each boot, by
+which hilctl tells a reboot.
 
 Its own safety, independent of hilctl's, as a real device has it:
 

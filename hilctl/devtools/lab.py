@@ -111,6 +111,9 @@ class Lab:
             self.start_sim()
             self.start_daemon()
             self.wait_state("idle")
+            # Ready as an operator sees it: the daemon knows who the end effector is (it may
+            # have missed the boot frame, and asks every second).
+            self.wait(self._end_effector_known, "the end effector's identity")
         except BaseException:
             self.close()
             raise
@@ -245,6 +248,9 @@ class Lab:
                     raise RuntimeError(f"{name} exited ({proc.returncode}) waiting for {what}")
             time.sleep(0.05)
         raise RuntimeError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+    def _end_effector_known(self) -> bool:
+        return bool((self.status().get("end_effector") or {}).get("identity"))
 
     def wait_state(self, state: str, timeout_s: float = START_S) -> dict[str, Any]:
         got: dict[str, Any] = {}
