@@ -16,6 +16,6 @@ Foxglove WebSocket server of ``[live]`` (:mod:`.live`). The topics are in :mod:`
 """
 
 from hilctl.recording.process import RecorderProcess
-from hilctl.recording.run import Recording
+from hilctl.recording.run import Recording, RecordingLost
 
-__all__ = ["RecorderProcess", "Recording"]
+__all__ = ["RecorderProcess", "Recording", "RecordingLost"]

@@ -127,6 +127,11 @@ class Recording:
     def on_fbg(self, t_s: float, frame: WavelengthFrame) -> None:
         self._frames.append(frame)
 
+    @property
+    def t_s(self) -> float:
+        """The run time of the newest thing recorded."""
+        return self._t_s
+
     def on_event(self, t_s: float, name: str, fields: Mapping[str, object]) -> None:
         self._t_s = t_s
         if name == "internal_error":  # the traceback is the log's

@@ -69,8 +69,9 @@ SHAPE_FRAME = "needle"
 _NUMBER = {"type": "number"}
 
 #: The events (``/hilctl/events``): the loop's (hilctl.control.loop, .events, .realtime),
-#: the recorder's own two notes at a file's end, and the daemon's record of who asked for
-#: the run and who stopped it (the control socket's peer credentials).
+#: the recorder's own two notes at a file's end, the daemon's record of who asked for the
+#: run and who stopped it (the control socket's peer credentials), and who the end effector
+#: said it was (EndEffectorIdentity, at the run's end).
 EVENT_NAMES = (
     "activated",
     "done",
@@ -82,6 +83,7 @@ EVENT_NAMES = (
     "recording_full",
     "fbg_frames_without_wavelengths",
     "operator_request",
+    "end_effector_identity",
 )
 #: Every field an event carries besides ``t_s`` and ``event``, with its one JSON type (as
 #: Lichtblick's schema reader wants: one type per field, whichever event carries it).
@@ -103,6 +105,10 @@ EVENT_FIELDS: dict[str, str] = {
     "request": "string",  # operator_request: submit or abort, from the process ...
     "uid": "integer",  # ... of this user
     "pid": "integer",
+    "protocol_version": "integer",  # end_effector_identity: what it speaks ...
+    "dbc_crc32": "string",  # ... the CRC-32 of its DBC, in hex
+    "boot_id": "integer",  # ... the number drawn at its boot
+    "matches": "boolean",  # ... and whether that is hilctl's protocol
 }
 
 

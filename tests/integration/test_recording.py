@@ -94,6 +94,7 @@ def _lichtblick_refuses(schema: dict[str, Any], at: str = "") -> list[str]:
 
 
 _JSON_TYPES: dict[str, tuple[type, ...]] = {
+    "boolean": (bool,),
     "number": (int, float),
     "integer": (int,),
     "string": (str,),
@@ -112,7 +113,9 @@ def _conforms(message: dict[str, Any], schema: dict[str, Any]) -> list[str]:
             why.append(f"{name}: not in the schema")
         elif value is None and field["type"] == "number":
             continue
-        elif isinstance(value, bool) or not isinstance(value, _JSON_TYPES[field["type"]]):
+        elif isinstance(value, bool) != (field["type"] == "boolean") or not isinstance(
+            value, _JSON_TYPES[field["type"]]
+        ):  # a bool is an int to Python, not to JSON
             why.append(f"{name}: {value!r} is no {field['type']}")
         elif "enum" in field and value not in field["enum"]:
             why.append(f"{name}: {value!r} not in {field['enum']}")
@@ -213,8 +216,12 @@ def test_a_session_run_is_recorded_in_one_mcap_file(tmp_path: Path) -> None:
     assert hilctl["run"] == "rl-apid-01" and hilctl["seed"] == str(meta["seed"])
     assert hilctl["session"] == run.parent.name and hilctl["git_revision"] == meta["git_revision"]
     assert hilctl["hilctl_version"] == meta["hilctl_version"]
-    events = [e["event"] for e in _messages(mcap, topics.EVENTS)]
-    assert events[0] == "activated" and events[-1] == "done"
+    said = _messages(mcap, topics.EVENTS)
+    events = [e["event"] for e in said]
+    assert events[0] == "activated" and events[-2:] == ["done", "end_effector_identity"]
+    # Who the end effector said it was goes with the file (and meta.json), as it said it.
+    identity = {k: v for k, v in said[-1].items() if k not in ("event", "t_s")}
+    assert identity == meta["result"]["end_effector"] and identity["matches"] is True
 
     # Lichtblick and Foxglove read every JSON schema in the file (else a topic cannot be
     # plotted), and the messages are what their schemas say: NaN as null in a number.
@@ -288,7 +295,11 @@ def test_a_run_killed_mid_insertion_leaves_an_mcap_that_opens(tmp_path: Path, ki
     proc.wait(30)
     (run,) = out.glob("rec-*/rl-apid-01")
     assert (run / "INCOMPLETE").exists()
-    time.sleep(3.0)  # an orphaned recorder finishes the file
+    if kill == "the run":  # the orphaned recorder finishes the file: its closing magic
+        deadline = time.monotonic() + 60.0
+        while not mcap.read_bytes().endswith(b"\x89MCAP0\r\n"):
+            assert time.monotonic() < deadline, "the orphaned recorder did not finish the file"
+            time.sleep(0.2)
     counts, last_t = _stream(mcap)
     assert counts.get(topics.CYCLE, 0) > 1000 and counts.get(topics.CAN_FRAMES, 0) > 3000
     assert 1.0 < last_t < 60.0  # it stops mid-insertion, where the kill came
@@ -711,6 +722,7 @@ def test_every_event_is_what_the_events_schema_says(
     assert warning is not None
     events.emit("overrun", warning)
     rec.on_event(2.0, "operator_request", {"request": "abort", "uid": 1000, "pid": 4242})
+    rec.on_event(2.0, "end_effector_identity", run.figures["end_effector"])
     from hilctl.core.frames import WavelengthFrame
 
     rec.on_fbg(2.0, WavelengthFrame(10**6, 0, np.zeros((3, 5))))  # not the layout's shape

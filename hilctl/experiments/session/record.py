@@ -10,6 +10,7 @@ recorded up to the stop is on disk either way.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import logging
 import sys
@@ -34,7 +35,7 @@ from hilctl.experiments.session.file import RunSpec
 from hilctl.io.asc_trace import AscTrace, CanTrace
 from hilctl.jsonout import write_json
 from hilctl.provenance import revision, version
-from hilctl.recording import RecorderProcess, Recording
+from hilctl.recording import RecorderProcess, Recording, RecordingLost
 
 _log = logging.getLogger("hilctl.experiments.session")
 
@@ -140,6 +141,10 @@ def record_run(
         except OSError as err:
             unwritten += _unwritten("cycles.csv", err)
         if recording is not None:
+            said = result.figures.get("end_effector")
+            if said:  # who the end effector said it was, with the run's file
+                with contextlib.suppress(RecordingLost):
+                    recording.on_event(recording.t_s, "end_effector_identity", said)
             recorded = recording.close()
         else:
             recorded = {"file": None, "complete": False, "note": why_not}
