@@ -221,7 +221,7 @@ def test_an_end_effector_silent_within_the_budget_is_no_stop(short_cfg: HilctlCo
 def test_firmware_sims_own_part_of_the_latency_is_the_commands_wait_at_its_end() -> None:
     """LatencyStamps: a command's wait is from its arrival (the kernel's stamp, realtime
     clock) to its stamp at the node; a bus without such a stamp adds none."""
-    from firmware_sim.node import LatencyStamps
+    from firmware_sim.latency import LatencyStamps
 
     stamps = LatencyStamps()
     stamps.sent(1)
@@ -240,7 +240,7 @@ def test_firmware_sims_own_part_of_the_latency_is_the_commands_wait_at_its_end()
 def test_firmware_sims_latency_is_kept_per_track_in_bounded_memory() -> None:
     """A night of runs keeps histograms, not every latency: the quantiles are a sorted
     list's to the microsecond, and each needle track has its own summary."""
-    from firmware_sim.node import LatencyStamps
+    from firmware_sim.latency import LatencyStamps
 
     stamps = LatencyStamps()
     rng = np.random.default_rng(3)
