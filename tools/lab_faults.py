@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import tempfile
 from collections.abc import Callable
@@ -34,7 +35,11 @@ def _files(f: dict[str, Any]) -> str:
     if not f:
         return "—"
     rec = f.get("recording") or {}
-    mcap = "summary readable" if f.get("mcap_summary") else f"NO summary ({f.get('mcap_error')})"
+    mcap = (
+        "summary readable"
+        if f.get("mcap_summary")
+        else f"no summary (its writer was killed: {f.get('mcap_error')}), read to its last chunk"
+    )
     return (
         f"meta.json: {f['state']}, “{f['stop_reason']}”, complete {f['complete']}, "
         f"recording complete {rec.get('complete')}; INCOMPLETE: “{f['incomplete']}”; "
@@ -83,7 +88,7 @@ def _row(r: dict[str, Any]) -> list[str]:
         )
         then = (
             f"idle connections dropped: {r['dropped']}; requests in the run's MCAP: "
-            + ", ".join(f"{e['cmd']} by uid {e['uid']}" for e in r["recorded_requests"])
+            + ", ".join(f"{e.get('request')} by uid {e.get('uid')}" for e in r["recorded_requests"])
         )
         return [kind, "—", "—", said, "—", then]
     elif kind == "operator mistakes":
@@ -93,12 +98,18 @@ def _row(r: dict[str, Any]) -> list[str]:
         )
         then = (
             f"the session file changed on disk after submit: config.json says depth "
-            f"{r['config_depth_mm']} mm, the run ended at {r['run_depth_final_mm']:.2f} mm"
+            f"{r['config_depth_mm']} mm, the run ended at {r['run_depth_final_mm'] or 0:.2f} mm"
         )
         return [kind, "—", "—", said, "—", then]
     else:
         raise ValueError(f"no row for {kind!r}")
     return [kind, zero, stop, said, _files(r.get("files") or {}), then]
+
+
+def _generic(text: str) -> str:
+    """A cell without the scenario's temporary directories and ports."""
+    text = re.sub(r"/tmp/hilctl-[^\s,;)”]*", "DIR", text)
+    return re.sub(r"127\.0\.0\.1:\d+", "127.0.0.1:PORT", text)
 
 
 def _lab_section(results: list[dict[str, Any]]) -> str:
@@ -118,7 +129,7 @@ def _lab_section(results: list[dict[str, Any]]) -> str:
         "| fault | zero-force command (ms) | hilctl's stop (ms) | what hilctl says "
         "| the run's files afterwards | then |",
         "|---|---|---|---|---|---|",
-        *["| " + " | ".join(_row(r)) + " |" for r in results],
+        *["| " + " | ".join(_generic(cell) for cell in _row(r)) + " |" for r in results],
     ]
     return "\n".join(lines)
 
@@ -186,8 +197,22 @@ def _soak_section(soak: dict[str, Any], command: str) -> str:
         "",
         "Latency p99 per session (µs): "
         + ", ".join(f"{v:.0f}" for v in soak["latency_us_p99_by_session"]),
+        "",
+        "Missed cycles per session (of ~4000): "
+        + ", ".join(str(v) for v in soak["missed_cycles_by_session"]),
     ]
+    if steal := soak.get("host_steal_pct_by_session"):
+        lines += ["", "CPU time the hypervisor stole per session (%, /proc/stat): "
+                  + ", ".join(f"{v:.1f}" for v in steal)]  # fmt: skip
+    if soak.get("recordings_incomplete"):
+        lines += ["", "Recordings not whole: " + "; ".join(soak["recordings_incomplete"])]
     return "\n".join(lines)
+
+
+def _write_raw(out: Path, raw: dict[str, Any]) -> None:
+    out.with_name("faults-lab.json").write_text(
+        json.dumps(raw, indent=1, default=str), encoding="utf-8"
+    )
 
 
 def _reboot_with_another_dbc(work: Path) -> dict[str, Any]:
@@ -199,6 +224,7 @@ def main() -> int:
     ap.add_argument("--soak-minutes", type=float, default=20.0)
     ap.add_argument("--soak-json", help="a soak's figures (hilctl bench soak --json > FILE)")
     ap.add_argument("--no-soak", action="store_true", help="the faults only")
+    ap.add_argument("--from-json", help="render a faults-lab.json again, running nothing")
     ap.add_argument("--out", default=str(ROOT / "docs" / "faults.md"))
     args = ap.parse_args()
     out = Path(args.out)
@@ -211,13 +237,22 @@ def main() -> int:
         ("crowd", labfaults.held_connections),
         ("operator", labfaults.operator_mistakes),
     ]
+    if args.from_json:  # the tables again from the figures, e.g. after a change of wording
+        raw = json.loads(Path(args.from_json).read_text(encoding="utf-8"))
+        replace_section(out, "lab", _lab_section(raw["lab"]), title=FAULTS_DOC_TITLE)
+        if "soak" in raw:
+            command = f"hilctl bench soak --minutes {raw['soak']['minutes']:g} --json"
+            replace_section(out, "soak", _soak_section(raw["soak"], command), FAULTS_DOC_TITLE)
+        print(out.read_text(encoding="utf-8"))
+        return 0
     results = []
     for name, scenario in scenarios:
         print(f"lab_faults: {name}", file=sys.stderr, flush=True)
         with tempfile.TemporaryDirectory(prefix=f"hilctl-{name}-") as tmp:
             results.append(scenario(Path(tmp)))
-    replace_section(out, "lab", _lab_section(results), title=FAULTS_DOC_TITLE)
     raw: dict[str, Any] = {"lab": results}
+    _write_raw(out, raw)  # kept, whatever the rendering below makes of it
+    replace_section(out, "lab", _lab_section(results), title=FAULTS_DOC_TITLE)
     if not args.no_soak:
         if args.soak_json:
             soak = json.loads(Path(args.soak_json).read_text(encoding="utf-8"))
@@ -225,11 +260,9 @@ def main() -> int:
         else:
             soak = bench_soak(minutes=args.soak_minutes)
             command = f"python tools/lab_faults.py --soak-minutes {args.soak_minutes:g}"
-        replace_section(out, "soak", _soak_section(soak, command), title=FAULTS_DOC_TITLE)
         raw["soak"] = soak
-    out.with_name("faults-lab.json").write_text(
-        json.dumps(raw, indent=1, default=str), encoding="utf-8"
-    )
+        _write_raw(out, raw)
+        replace_section(out, "soak", _soak_section(soak, command), title=FAULTS_DOC_TITLE)
     print(out.read_text(encoding="utf-8"))
     return 0
 

@@ -110,9 +110,10 @@ class _Operator(threading.Thread):
                         self.recorder_rss_mb_max = max(self.recorder_rss_mb_max, r["rss_mb"])
 
 
-def _recording_whole(run: Path) -> bool:
-    """meta.json says the recording is complete, and the ordinary reader opens the file
-    and finds a cycle message per row of cycles.csv."""
+def _recording_problem(run: Path) -> str:
+    """What keeps a run's recording from being whole ("" if nothing): meta.json must say it
+    is complete, and the ordinary reader open the file and find a cycle message per row of
+    cycles.csv."""
     from mcap.reader import make_reader  # lazy: read back only here
 
     from hilctl.recording import topics  # lazy: as above
@@ -121,13 +122,25 @@ def _recording_whole(run: Path) -> bool:
         meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
         with (run / "run.mcap").open("rb") as f:
             summary = make_reader(f).get_summary()
-    except Exception:
-        return False
-    if summary is None or summary.statistics is None or not meta["recording"]["complete"]:
-        return False
+    except Exception as err:
+        return f"{run.name}: {type(err).__name__}: {err}"
+    if not meta["recording"]["complete"]:
+        return f"{run.name}: meta.json: {meta['recording'].get('note') or 'not complete'}"
+    if summary is None or summary.statistics is None:
+        return f"{run.name}: run.mcap has no summary"
     counts = summary.statistics.channel_message_counts
     cycles = sum(n for i, n in counts.items() if summary.channels[i].topic == topics.CYCLE)
-    return bool(cycles == meta["rows"] > 0)
+    if not cycles == meta["rows"] > 0:
+        return f"{run.name}: {cycles} cycle messages for {meta['rows']} rows"
+    return ""
+
+
+def host_cpu_times() -> tuple[int, int]:
+    """This machine's CPU time so far (jiffies): all of it, and what the hypervisor stole."""
+    with open("/proc/stat", encoding="utf-8") as f:
+        fields = [int(v) for v in f.readline().split()[1:]]
+    steal = fields[7] if len(fields) > 7 else 0
+    return sum(fields[:8]), steal
 
 
 def _spread(values: list[float]) -> tuple[float, float]:
@@ -191,11 +204,12 @@ def _one(lab: Lab, session: Path, n: int) -> dict[str, Any]:
     """One session to its end (aborted mid-insertion if it is the ABORT_AT_SESSION-th), its
     files checked and removed, and the daemon's figures after it."""
     t0 = time.monotonic()
+    cpu0 = host_cpu_times()
     reply = lab.submit(session)
     if not reply.get("ok"):  # a latch the reset has not cleared yet, say: try again later
         time.sleep(1.0)
-        out = {"n": n, "result": f"refused: {reply.get('error')}", "recording_whole": False}
-        return {**out, "wall_s": 0.0, **proc_figures(lab.daemon.pid)}  # type: ignore[union-attr]
+        out = {"n": n, "result": f"refused: {reply.get('error')}", "recording": "no run"}
+        return {**out, "wall_s": 0.0, "steal_pct": 0.0, **proc_figures(lab.daemon.pid)}  # type: ignore[union-attr]
     if n == ABORT_AT_SESSION:
         lab.wait_state("running", 30.0)
 
@@ -208,15 +222,18 @@ def _one(lab: Lab, session: Path, n: int) -> dict[str, Any]:
             lab.ask("abort")
     status = lab.wait_session_end(reply, 300.0)
     root = Path(reply["dir"])
+    cpu1 = host_cpu_times()
     runs = [p for p in root.iterdir() if p.is_dir()]
-    whole = bool(runs) and all(_recording_whole(r) for r in runs)
+    problems = [why for r in runs if (why := _recording_problem(r))]
     shutil.rmtree(root, ignore_errors=True)
     assert lab.daemon is not None
     return {
         "n": n,
         "result": status["last_session"]["result"],
-        "recording_whole": whole,
+        "recording": "; ".join(problems) if runs else "no run",  # "": every one whole
         "wall_s": time.monotonic() - t0,
+        # The share of the machine's CPU time the hypervisor took while the session ran.
+        "steal_pct": 100.0 * (cpu1[1] - cpu0[1]) / max(1, cpu1[0] - cpu0[0]),
         **proc_figures(lab.daemon.pid),
     }
 
@@ -246,7 +263,11 @@ def _figures(
         "sessions_done": len(done),
         "sessions_stopped_as_injected": len(injected),
         "sessions_other": [f"{s['n']}: {s['result']}" for s in others],
-        "recordings_complete": sum(s["recording_whole"] for s in sessions),
+        "recordings_complete": sum(not s["recording"] for s in sessions),
+        "recordings_incomplete": [
+            f"{s['n']}: {s['recording']}" for s in sessions if s["recording"]
+        ],
+        "host_steal_pct_by_session": [round(s["steal_pct"], 2) for s in sessions],
         "session_wall_s_median": statistics.median(s["wall_s"] for s in sessions)
         if sessions
         else None,

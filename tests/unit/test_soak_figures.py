@@ -11,8 +11,9 @@ from hilctl.devtools.soak import GROWTH_FROM_SESSION, _figures
 
 
 def _session(n: int, result: str = "complete", rss: float = 200.0, fds: int = 30) -> dict[str, Any]:
-    return {"n": n, "result": result, "recording_whole": result == "complete",
-            "wall_s": 8.0, "rss_mb": rss, "fds": fds, "threads": 12}  # fmt: skip
+    return {"n": n, "result": result, "recording": "" if result == "complete" else
+            "rl-apid-01: meta.json: not complete", "wall_s": 8.0, "steal_pct": 1.0,
+            "rss_mb": rss, "fds": fds, "threads": 12}  # fmt: skip
 
 
 def _soak(p99: list[float], sessions: list[dict[str, Any]]) -> dict[str, Any]:
@@ -32,6 +33,7 @@ def test_growth_counts_from_the_fifth_session_and_the_abort_is_not_a_failure() -
     assert out["sessions_stopped_as_injected"] == 1
     assert out["sessions_other"] == ["11: fault at RUN: no drive status for 200 ms"]
     assert out["recordings_complete"] == 10
+    assert out["recordings_incomplete"][0] == "8: rl-apid-01: meta.json: not complete"
     assert out["rss_growth_mb"] == 12 - GROWTH_FROM_SESSION  # 162 − 155, not 162 − 151
     assert out["fd_growth"] == 0 and out["thread_growth"] == 0
 
