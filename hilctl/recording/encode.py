@@ -263,9 +263,10 @@ def finish(run: RunFile, view: Live | None) -> tuple[bool, str]:
     return not note, note
 
 
-def room_left(run: RunFile) -> str:
-    """Why the file must be closed now for lack of room ("" while there is room): the
-    free space where it is below ``stop_below_bytes``."""
+def room_left(run: RunFile, below_bytes: int | None = None) -> str:
+    """Why nothing more can be written for lack of room ("" while there is room): the free
+    space where the file is below ``below_bytes`` (the run's ``stop_below_bytes``)."""
+    below = run.start.stop_below_bytes if below_bytes is None else below_bytes
     if run.start.stop_below_bytes <= 0:
         return ""
     where = Path(run.start.path).parent
@@ -274,7 +275,7 @@ def room_left(run: RunFile) -> str:
     except OSError:
         return ""
     free = st.f_bavail * st.f_frsize
-    if free >= run.start.stop_below_bytes:
+    if free >= below:
         return ""
     return (
         f"disk full: {free / 1e6:.1f} MB free in {where}; the recording was closed at "

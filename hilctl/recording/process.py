@@ -42,10 +42,17 @@ class RunStart:
     t0_ns: int  # wall-clock time of the run's t = 0 (the messages' log times)
     attachments: dict[str, tuple[str, bytes]]  # name → (media type, data)
     metadata: dict[str, dict[str, str]]
-    #: The file is closed, whole, before the free space where it is falls under this: a
+    #: While the run goes on, nothing is written while the free space where the file is
+    #: lies under this: the run's columns hold it, and the run stops on the full disk
+    #: itself. At the run's end the rest is written while :data:`FINAL_ROOM_BYTES` are
+    #: free (the session gives up its reserve first), then the file is closed whole: a
     #: write that fails leaves an MCAP file without its summary (the seeking reader refuses
     #: it), and no later close can mend that.
     stop_below_bytes: int = 0
+
+
+#: The room a file's last chunk and its summary need (bytes).
+FINAL_ROOM_BYTES = 1 << 20
 
 
 class RecorderProcess:

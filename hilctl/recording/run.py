@@ -27,7 +27,7 @@ from hilctl.core.frames import WavelengthFrame
 from hilctl.core.planner import Plan
 from hilctl.dbc import dbc_text
 from hilctl.errors import DiskFullError, HilctlError
-from hilctl.recording.process import RecorderProcess, RunStart
+from hilctl.recording.process import FINAL_ROOM_BYTES, RecorderProcess, RunStart
 from hilctl.recording.rings import Rings, Sizes, TakenFrames
 
 #: The run hands its frames over in batches of at most this many cycles, and of no more
@@ -44,9 +44,9 @@ LOCKSTEP_BATCH_CYCLES = 512
 #: How long a run's end waits for the recorder to finish its file (s): a lockstep run goes
 #: faster than the recorder writes, so it has the run's tail left to write.
 CLOSE_TIMEOUT_S = 120.0
-#: The recorder closes a file whole before the free space under it falls below this share
-#: of ``[output] min_free_mb`` (and never below 1 MiB: a chunk and the summary).
-STOP_BELOW_SHARE, STOP_BELOW_MIN_BYTES = 0.5, 1 << 20
+#: The recorder holds its writes while the free space under the file is below this share
+#: of ``[output] min_free_mb`` (and never below what its last chunk and summary need).
+STOP_BELOW_SHARE = 0.5
 
 
 class RecordingLost(HilctlError):
@@ -98,7 +98,7 @@ class Recording:
         sizes = Sizes(cycles, len(COLUMNS), cycles * 4, cycles * 2, fibres * gratings)
         rings = Rings(sizes)
         path = run_dir / "run.mcap"
-        stop_below = max(STOP_BELOW_MIN_BYTES, int(cfg.output.min_free_mb * 1e6 * STOP_BELOW_SHARE))
+        stop_below = max(FINAL_ROOM_BYTES, int(cfg.output.min_free_mb * 1e6 * STOP_BELOW_SHARE))
         start = RunStart(
             run_dir.name, str(path), rings.path, sizes, (fibres, gratings),
             cfg.geometry.guide_to_tissue_mm, time.time_ns(), _attachments(cfg, plan),

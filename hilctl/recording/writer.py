@@ -29,7 +29,7 @@ import orjson
 from hilctl.recording import topics
 from hilctl.recording.encode import RunFile, drain, finish, log_message, open_run, room_left
 from hilctl.recording.live import Live
-from hilctl.recording.process import RunStart
+from hilctl.recording.process import FINAL_ROOM_BYTES, RunStart
 
 #: How often the columns are read (s).
 POLL_S = 0.02
@@ -105,7 +105,7 @@ class _Recorder:
         elif kind == "end":
             name = message[1]
             if name in self.runs:
-                self.drain(name)
+                self.drain(name, final=True)
             if name in self.runs:
                 whole, note = finish(self.runs.pop(name), view)
                 self.say(("closed", name, whole, note))
@@ -113,15 +113,19 @@ class _Recorder:
                 why = self.failed.pop(name, "the recorder has no such file open")
                 self.say(("closed", name, False, why))
 
-    def drain(self, name: str) -> None:
-        """What ``name``'s columns hold now into its file, unless there is no room left
-        for it (then the file is closed whole, and the owner told)."""
+    def drain(self, name: str, final: bool = False) -> None:
+        """What ``name``'s columns hold now into its file. While the run goes on and the
+        disk is short of room, nothing (the columns keep it, and the run stops on the full
+        disk); at its end (``final``), all of it while the last chunk and the summary
+        still fit, else the file is closed whole where it is, and the owner told."""
         run = self.runs[name]
         more = True
         while more:
-            why = room_left(run)
-            if why:
+            why = room_left(run, FINAL_ROOM_BYTES if final else None)
+            if why and final:
                 self._stop(name, why)
+                return
+            if why:
                 return
             try:
                 more = drain(run, self.view)

@@ -85,3 +85,44 @@ def test_no_run_starts_on_a_disk_without_room(
         assert "under output.min_free_mb = 1.5 MB" in err[-1]
         (root,) = out.iterdir()
         assert not [p for p in root.iterdir() if p.is_dir()]  # no run directory made
+
+
+def test_a_recorder_behind_the_run_when_the_disk_fills_writes_the_rest_at_its_end(
+    tmp_path: Path,
+) -> None:
+    """The recorder runs at the lowest priority and may be seconds behind the run when the
+    disk fills. It then holds its writes (the run's columns keep everything) and, at the
+    run's end, once the session gave up its reserve, writes the rest and closes the file
+    whole: the recording reaches the stop, not where the recorder happened to be."""
+    import os
+    import signal
+
+    from hilctl.config import HilctlConfig
+    from hilctl.experiments.simulate import nominal_plan, run_lockstep, with_overrides
+    from hilctl.recording import RecorderProcess, Recording, topics
+
+    cfg = with_overrides(HilctlConfig(), insertion={"depth_mm": 4.0},
+                         output={"min_free_mb": 6.0, "reserve_mb": 2.0})  # fmt: skip
+    plan = nominal_plan(cfg)
+    with small_disk(tmp_path / "disk", "24m") as disk, RecorderProcess() as process:
+        rec = Recording.start(process, disk, cfg, plan, {"seed": "1"}, lockstep=True)
+        assert process.sync(), process.error
+        os.kill(process.proc.pid, signal.SIGSTOP)  # behind the run: it wrote nothing yet
+        try:
+            out = run_lockstep(cfg, "rl-apid", seed=1, plan=plan, observer=rec).figures
+            filler = disk / "filler"  # the disk fills: 2 MB left, under the recorder's 3 MB
+            st = os.statvfs(disk)
+            with filler.open("wb") as f:
+                os.posix_fallocate(f.fileno(), 0, st.f_bavail * st.f_frsize - 2_000_000)
+        finally:
+            os.kill(process.proc.pid, signal.SIGCONT)
+        assert process.sync(), process.error  # it looked, and held: nothing written
+        assert process.failure(rec.run) == ""
+        closed = rec.close()  # 2 MB free: enough for the rest and the summary
+        assert closed["complete"], closed
+        with (disk / "run.mcap").open("rb") as f:
+            summary = make_reader(f).get_summary()
+        assert summary is not None and summary.statistics is not None
+        counts = {summary.channels[i].topic: n
+                  for i, n in summary.statistics.channel_message_counts.items()}  # fmt: skip
+        assert counts[topics.CYCLE] == out["cycles"] > 0
