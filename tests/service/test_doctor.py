@@ -190,3 +190,11 @@ def test_a_calibration_of_another_needle_fails_and_one_of_this_needle_passes() -
     (cal,) = [c for c in host_checks(same) if c.name == "FBG calibration"]
     assert cal.ok and "for needle N-7" in cal.detail
     assert passed([cal])
+
+
+def test_a_missing_can_interface_is_one_line_with_the_command_to_bring_it_up() -> None:
+    from hilctl.service.doctor.bus import interface_checks
+
+    (gone,) = interface_checks("vcan9", 1_000_000)
+    assert not gone.ok and gone.required and "vcan9" in gone.detail
+    assert gone.fix == "bring it up: ip link set vcan9 up type can bitrate 1000000"

@@ -132,3 +132,46 @@ def test_short_lockstep_insertion_with_firmware_sim_on_vcan0() -> None:
     assert out["cycles"] == 400 and abs(out["depth_final_mm"] - 2.0) < 1e-6
     assert out["firmware_sim"]["rx"]["bad_crc"] == 0
     assert len(out["seed_errors_mm"]) == 2
+
+
+def test_doctor_on_vcan0_sees_the_interface_and_an_end_effector_on_it() -> None:
+    """``hilctl doctor``'s bus checks on real SocketCAN: vcan0 up (the OS gives vcan no
+    bitrate), and an end effector's heartbeat, identity and status heard on it (a thread
+    here speaks for it: firmware_sim's 1 kHz ticks do not keep time in this guest)."""
+    import threading
+
+    from hilctl.dbc import shipped_identity
+    from hilctl.io.protocol import IdentityReason
+    from hilctl.service.doctor.bus import bus_checks
+
+    stop = threading.Event()
+
+    def end_effector() -> None:
+        bus, codec = make_bus(VCAN), Codec.load(strict=False)
+        ours = shipped_identity()
+        try:
+            while not stop.wait(0.1):
+                bus.send(codec.encode("HeartbeatFwsim", {"State": 0}))
+                bus.send(codec.encode("DriveStatus", {"State": 0, "Faults": 0, "ForceN": 0.0,
+                                                      "PositionMm": 0.0}))  # fmt: skip
+                while (msg := bus.recv(0.0)) is not None:
+                    if codec.name_of(msg.arbitration_id) == "IdentityRequest":
+                        bus.send(codec.encode("EndEffectorIdentity", {
+                            "Reason": int(IdentityReason.REQUEST), "ProtocolVersion":
+                            ours.version, "DbcCrc32": ours.crc32, "BootId": 5}))  # fmt: skip
+        finally:
+            bus.shutdown()
+
+    thread = threading.Thread(target=end_effector, daemon=True)
+    thread.start()
+    try:
+        cfg = HilctlConfig().model_copy(update={"can": VCAN})
+        checks = {c.name: c for c in bus_checks(cfg).checks}
+    finally:
+        stop.set()
+        thread.join()
+    assert checks["CAN interface"].ok and "vcan0 is up" in checks["CAN interface"].detail
+    assert checks["CAN bitrate"].ok and not checks["CAN bitrate"].required
+    for name in ("CAN frames", "end effector heartbeat", "end effector identity",
+                 "end effector faults"):  # fmt: skip
+        assert checks[name].ok, checks[name].line()
