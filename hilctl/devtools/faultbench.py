@@ -224,6 +224,9 @@ def run_controller_kill(work_dir: str | Path, observe_s: float = 1.5) -> dict[st
                 text=True,
             )
             _wait(lambda: _status(request, sock).get("state") == "idle", 60.0, "daemon idle")
+            # It may have missed the boot frame: it asks who the end effector is every 1 s.
+            _wait(lambda: bool((_status(request, sock).get("end_effector") or {}).get("identity")),
+                  30.0, "the end effector's identity")  # fmt: skip
             reply = submit(sock, session)
             if not reply.get("ok"):
                 raise RuntimeError(f"submit refused: {reply}")

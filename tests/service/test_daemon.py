@@ -122,6 +122,12 @@ def _lab_up(lab: dict, cfg: Path) -> tuple[subprocess.Popen[str], subprocess.Pop
     daemon = _start_daemon(cfg)
     lab["procs"].append(daemon)
     _wait_state(lab["sock"], "idle", 60.0)
+    # Started after firmware_sim's boot frame, the daemon learns who the end effector is
+    # from its next answer (it asks every second): a realtime submit waits for that.
+    end = time.monotonic() + 30.0
+    while not (request(lab["sock"], {"cmd": "status"}).get("end_effector") or {}).get("identity"):
+        assert time.monotonic() < end, "the daemon never heard the end effector's identity"
+        time.sleep(0.1)
     return sim, daemon
 
 
