@@ -53,8 +53,9 @@ def _run_dir(reply: dict[str, Any], label: str = "rl-apid-01") -> Path:
 
 def _wait_depth(lab: Lab, depth_mm: float) -> None:
     def deep() -> bool:
-        run = lab.status().get("run_now") or {}
-        return lab.status()["state"] == "running" and (run.get("depth_mm") or 0) >= depth_mm
+        now = lab.status()
+        run = now.get("run_now") or {}
+        return now["state"] == "running" and (run.get("depth_mm") or 0) >= depth_mm
 
     lab.wait(deep, f"the run past {depth_mm} mm")
 

@@ -215,7 +215,9 @@ def _one(lab: Lab, session: Path, n: int) -> dict[str, Any]:
 
         def deep() -> bool:
             now = lab.status()
-            return ((now.get("run_now") or {}).get("depth_mm") or 0) >= ABORT_DEPTH_MM
+            run = now.get("run_now") or {}
+            mine = now.get("session_dir") == reply["dir"] and run.get("state") == "active"
+            return mine and (run.get("depth_mm") or 0) >= ABORT_DEPTH_MM
 
         with contextlib.suppress(RuntimeError):  # the run ended first: nothing to abort
             lab.wait(deep, "the depth to abort at", 60.0)

@@ -309,8 +309,8 @@ class Daemon:
         }
 
     def _run_now(self) -> dict[str, Any] | None:
-        """The running (or last) run as its loop last told it: what ``session status
-        --follow`` shows."""
+        """The running (or last) run of this session as its loop last told it: what
+        ``session status --follow`` shows (None before the session's first run)."""
         view = self._view
         return view.as_dict() if view is not None else None
 
@@ -330,6 +330,7 @@ class Daemon:
             why = self._refusal(clock)
             if not why:
                 self._abort = ""
+                self._view = None  # run_now: this session's run, not the last one's
                 self._event(DaemonEvent.SESSION_STARTED, f"{session.session.name} ({clock})")
             return why
 

@@ -113,3 +113,24 @@ def test_the_operator_s_mistakes_are_one_line_each_and_change_nothing(tmp_path: 
     assert r["fault_reset_running"] == "a session is running: abort it first", r
     # The file was changed to 9 mm after the submit: the run is what was submitted.
     assert r["config_depth_mm"] == 6.0 and r["run_depth_final_mm"] == pytest.approx(6.0, abs=0.01)
+
+
+def test_status_never_shows_the_last_sessions_run_as_this_ones(tmp_path: Path) -> None:
+    """Between a session's start and its first run, ``run_now`` is None, not the last
+    session's run at its final depth: an operator (or the soak) waiting for a depth to
+    abort at would otherwise abort a run that has not begun."""
+    from hilctl.devtools.lab import Lab, lab_config
+
+    with Lab(tmp_path, lab_config(tmp_path, depth_mm=4.0)) as lab:
+        first = lab.submit(lab.session("first"))
+        lab.wait_session_end(first, 120.0)
+        ended = lab.status()["run_now"]
+        assert ended["state"] == "done" and ended["cycles"] > 1000, ended
+        second = lab.submit(lab.session("second"))
+        seen = []
+        while (lab.status().get("last_session") or {}).get("number") != second["number"]:
+            now = lab.status()
+            if now.get("session_dir") == second["dir"] and now.get("run_now"):
+                seen.append((now["run_now"]["state"], now["run_now"]["cycles"]))
+    # From the new run's first cycles on, never the last one's done state and count.
+    assert seen and seen[0] != ("done", ended["cycles"]) and seen[0][1] < 1000, seen[:5]
