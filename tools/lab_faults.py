@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import statistics
 import sys
 import tempfile
 from collections.abc import Callable
@@ -169,10 +170,11 @@ def _soak_section(soak: dict[str, Any], command: str) -> str:
     ]  # fmt: skip
     held = soak["rss_mb_by_mapping"]
     after = held.get("after the last session") or {}
+    ran_at = f" The soak ran at revision {soak['revision']}." if soak.get("revision") else ""
     lines = [
         "## The soak",
         "",
-        generated_by(command) + " Real-time sessions back to back (one 20 mm insertion at "
+        generated_by(command) + ran_at + " Real-time sessions back to back (one 20 mm insertion at "
         "5 mm/s each, with its report), an operator polling `status` every 0.5 s, one "
         "session aborted mid-insertion and the latch reset; the daemon at SCHED_FIFO 50 with "
         "its memory locked (`hilctl/devtools/soak.py`). The latency is firmware_sim's, per "
@@ -204,6 +206,17 @@ def _soak_section(soak: dict[str, Any], command: str) -> str:
     if steal := soak.get("host_steal_pct_by_session"):
         lines += ["", "CPU time the hypervisor stole per session (%, /proc/stat): "
                   + ", ".join(f"{v:.1f}" for v in steal)]  # fmt: skip
+        p99 = soak["latency_us_p99_by_session"]
+        # The latency's tracks are the runs: a session without a run has none.
+        ran = [st for st, s in zip(steal, soak.get("session_ran", [True] * len(steal)),
+                                   strict=False) if s]  # fmt: skip
+        slow = [st for st, p in zip(ran, p99, strict=False) if p > first_hi]
+        fast = [st for st, p in zip(ran, p99, strict=False) if p <= first_hi]
+        if slow and fast:
+            lines += ["", f"The {len(slow)} sessions whose p99 was above the first ten's "
+                      f"worst ({first_hi:.0f} µs) lost a median {statistics.median(slow):.1f} % "
+                      f"of the CPU to the hypervisor, the other {len(fast)} "
+                      f"{statistics.median(fast):.2f} %."]  # fmt: skip
     if soak.get("recordings_incomplete"):
         lines += ["", "Recordings not whole: " + "; ".join(soak["recordings_incomplete"])]
     return "\n".join(lines)

@@ -29,6 +29,7 @@ from typing import Any
 
 from hilctl.config import HilctlConfig
 from hilctl.devtools.lab import Lab, lab_config
+from hilctl.provenance import revision
 
 #: The session's insertion, and where the abort comes.
 DEPTH_MM, SPEED_MM_S = 20.0, 5.0
@@ -260,6 +261,7 @@ def _figures(
     last_median = statistics.median(last) if last else float("nan")
     lo, hi = _spread(first)
     return {
+        "revision": revision(),
         "minutes": minutes,
         "sessions": len(sessions),
         "sessions_done": len(done),
@@ -270,6 +272,7 @@ def _figures(
             f"{s['n']}: {s['recording']}" for s in sessions if s["recording"]
         ],
         "host_steal_pct_by_session": [round(s["steal_pct"], 2) for s in sessions],
+        "session_ran": [s["recording"] != "no run" for s in sessions],
         "session_wall_s_median": statistics.median(s["wall_s"] for s in sessions)
         if sessions
         else None,
