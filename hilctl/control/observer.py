@@ -50,6 +50,22 @@ def failure_reason(err: BaseException, what: str) -> str:
     return f"recording failed ({what}): {type(err).__name__}: {err}"
 
 
+class CycleObserver:
+    """An observer of the cycles alone: the frames and events pass it by."""
+
+    def on_cycle(self, row: tuple[float, ...]) -> None:
+        raise NotImplementedError
+
+    def on_can(self, t_s: float, msg: can.Message) -> None:
+        pass
+
+    def on_fbg(self, t_s: float, frame: WavelengthFrame) -> None:
+        pass
+
+    def on_event(self, t_s: float, name: str, fields: Mapping[str, object]) -> None:
+        pass
+
+
 class Observers:
     """Several observers as one, called in the order given. One that raises is dropped, the
     others are still called, and the first error is raised after them."""

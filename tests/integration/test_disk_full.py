@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -16,22 +15,19 @@ import pytest
 from mcap.reader import make_reader
 
 from hilctl.cli import main
+from hilctl.devtools import labfaults
 
 
 @contextlib.contextmanager
-def small_disk(where: Path, size: str) -> Iterator[Path]:
-    """A tmpfs of ``size`` mounted at ``where`` for the block (root only)."""
-    where.mkdir(parents=True, exist_ok=True)
-    mounted = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
-        capture_output=True, text=True, check=False,
-    )  # fmt: skip
-    if mounted.returncode != 0:
-        pytest.skip(f"a tmpfs cannot be mounted here: {mounted.stderr.strip()}")
-    try:
-        yield where
-    finally:
-        subprocess.run(["umount", "-l", str(where)], check=False)
+def small_disk(where: Path, size_mb: float) -> Iterator[Path]:
+    """A tmpfs of ``size_mb`` at ``where`` for the block; skipped where none can be mounted
+    (it needs root)."""
+    with contextlib.ExitStack() as stack:
+        try:  # only the mount may skip: a RuntimeError of the test's own is its failure
+            disk = stack.enter_context(labfaults.small_disk(where, size_mb))
+        except RuntimeError as err:
+            pytest.skip(str(err))
+        yield disk
 
 
 def _session(tmp_path: Path, reps: int = 2) -> Path:
@@ -53,7 +49,7 @@ def _session(tmp_path: Path, reps: int = 2) -> Path:
 def test_a_disk_that_fills_mid_run_stops_it_safely_and_keeps_what_it_wrote(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    with small_disk(tmp_path / "disk", "3m") as out:
+    with small_disk(tmp_path / "disk", 3) as out:
         rc = main(["session", "run", str(_session(tmp_path)), "--out", str(out), "--jobs", "1"])
         err = capsys.readouterr().err.splitlines()  # the progress lines, then the error
         assert rc == 1 and err[-1].startswith("hilctl: error: the session ended at "), err
@@ -78,7 +74,7 @@ def test_a_disk_that_fills_mid_run_stops_it_safely_and_keeps_what_it_wrote(
 def test_no_run_starts_on_a_disk_without_room(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    with small_disk(tmp_path / "disk", "1m") as out:
+    with small_disk(tmp_path / "disk", 1) as out:
         rc = main(["session", "run", str(_session(tmp_path)), "--out", str(out)])
         err = capsys.readouterr().err.splitlines()
         assert rc == 1 and err[-1].startswith("hilctl: error: disk full: "), err
@@ -104,7 +100,7 @@ def test_a_recorder_behind_the_run_when_the_disk_fills_writes_the_rest_at_its_en
     cfg = with_overrides(HilctlConfig(), insertion={"depth_mm": 4.0},
                          output={"min_free_mb": 6.0, "reserve_mb": 2.0})  # fmt: skip
     plan = nominal_plan(cfg)
-    with small_disk(tmp_path / "disk", "24m") as disk, RecorderProcess() as process:
+    with small_disk(tmp_path / "disk", 24) as disk, RecorderProcess() as process:
         rec = Recording.start(process, disk, cfg, plan, {"seed": "1"}, lockstep=True)
         assert process.sync(), process.error
         os.kill(process.proc.pid, signal.SIGSTOP)  # behind the run: it wrote nothing yet

@@ -10,13 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Mapping
 from pathlib import Path
 
-import can
-
 from hilctl.config.models import OutputConfig
-from hilctl.core.frames import WavelengthFrame
+from hilctl.control.observer import CycleObserver
 from hilctl.errors import DiskFullError
 
 #: How often (cycles) a running insertion asks how much room is left: a statvfs call, a few
@@ -65,7 +62,7 @@ class Reserve:
             self.path.unlink()
 
 
-class DiskWatch:
+class DiskWatch(CycleObserver):
     """A run observer that stops the run safely (DiskFullError) once less than
     ``[output] min_free_mb`` is free where it writes."""
 
@@ -77,12 +74,3 @@ class DiskWatch:
         self._cycles += 1
         if self._cycles % WATCH_CYCLES == 0:
             check_room(self.run_dir, self.output)
-
-    def on_can(self, t_s: float, msg: can.Message) -> None:
-        pass
-
-    def on_fbg(self, t_s: float, frame: WavelengthFrame) -> None:
-        pass
-
-    def on_event(self, t_s: float, name: str, fields: Mapping[str, object]) -> None:
-        pass

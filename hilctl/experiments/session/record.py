@@ -14,19 +14,17 @@ import contextlib
 import errno
 import logging
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import can
 import numpy as np
 
 from firmware_sim.config import resolved_dump
 from hilctl.config import HilctlConfig
-from hilctl.control.observer import Observers, RunObserver
+from hilctl.control.observer import CycleObserver, Observers, RunObserver
 from hilctl.control.recorder import COLUMNS
 from hilctl.control.run import Runner, RunResult
-from hilctl.core.frames import WavelengthFrame
 from hilctl.core.planner import Plan
 from hilctl.errors import HilctlError
 from hilctl.experiments.report.runs import INCOMPLETE
@@ -48,7 +46,7 @@ class RunOutcome:
     interrupted: bool
 
 
-class CycleRows:
+class CycleRows(CycleObserver):
     """Every row of a run as the loop hands it over (a run observer): what cycles.csv is
     written from, whatever way the run ends, a runner that raises included."""
 
@@ -57,15 +55,6 @@ class CycleRows:
 
     def on_cycle(self, row: tuple[float, ...]) -> None:
         self.rows.append(row)
-
-    def on_can(self, t_s: float, msg: can.Message) -> None:
-        pass
-
-    def on_fbg(self, t_s: float, frame: WavelengthFrame) -> None:
-        pass
-
-    def on_event(self, t_s: float, name: str, fields: Mapping[str, object]) -> None:
-        pass
 
 
 def write_cycles(path: Path, rows: list[tuple[float, ...]]) -> int:
