@@ -176,23 +176,24 @@ class ControlLoop:
         self._stop_or_note(reason, stop_in=_BEFORE_DONE)
 
     # ------------------------------------------------------------------ inputs
-    def on_bus(self, most: int = 0) -> None:
+    def on_bus(self, most: int = 0) -> int:
         """Drain the bus: statuses update the state, bad frames are counted. ``most`` > 0:
         at most that many frames (real time: the rest wait for the next wake-up, so that a
         bus that does not run dry never holds up the next cycle); 0: every frame waiting
-        (lockstep: a tick's frames are all there)."""
-        for _ in itertools.count() if most <= 0 else range(most):
+        (lockstep: a tick's frames are all there). Returns the number of frames taken."""
+        for taken in itertools.count() if most <= 0 else range(most):
             try:
                 frame = self.bus.recv(0.0)
             except (can.CanError, OSError) as err:
                 self._guard(f"bus error: {err}")
-                return
+                return taken
             except Exception as err:
                 self.internal_error("bus receive", err)
-                return
+                return taken
             if frame is None:
-                return
+                return taken
             self.handle_frame(frame)
+        return most
 
     def handle_frame(self, frame: can.Message) -> None:
         """One received CAN frame (never raises)."""

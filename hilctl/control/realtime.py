@@ -68,6 +68,10 @@ REPLAN_STEPS_PER_CYCLE = 24
 #: node, or a host in a slow spell): no command goes out meanwhile, and the drive's
 #: watchdog trips.
 BUS_FRAMES_PER_WAKE = 8
+#: The most CAN frames the catch-up before a run (:func:`_catch_up`) takes off the bus: more
+#: than a receive buffer holds, so that only a bus that never runs dry (a babbling node)
+#: ends it there.
+CATCH_UP_FRAMES = 20_000
 
 
 @dataclass
@@ -276,6 +280,26 @@ def run_insertion(
     return RunResult(out, loop, interrupted)
 
 
+def _catch_up(loop: ControlLoop, demod: Demodulator, deadline: float) -> None:
+    """What the bus and the demodulator held while the run was being configured, read now
+    and set aside: the statuses bring the end effector's view up to date, the FBG frames
+    are no control input. Configuring takes seconds on the first run after an install,
+    while numba compiles the kernels and caches them. Left to the run, the stale statuses
+    were read a few a cycle for tens of cycles, passed for the fresh track's, and the FBG
+    backlog (10⁴ frames) was decoded after the drive was enabled, a silence of the
+    commands longer than its watchdog."""
+    taken = 0
+    while time.monotonic() < deadline:
+        bus_behind = taken < CATCH_UP_FRAMES
+        if bus_behind:
+            n = loop.on_bus(BUS_FRAMES_PER_WAKE)
+            taken += n
+            bus_behind = n == BUS_FRAMES_PER_WAKE
+        # Caught up once a read finds no more than the frame or so that came meanwhile.
+        if len(demod.read_available()) <= 1 and not bus_behind:
+            return
+
+
 def _fresh_track(
     cfg: HilctlConfig,
     loop: ControlLoop,
@@ -286,6 +310,10 @@ def _fresh_track(
     """StageCommand Reset (every 100 ms until seen), then a StageStatus at depth 0: ("",
     False), or why not and whether it was ``stop`` that said so."""
     deadline = time.monotonic() + cfg.daemon.reset_timeout_ms / 1000.0
+    try:
+        _catch_up(loop, demod, deadline)
+    except DeviceLostError as err:
+        return f"demodulator: {err}", False
     seen = loop.status.stage_count
     loop.ask_identity()  # who the run is against, in its trace and its figures
     resend = 0.0

@@ -208,6 +208,10 @@ class HyperionDemodulator(_StreamDemodulator):
         self._sequence = 0
 
     def open(self) -> None:
+        # The peak assignment's kernel once, now: compiling it (or loading it from numba's
+        # cache) on the first frame of a run is a silence of tens to hundreds of ms in real
+        # time, past the drive's watchdog, on the first run after an install.
+        assign_peaks((self.center_nm[0],), self.center_nm, self.band_nm)
         self._decoder = HyperionStreamDecoder(self.channels)
         self.counters = self._decoder.counters
         try:

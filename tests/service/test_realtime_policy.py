@@ -39,31 +39,32 @@ def test_lateness_is_counted_and_warned_about_at_most_once_a_second() -> None:
     }  # fmt: skip
 
 
-#: The FBG silence budget the pause tests run at, and their pauses: one within it (more than
-#: the 10 cycles that used to stop a run, with 25 ms to spare for this VM's own stalls) and
-#: one beyond it.
-BUDGET_MS = 50.0
-WITHIN_S = 0.025
-BEYOND_S = 0.1
+#: The pause tests' pauses and the FBG silence budgets they run at. A pause within the
+#: budget is 25 ms, more than the 10 cycles that used to stop a run, at a budget of 100 ms:
+#: what is left over is for the host's own stalls, and 25 ms of it was not always enough on
+#: a loaded 2-core CI machine. A pause beyond the budget is 100 ms, twice a 50 ms budget.
+WITHIN_S, WITHIN_BUDGET_MS = 0.025, 100.0
+BEYOND_S, BEYOND_BUDGET_MS = 0.1, 50.0
 
 
 def _stall_tolerant(cfg: HilctlConfig, budget_ms: float) -> HilctlConfig:
-    """``cfg`` with the drive's watchdog and hilctl's drive-status silence rule at 60 ms and
-    the FBG silence budget at ``budget_ms``: the tests that use it try something else than
-    those rules (tests/integration/test_faults.py tries them at their defaults), and at
-    20 ms this VM's own stalls, up to several ms at any time and more in its slow spells,
-    stop a run now and then."""
+    """``cfg`` with the FBG silence budget at ``budget_ms`` and the drive's watchdog and
+    hilctl's drive-status silence rule at 60 ms, or at the budget if it is longer: the tests
+    that use it try something else than those rules (tests/integration/test_faults.py tries
+    them at their defaults), and at 20 ms this VM's own stalls, up to several ms at any time
+    and more in its slow spells, stop a run now and then."""
+    silence_ms = max(60.0, budget_ms)
     return cfg.model_copy(
         update={
-            "end_effector": {**cfg.end_effector, "watchdog_ms": 60.0},
-            "can": cfg.can.model_copy(update={"status_timeout_ms": 60.0}),
+            "end_effector": {**cfg.end_effector, "watchdog_ms": silence_ms},
+            "can": cfg.can.model_copy(update={"status_timeout_ms": silence_ms}),
             "loop": cfg.loop.model_copy(update={"overrun_budget_ms": budget_ms}),
         }
     )
 
 
 def _run_with_pause(
-    short_cfg: HilctlConfig, pause_s: float, loop_too: bool
+    short_cfg: HilctlConfig, pause_s: float, loop_too: bool, budget_ms: float
 ) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any]]]]:
     """A 3 s real-time insertion (6 mm) against firmware_sim in its own process; ~1 s in,
     firmware_sim pauses for ``pause_s`` (SIGSTOP: no frame, no status, no tick), and the
@@ -77,12 +78,12 @@ def _run_with_pause(
     from hilctl.io.demodulators import make_demodulator
 
     # What these tests try is the rule, a budget in milliseconds rather than a count of
-    # cycles, at a budget of BUDGET_MS: at the default 20 ms, a 12 ms pause left 8 ms for
-    # this VM's own stalls, which are up to several ms at any time, and they stopped 3 of
-    # ~40 runs here (the FBG silence, or hilctl's drive-status silence). Nor are the end
+    # cycles, at a budget of ``budget_ms``: at the default 20 ms, a 12 ms pause left 8 ms
+    # for this VM's own stalls, which are up to several ms at any time, and they stopped 3
+    # of ~40 runs here (the FBG silence, or hilctl's drive-status silence). Nor are the end
     # effector's watchdog and hilctl's drive-status rule what they try
-    # (tests/integration/test_faults.py does, at their defaults): both 60 ms.
-    cfg = _stall_tolerant(_bench_config(short_cfg, 3.0), BUDGET_MS)
+    # (tests/integration/test_faults.py does, at their defaults).
+    cfg = _stall_tolerant(_bench_config(short_cfg, 3.0), budget_ms)
     events: list[tuple[str, dict[str, Any]]] = []
     calls = {"n": 0}
     with FirmwareSim(cfg, "realtime") as sim:
@@ -114,9 +115,9 @@ def _run_with_pause(
 @pytest.mark.slow
 def test_a_pause_within_the_budget_is_an_overrun_not_a_stop(short_cfg: HilctlConfig) -> None:
     """Both processes paused 25 ms (a stall of the host): more than the 10 cycles that used to
-    stop the run, less than the 50 ms budget. The run goes on to its end, the lapse counted
+    stop the run, well within a 100 ms budget. The run goes on to its end, the lapse counted
     and warned about."""
-    out, events = _run_with_pause(short_cfg, WITHIN_S, loop_too=True)
+    out, events = _run_with_pause(short_cfg, WITHIN_S, loop_too=True, budget_ms=WITHIN_BUDGET_MS)
     assert out["state"] == "done", out["stop_reason"]
     assert out["overruns"] >= 1 and out["late_ticks"] >= 20, out
     # The loop's thread slept through it (as a held-up thread would): the longest overrun
@@ -204,7 +205,7 @@ def test_a_bus_that_never_runs_dry_never_holds_up_the_cycle(short_cfg: HilctlCon
 def test_a_silence_beyond_the_budget_stops_safely(short_cfg: HilctlConfig) -> None:
     """The end effector silent for 100 ms while the loop runs: its budget (50 ms) stops it,
     on the FBG frames or the drive status missing, whichever it notices first."""
-    out, _ = _run_with_pause(short_cfg, BEYOND_S, loop_too=False)
+    out, _ = _run_with_pause(short_cfg, BEYOND_S, loop_too=False, budget_ms=BEYOND_BUDGET_MS)
     assert out["state"] == "safe_stop"
     reason = out["stop_reason"]
     assert "no FBG frame" in reason or "no drive status" in reason or "COMM_TIMEOUT" in reason
@@ -213,9 +214,64 @@ def test_a_silence_beyond_the_budget_stops_safely(short_cfg: HilctlConfig) -> No
 @pytest.mark.slow
 def test_an_end_effector_silent_within_the_budget_is_no_stop(short_cfg: HilctlConfig) -> None:
     """The end effector silent for 25 ms while the loop runs on time: more than the 10
-    cycles that used to stop the run, less than the 50 ms budget."""
-    out, _ = _run_with_pause(short_cfg, WITHIN_S, loop_too=False)
+    cycles that used to stop the run, well within a 100 ms budget."""
+    out, _ = _run_with_pause(short_cfg, WITHIN_S, loop_too=False, budget_ms=WITHIN_BUDGET_MS)
     assert out["state"] == "done", out["stop_reason"]
+
+
+@pytest.mark.slow
+def test_what_came_while_the_run_was_configured_is_read_before_the_drive_is_enabled(
+    short_cfg: HilctlConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A configure that takes seconds, as on the first run after an install while numba
+    compiles the kernels: the FBG frames that piled up meanwhile are read before the drive
+    is enabled. Decoded after it (10⁴ frames), they kept the first cycles from commanding
+    for longer than the drive's watchdog."""
+    from hilctl.control.pipeline import Pipeline
+    from hilctl.control.realtime import run_insertion
+    from hilctl.devtools.realtime_bench import _bench_config
+    from hilctl.experiments.fwsim_process import FirmwareSim
+    from hilctl.experiments.simulate import nominal_plan
+    from hilctl.io.bus import make_bus
+    from hilctl.io.demodulators import make_demodulator
+
+    warm_up = Pipeline.warm_up
+
+    def slow_warm_up(self: Pipeline, controller: Any) -> None:
+        warm_up(self, controller)
+        time.sleep(3.0)  # 3 000 frames of backlog
+
+    monkeypatch.setattr(Pipeline, "warm_up", slow_warm_up)
+    cfg = _stall_tolerant(_bench_config(short_cfg, 1.0), 60.0)
+    reads: list[tuple[bool, int]] = []  # (after the activation, frames)
+    with FirmwareSim(cfg, "realtime") as sim:
+        bus, demod = make_bus(cfg.can), make_demodulator(cfg)
+        demod.open()
+        read = demod.read_available
+        activated = {"yes": False}
+
+        def counted() -> list[Any]:
+            frames = read()
+            reads.append((activated["yes"], len(frames)))
+            return frames
+
+        def on_event(name: str, fields: dict[str, Any]) -> None:
+            activated["yes"] = activated["yes"] or name == "activated"
+
+        demod.read_available = counted  # type: ignore[method-assign]
+        try:
+            out = run_insertion(
+                cfg, bus, demod, "rl-apid", nominal_plan(cfg), on_event=on_event
+            ).figures
+        finally:
+            demod.close()
+            bus.shutdown()
+    assert out["state"] == "done", out["stop_reason"]
+    assert sim.report.get("watchdog_trips") == 0
+    before = sum(n for after, n in reads if not after)
+    after = [n for after, n in reads if after]
+    assert before >= 2000, reads[:10]  # the backlog was there, and read before
+    assert after and max(after) < 100, after[:10]  # never more than a stall's worth after
 
 
 def test_firmware_sims_own_part_of_the_latency_is_the_commands_wait_at_its_end() -> None:
