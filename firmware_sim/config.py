@@ -64,6 +64,7 @@ class PlantConfig(_Section):
     contact_stiffness_factor: float = Field(1.0, gt=0)
     load_cell_gain_error: float = Field(0.0, gt=-0.5, lt=0.5)  # relative
     load_cell_drift_n_per_s: float = 0.0
+    drive_force_limit_n: float = Field(0.0, ge=0)  # the drive's own force limit; 0: none
 
 
 class ScenarioConfig(_Section):

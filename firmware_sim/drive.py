@@ -8,7 +8,9 @@ Command: a pusher position setpoint in mm (position mode; the DBC states the sam
     F = k_c (x_p − w(c2)) → load cell: (1 + g)·F + offset + r·t + noise
 
 with the load cell's gain error g (``load_cell_gain_error``) and drift r
-(``load_cell_drift_n_per_s``), both 0 unless a scenario's [plant] sets them.
+(``load_cell_drift_n_per_s``), both 0 unless a scenario's [plant] sets them. A drive with a
+force limit (``drive_force_limit_n``, its current limit; 0: none) stops the pusher where
+the contact's force reaches it: the drive saturates.
 
 The contact is bilateral (a fork around the needle), so the force has either sign. w(c2) is
 the needle's deflection at c2, which the full plant takes from its FE needle; alone (for the
@@ -18,6 +20,7 @@ each tick: F = k_c x_p / (1 + k_c C).
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -40,6 +43,7 @@ class DriveParams:
     tick_hz: float = 1000.0
     load_cell_gain_error: float = 0.0  # the plant's truth ([plant]), not a [drive] key
     load_cell_drift_n_per_s: float = 0.0
+    force_limit_n: float = 0.0  # the plant's truth ([plant] drive_force_limit_n); 0: none
 
     @property
     def dt_s(self) -> float:
@@ -83,12 +87,15 @@ class LinearDrive:
         speed = min(max(speed, -p.max_speed_mm_s), p.max_speed_mm_s)
         self.position_mm = min(max(self.position_mm + speed * dt, -p.travel_mm), p.travel_mm)
         kc = p.contact_stiffness_n_per_mm
+        # The force per mm of pusher beyond where the needle is, and where that is.
         if needle_at_c2_mm is None:
-            self.force_n = (
-                kc * (self.position_mm - needle_offset_mm) / (1.0 + kc * needle_compliance_mm_per_n)
-            )
+            per_mm, at = kc / (1.0 + kc * needle_compliance_mm_per_n), needle_offset_mm
         else:
-            self.force_n = kc * (self.position_mm - needle_at_c2_mm)
+            per_mm, at = kc, needle_at_c2_mm
+        self.force_n = per_mm * (self.position_mm - at)
+        if p.force_limit_n and abs(self.force_n) > p.force_limit_n:
+            self.force_n = math.copysign(p.force_limit_n, self.force_n)
+            self.position_mm = at + self.force_n / per_mm
         noise = p.load_cell_noise_n * self._noise.scalar() if p.load_cell_noise_n else 0.0
         self.ticks += 1
         if p.load_cell_gain_error or p.load_cell_drift_n_per_s:

@@ -49,6 +49,7 @@ def plant_params(cfg: HilctlConfig, sim: SimConfig | None = None) -> PlantParams
         },
         load_cell_gain_error=p.load_cell_gain_error,
         load_cell_drift_n_per_s=p.load_cell_drift_n_per_s,
+        force_limit_n=p.drive_force_limit_n,
     )
     n = cfg.needle
     tube_mm2 = math.pi / 4.0 * (n.outer_diameter_mm**2 - n.inner_diameter_mm**2)
@@ -75,3 +76,26 @@ def plant_params(cfg: HilctlConfig, sim: SimConfig | None = None) -> PlantParams
             p.fbg_temperature_gradient_k,
         ),
     )
+
+
+#: The [plant] factors that set the true drive against the [drive] the controller is tuned
+#: for, and the [drive] key each multiplies.
+DRIVE_FACTORS = {
+    "drive_time_constant_factor": "time_constant_ms",
+    "drive_dead_time_factor": "dead_time_ms",
+    "contact_stiffness_factor": "contact_stiffness_n_per_mm",
+}
+
+
+def with_model_drive(cfg: HilctlConfig, drive: dict[str, float]) -> HilctlConfig:
+    """``cfg`` with the controller's ``[drive]`` keys set to ``drive`` (an identified drive)
+    and the simulator's true drive as it was: the [plant] factors are rescaled so that
+    factor × [drive] is unchanged."""
+    plant = dict(cfg.plant)
+    for factor, key in DRIVE_FACTORS.items():
+        if key in drive:
+            truth = getattr(cfg.drive, key) * float(plant.get(factor, 1.0))
+            if drive[key] <= 0:
+                raise ValueError(f"[drive] {key} = {drive[key]}: no factor keeps the truth")
+            plant[factor] = truth / drive[key]
+    return cfg.model_copy(update={"drive": cfg.drive.model_copy(update=drive), "plant": plant})

@@ -15,6 +15,7 @@ from hilctl import __version__
 from hilctl.cli.bench import cmd_bench
 from hilctl.cli.common import EXIT_INTERRUPTED, EXIT_USAGE
 from hilctl.cli.doctor import cmd_doctor
+from hilctl.cli.drive import cmd_drive_identify
 from hilctl.cli.fbg import cmd_fbg
 from hilctl.cli.model import cmd_config_show, cmd_model_insert, cmd_plan
 from hilctl.cli.service import cmd_daemon, cmd_fault_reset, cmd_session_client
@@ -156,6 +157,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="CONFIG", help="the rig's config (default: /etc/hilctl)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_doctor)
+
+    p = sub.add_parser("drive", help="the corrective-force drive: identify")
+    dsub = p.add_subparsers(dest="drive_command", required=True, metavar="ACTION")
+    q = dsub.add_parser("identify", help="measure the drive through the daemon; the [drive] "
+                        "override and the gains it implies")  # fmt: skip
+    q.add_argument("--config", metavar="CONFIG", help="the rig's config (default: /etc/hilctl)")
+    q.add_argument("--socket", help="the daemon's socket (default: the config's)")
+    q.add_argument("--out", metavar="FILE", help="write the [drive] override here")
+    q.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    q.set_defaults(func=cmd_drive_identify)
 
     p = sub.add_parser("daemon", help="the service: sessions over a UNIX socket, sd_notify")
     p.add_argument("--config", required=True, metavar="CONFIG")

@@ -6,7 +6,6 @@ import argparse
 from pathlib import Path
 
 from hilctl.cli.common import load_config, print_json
-from hilctl.config import HilctlConfig
 from hilctl.errors import ConfigError
 
 #: The service's config, where the unit installs it: the doctor's default.
@@ -16,7 +15,7 @@ INSTALLED_CONFIG = Path("/etc/hilctl/hilctl.toml")
 def cmd_doctor(args: argparse.Namespace) -> int:
     from hilctl.service.doctor import doctor, passed  # lazy: loaded when the command runs
 
-    cfg = _config(args.config)
+    cfg = load_config(config_path(args.config))
     checks = doctor(cfg)
     ok = passed(checks)
     if args.json:
@@ -29,9 +28,10 @@ def cmd_doctor(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
-def _config(path: str | None) -> HilctlConfig:
+def config_path(path: str | None) -> Path:
+    """The rig's config: ``--config``, else the installed one."""
     if path:
-        return load_config(path)
+        return Path(path)
     if INSTALLED_CONFIG.exists():
-        return load_config(INSTALLED_CONFIG)
+        return INSTALLED_CONFIG
     raise ConfigError(f"no --config, and no {INSTALLED_CONFIG}: give the rig's config")

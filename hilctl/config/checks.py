@@ -76,6 +76,10 @@ def cross_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
         n_fib,
     ):
         out.append(("fbg.calibration_per_mm", f"needs shape {n_gr} × 2 × {n_fib}"))
+    window, f_max = cfg.drive_identification.force_window_n, cfg.plan.max_force_n
+    if window >= f_max:
+        msg = f"{window} N must be below plan.max_force_n ({f_max} N), the supervisor's limit"
+        out.append(("drive_identification.force_window_n", msg))
     if cfg.demodulator.kind == "replay" and not cfg.demodulator.replay_path:
         out.append(("demodulator.replay_path", 'is needed when kind = "replay"'))
     if cfg.output.reserve_mb >= cfg.output.min_free_mb:

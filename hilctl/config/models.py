@@ -110,6 +110,18 @@ class DriveConfig(_Section):
     tick_hz: float = Field(1000.0, gt=0)
 
 
+class DriveIdentificationConfig(_Section):
+    """[drive_identification]: ``hilctl drive identify`` (hilctl/core/drive_excitation.py):
+    the excitation of the position setpoint, with the stage still, and the force window it
+    stays in."""
+
+    force_window_n: float = Field(1.5, gt=0)  # |F − offset| never beyond; well under F_max
+    duration_s: float = Field(4.0, gt=0, le=60)  # the pseudo-random part
+    bit_ms: float = Field(20.0, gt=0)  # the shortest hold of a pseudo-random level
+    speed_fraction: float = Field(0.8, gt=0, le=1)  # setpoint ramps ≤ this × max_speed_mm_s
+    seed: int = 7
+
+
 class ControllerConfig(_Section):
     """[controller]: which force controller and its command limits."""
 
@@ -332,6 +344,7 @@ class HilctlConfig(_Section):
     can: CanConfig = CanConfig()
     loop: LoopConfig = LoopConfig()
     identify: IdentifyConfig = IdentifyConfig()
+    drive_identification: DriveIdentificationConfig = DriveIdentificationConfig()
     live: LiveConfig = LiveConfig()
     output: OutputConfig = OutputConfig()
     daemon: DaemonConfig = DaemonConfig()

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from hilctl.config import CONTROLLER_NAMES, HilctlConfig
+from hilctl.core.drive_excitation import Excitation, ExcitationParams
 from hilctl.core.pid import (
     CommandLimits,
     Feedforward,
@@ -46,8 +47,14 @@ def rl_apid_params(cfg: HilctlConfig) -> RlApidParams:
     return RlApidParams(**cfg.rl_apid.model_dump())
 
 
+#: The drive identification's "controller": its excitation (hilctl.core.drive_excitation),
+#: which a drive-identify session runs; not a name a session's groups may give.
+EXCITATION = Excitation.name
+
+
 def make_controller(cfg: HilctlConfig, name: str | None = None) -> ForceController:
-    """The controller called ``name`` (default: ``[controller] name``)."""
+    """The controller called ``name`` (default: ``[controller] name``), or the drive
+    identification's excitation (:data:`EXCITATION`)."""
     name = name or cfg.controller.name
     model = nominal_drive_model(cfg)
     tau_c = cfg.controller.simc_tau_c_ms
@@ -59,6 +66,13 @@ def make_controller(cfg: HilctlConfig, name: str | None = None) -> ForceControll
         "pid": lambda: VelocityPid(gains, limits),
         "pid-positional": lambda: PositionalPid(gains, limits),
         "rl-apid": lambda: RlApid(rl_apid_params(cfg), gains, limits),
+        EXCITATION: lambda: Excitation(
+            ExcitationParams(**cfg.drive_identification.model_dump()),
+            model.gain_n_per_mm,
+            cfg.drive.max_speed_mm_s,
+            cfg.drive.travel_mm,
+            1.0 / cfg.drive.tick_hz,
+        ),
     }
     if name not in builders:
         raise ConfigError(f"unknown controller '{name}' (known: {', '.join(CONTROLLER_NAMES)})")

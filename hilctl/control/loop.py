@@ -14,7 +14,9 @@ The loop holds the lifecycle and the order of a cycle; its parts hold the rest:
 - :mod:`~hilctl.control.status`: what the end effector's status frames say;
 - :mod:`~hilctl.core.supervisor`: the stop rules, a pure table;
 - :mod:`~hilctl.control.pipeline`: frame → tip → F* → reference, and the replan's schedule;
-- the force controller (:mod:`hilctl.control.controllers`);
+- the force controller (:mod:`hilctl.control.controllers`), or, for the drive's
+  identification, the excitation (:mod:`hilctl.core.drive_excitation`), with the stage held
+  still and the run over when the excitation is;
 - :mod:`~hilctl.io.drive_link`: the commands, in the DBC's terms;
 - :mod:`~hilctl.control.recorder`: the cycle's row and the seeds.
 
@@ -41,6 +43,7 @@ from hilctl.control.observer import Observers, RunObserver, failure_reason
 from hilctl.control.pipeline import Pipeline
 from hilctl.control.recorder import Recorder, SeedTally
 from hilctl.control.status import EndEffectorStatus
+from hilctl.core.drive_excitation import Excitation
 from hilctl.core.frame_order import FrameOrder
 from hilctl.core.frames import WavelengthFrame
 from hilctl.core.identify import TissueEstimate
@@ -91,6 +94,9 @@ class ControlLoop:
         observer: RunObserver | None = None,
     ) -> None:
         self.cfg, self.bus, self.controller, self.plan = cfg, bus, controller, plan
+        #: The drive's identification: the stage held still, the setpoints the excitation's,
+        #: the run over when it is (None: an insertion).
+        self.excitation = controller if isinstance(controller, Excitation) else None
         self.codec = codec or Codec.load()
         self.observer = observer
         self._tick_hz = cfg.drive.tick_hz
@@ -137,7 +143,10 @@ class ControlLoop:
             raise RuntimeError(f"activate() in state {self.state}")
         ins = self.cfg.insertion
         self.status.drive_seen_tick = self._last_frame_tick = self.ticks  # silence from now
-        self._send_all(self.link.start(ins.speed_mm_s, ins.depth_mm))
+        if self.excitation is not None:
+            self._send_all(self.link.hold(self.status.depth_mm))
+        else:
+            self._send_all(self.link.start(ins.speed_mm_s, ins.depth_mm))
         self.state = LoopState.ACTIVE
         self.events.emit("activated", {})
 
@@ -289,7 +298,11 @@ class ControlLoop:
         pipe.step_replan()  # after the command: one model run of a running replan
         self._part = "seeds"
         self.seeds.passed(d, tip, true_tip if self.truth is not None else None)
-        if d >= cfg.insertion.depth_mm - 1e-9:
+        if self.excitation is not None:
+            over = self.excitation.finished
+        else:
+            over = d >= cfg.insertion.depth_mm - 1e-9
+        if over:
             self.deactivate()
 
     # ------------------------------------------------------------------ internals

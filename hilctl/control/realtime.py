@@ -184,7 +184,11 @@ def run_insertion(
     gc.collect()
     gc.freeze()
     t0 = time.monotonic()
-    limit = max_seconds or (cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * 1.5 + 10.0)
+    if loop.excitation is not None:  # the drive's identification
+        planned_s = loop.excitation.planned_s
+    else:
+        planned_s = cfg.insertion.depth_mm / cfg.insertion.speed_mm_s
+    limit = max_seconds or (planned_s * 1.5 + 10.0)
     try:
         try:
             reason, asked = _fresh_track(cfg, loop, demod, fds, stop)

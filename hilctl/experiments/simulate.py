@@ -113,7 +113,7 @@ def run_lockstep(
             loop.configure()
             loop.activate()
             after = 0
-            for tick in range(_max_ticks(cfg)):
+            for tick in range(_max_ticks(cfg, loop)):
                 try:
                     loop.send_sync(tick)
                     node.poll()
@@ -158,9 +158,14 @@ def run_lockstep(
 SYNC_ANSWER_S = 2.0 * TIMEOUT_SCALE
 
 
-def _max_ticks(cfg: HilctlConfig) -> int:
-    """The ticks a lockstep insertion may take: its planned time and a fifth, and 1 s."""
-    return int(cfg.insertion.depth_mm / cfg.insertion.speed_mm_s * cfg.drive.tick_hz * 1.2) + 1000
+def _max_ticks(cfg: HilctlConfig, loop: ControlLoop) -> int:
+    """The ticks a lockstep run may take: its planned time (the insertion's, or the drive
+    identification's excitation's) and a fifth, and 1 s."""
+    if loop.excitation is not None:
+        planned_s = loop.excitation.planned_s
+    else:
+        planned_s = cfg.insertion.depth_mm / cfg.insertion.speed_mm_s
+    return int(planned_s * cfg.drive.tick_hz * 1.2) + 1000
 
 
 @contextlib.contextmanager
@@ -203,7 +208,7 @@ def _run_process(
             loop.configure()
             loop.activate()
             after = 0
-            for tick in range(_max_ticks(cfg)):
+            for tick in range(_max_ticks(cfg, loop)):
                 loop.send_sync(tick)
                 try:
                     frame = demod.read_frame(SYNC_ANSWER_S)

@@ -18,7 +18,8 @@ Commands, with what the end effector does (firmware_sim/node.py; the rig alike):
 ======================  ===================================================================
 
 And the sequences a run sends, in order: :meth:`DriveLink.start` (enable, then the stage
-started), :meth:`stop` (disable, then the stage stopped where it is), :meth:`emergency_stop`
+started), :meth:`hold` (enable, the stage held: the drive's identification),
+:meth:`stop` (disable, then the stage stopped where it is), :meth:`emergency_stop`
 (:meth:`stop`, then the e-stop) and :meth:`reset` (disable, then a fresh track).
 """
 
@@ -80,6 +81,10 @@ class DriveLink:
     # ------------------------------------------------------------------ sequences
     def start(self, speed_mm_s: float, target_depth_mm: float) -> list[Command]:
         return [self.enable(), self.start_stage(speed_mm_s, target_depth_mm)]
+
+    def hold(self, depth_mm: float) -> list[Command]:
+        """Enable, with the stage held where it is (the drive's identification)."""
+        return [self.enable(), self.stop_stage(depth_mm)]
 
     def stop(self, depth_mm: float) -> list[Command]:
         return [self.disable(), self.stop_stage(depth_mm)]

@@ -10,6 +10,8 @@ A lockstep run carries the simulator's truth (the true tip, the true seed positi
 run does not. Its tip is then the FBG estimate, its seed errors the estimate's distance from
 plan at each seed depth, its force the load cell's, and the report says so: the summary's
 ``tip_source`` is ``"simulator truth"`` or ``"FBG estimate"``, and the truth keys are null.
+
+A drive-identify session has a report of its own (:mod:`.identification`).
 """
 
 from __future__ import annotations
@@ -17,6 +19,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from hilctl.experiments.report.figures import draw_figures
+from hilctl.experiments.report.identification import (
+    is_identification,
+    write_identification_report,
+)
 from hilctl.experiments.report.markdown import markdown
 from hilctl.experiments.report.runs import INCOMPLETE, read_cycles, read_runs, seed_depths
 from hilctl.experiments.report.summary import summarize
@@ -27,6 +33,8 @@ def write_report(root: str | Path) -> Path:
     """Write report.md, summary.json and the PNGs into ``root``; returns report.md."""
     root = Path(root)
     runs = read_runs(root)
+    if is_identification(runs):
+        return write_identification_report(root, runs[0])
     depths = seed_depths(runs)
     summary = summarize(runs, depths)
     write_json(root / "summary.json", summary)

@@ -60,7 +60,7 @@ def run_session(
     prepared = create_session_dir(path, out_dir)
     jobs = default_jobs() if jobs is None else jobs
     with StopSignals() as stop:
-        if jobs > 1:
+        if jobs > 1 and len(prepared.runs()) > 1:
             try:
                 complete, interrupted = run_parallel(prepared, jobs, stop, progress)
             finally:

@@ -12,6 +12,9 @@ A session file (TOML, validated like every config; keys in :class:`SessionFile`)
     [[groups]]
     name = "RL-APID"
     controller = "rl-apid"
+
+``kind = "drive-identify"`` is the drive's identification instead (``hilctl drive
+identify``): one run of the excitation with the stage still, no groups, no repetitions.
 """
 
 from __future__ import annotations
@@ -50,6 +53,9 @@ class SessionSection(_Section):
     #: lockstep: in-process simulation (``session run`` and the daemon); realtime: against
     #: the end effector on the bus (the daemon only: the rig, or firmware_sim in real time).
     clock: Literal["lockstep", "realtime"] = "lockstep"
+    #: insertions: the groups × repetitions; drive-identify: one run of the drive's
+    #: identification (hilctl.control.drive_identification).
+    kind: Literal["insertions", "drive-identify"] = "insertions"
 
 
 class GroupSection(_Section):
@@ -59,7 +65,7 @@ class GroupSection(_Section):
 
 class SessionFile(_Section):
     session: SessionSection
-    groups: list[GroupSection] = Field(min_length=1)
+    groups: list[GroupSection] = Field(default_factory=list)
 
 
 def parse_session(data: dict[str, Any], source: str) -> SessionFile:
@@ -69,6 +75,11 @@ def parse_session(data: dict[str, Any], source: str) -> SessionFile:
     except ValidationError as err:
         key, msg = describe_error(first_error(err.errors()), SessionFile)
         raise ConfigError(f"{source}: {key}: {msg}") from None
+    identify = session.session.kind == "drive-identify"
+    if identify and session.groups:
+        raise ConfigError(f"{source}: groups: a drive-identify session has none")
+    if not identify and not session.groups:
+        raise ConfigError(f"{source}: groups: at least one [[groups]] is needed")
     names = [g.name for g in session.groups]
     if len(set(names)) != len(names):
         raise ConfigError(f"{source}: groups: group names must be unique")
@@ -139,6 +150,15 @@ def slug(text: str, default: str = "group") -> str:
     return re.sub(r"[^A-Za-z0-9]+", "-", text).strip("-").lower() or default
 
 
+#: A drive-identify session's one "group": the excitation in the controller's place
+#: (hilctl.control.controllers.EXCITATION), a name no session's groups may give, and so
+#: not one their validated type admits.
+IDENTIFY_GROUP = GroupSection.model_construct(
+    name="drive-identify",
+    controller="drive-excitation",  # type: ignore[arg-type]
+)
+
+
 @dataclass(frozen=True)
 class RunSpec:
     """One run of a session: its group, repetition (from 0), seed and directory."""
@@ -164,8 +184,11 @@ class PreparedSession:
     submitted_by: dict[str, int] | None = None
 
     def runs(self) -> list[RunSpec]:
-        """Every group × repetition, in order (the directories are not made here)."""
+        """Every group × repetition, in order, or the drive identification's one run (the
+        directories are not made here)."""
         s = self.session.session
+        if s.kind == "drive-identify":
+            return [RunSpec(IDENTIFY_GROUP, 0, s.seed, self.root / IDENTIFY_GROUP.name)]
         return [
             RunSpec(g, rep, s.seed + rep, self.root / f"{slug(g.name)}-{rep + 1:02d}")
             for g in self.session.groups

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from hilctl.config import HilctlConfig
+from hilctl.control.drive_identification import identified
 from hilctl.control.observer import RunObserver
 from hilctl.control.run import Runner, RunResult
 from hilctl.core.planner import Plan
@@ -35,6 +36,18 @@ def lockstep_runner(stop: Callable[[], str], poll: Callable[[], None] | None = N
     return run
 
 
+def identifying(runner: Runner) -> Runner:
+    """``runner`` for a drive-identify run: the identification fitted to what it recorded,
+    in its figures (hilctl.control.drive_identification)."""
+
+    def run(
+        cfg: HilctlConfig, controller: str, seed: int, plan: Plan, observer: RunObserver | None
+    ) -> RunResult:
+        return identified(runner(cfg, controller, seed, plan, observer), cfg)
+
+    return run
+
+
 def run_prepared(
     prepared: PreparedSession,
     runner: Runner,
@@ -52,6 +65,10 @@ def run_prepared(
     report, when the disk had no room for the next run."""
     plan = nominal_plan(prepared.cfg)
     specs = prepared.runs()
+    s = prepared.session.session
+    identify = s.kind == "drive-identify"
+    if identify:
+        runner = identifying(runner)
     reserve = Reserve(prepared.root, prepared.cfg.output)
     done, complete, interrupted = 0, True, False
     full: DiskFullError | None = None
@@ -67,7 +84,7 @@ def run_prepared(
                 break
             spec.run_dir.mkdir()
             if progress is not None:
-                label = f"{spec.label}/{prepared.session.session.repetitions}"
+                label = f"{spec.label}/{len(specs) if identify else s.repetitions}"
                 progress(label, done, len(specs))
             outcome = record_run(
                 prepared.cfg, spec, plan, runner, recorder, lockstep=lockstep,
