@@ -87,15 +87,17 @@ class LinearDrive:
         speed = min(max(speed, -p.max_speed_mm_s), p.max_speed_mm_s)
         self.position_mm = min(max(self.position_mm + speed * dt, -p.travel_mm), p.travel_mm)
         kc = p.contact_stiffness_n_per_mm
-        # The force per mm of pusher beyond where the needle is, and where that is.
         if needle_at_c2_mm is None:
-            per_mm, at = kc / (1.0 + kc * needle_compliance_mm_per_n), needle_offset_mm
+            series = 1.0 + kc * needle_compliance_mm_per_n
+            at = needle_offset_mm
+            self.force_n = kc * (self.position_mm - at) / series
         else:
-            per_mm, at = kc, needle_at_c2_mm
-        self.force_n = per_mm * (self.position_mm - at)
+            series, at = 1.0, needle_at_c2_mm
+            self.force_n = kc * (self.position_mm - at)
         if p.force_limit_n and abs(self.force_n) > p.force_limit_n:
+            # The pusher stops where the force reaches the limit.
             self.force_n = math.copysign(p.force_limit_n, self.force_n)
-            self.position_mm = at + self.force_n / per_mm
+            self.position_mm = at + self.force_n * series / kc
         noise = p.load_cell_noise_n * self._noise.scalar() if p.load_cell_noise_n else 0.0
         self.ticks += 1
         if p.load_cell_gain_error or p.load_cell_drift_n_per_s:
