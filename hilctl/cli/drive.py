@@ -41,8 +41,8 @@ def cmd_drive_identify(args: argparse.Namespace) -> int:
         str(path.parent / "drive-identify.toml"), SESSION_TEXT, str(path), read_text(path)
     )
     reply = request(sock, {"cmd": "submit", **submission.as_request()})
-    if not reply.get("ok"):
-        raise HilctlError(f"drive identify: {reply.get('error', 'refused')}")
+    if not reply.get("ok"):  # refused (busy, not ready, a latched fault): it was asked
+        raise RunFailed(f"drive identify: refused: {reply.get('error', 'refused')}")
     root, number = Path(reply["dir"]), reply["number"]
     if not args.json:
         print(f"drive identify: running ({root})", file=sys.stderr)

@@ -6,6 +6,8 @@ that does not answer is one line, exit 1, and no file; no daemon is one line too
 from __future__ import annotations
 
 import json
+import socketserver
+import threading
 from pathlib import Path
 
 import pytest
@@ -65,3 +67,34 @@ def test_no_daemon_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert main(["drive", "identify", "--config", str(path)]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("hilctl: error:"), err
+
+
+def test_a_refused_submit_is_one_line_and_exit_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A daemon that refuses (busy here; not ready, a latched fault alike): it was asked,
+    and it said no."""
+    cfg = lab_config(tmp_path)
+    sock_path = Path(cfg.daemon.socket_path)
+    sock_path.parent.mkdir(parents=True)
+    path = tmp_path / "daemon.json"
+    path.write_text(cfg.model_dump_json(), encoding="utf-8")
+    asked: list[dict[str, object]] = []
+
+    class Refusing(socketserver.StreamRequestHandler):
+        def handle(self) -> None:
+            asked.append(json.loads(self.rfile.readline()))
+            self.wfile.write(b'{"ok": false, "error": "busy: a session is running"}\n')
+
+    with socketserver.UnixStreamServer(str(sock_path), Refusing) as server:
+        thread = threading.Thread(target=server.serve_forever, daemon=True)
+        thread.start()
+        try:
+            assert main(["drive", "identify", "--config", str(path)]) == 1
+        finally:
+            server.shutdown()
+            thread.join()
+    assert asked and asked[0]["cmd"] == "submit"
+    assert 'kind = "drive-identify"' in asked[0]["session"]["text"]  # type: ignore[index]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "hilctl: error: drive identify: refused: busy: a session is running"
