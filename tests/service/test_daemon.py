@@ -121,14 +121,19 @@ def _lab_up(lab: dict, cfg: Path) -> tuple[subprocess.Popen[str], subprocess.Pop
     lab["procs"].append(sim)
     daemon = _start_daemon(cfg)
     lab["procs"].append(daemon)
-    _wait_state(lab["sock"], "idle", 60.0)
-    # Started after firmware_sim's boot frame, the daemon learns who the end effector is
-    # from its next answer (it asks every second): a realtime submit waits for that.
+    _wait_ready(lab["sock"])
+    return sim, daemon
+
+
+def _wait_ready(sock: str) -> None:
+    """The daemon idle and knowing who the end effector is. Started after firmware_sim's
+    boot frame, it learns that from its next answer (it asks every second): a realtime
+    submit before it is refused as not ready."""
+    _wait_state(sock, "idle", 60.0)
     end = time.monotonic() + 30.0
-    while not (request(lab["sock"], {"cmd": "status"}).get("end_effector") or {}).get("identity"):
+    while not (request(sock, {"cmd": "status"}).get("end_effector") or {}).get("identity"):
         assert time.monotonic() < end, "the daemon never heard the end effector's identity"
         time.sleep(0.1)
-    return sim, daemon
 
 
 def _wait_state(sock: str, state: str, timeout_s: float) -> dict:  # type: ignore[type-arg]
@@ -355,7 +360,7 @@ def test_abort_and_a_fault_end_the_session_never_the_daemon(lab: dict) -> None: 
     lab["procs"].append(sim)
     daemon = _start_daemon(cfg)
     lab["procs"].append(daemon)
-    _wait_state(lab["sock"], "idle", 60.0)
+    _wait_ready(lab["sock"])
     reply = submit(lab["sock"], _session(lab["tmp"], cfg, reps=3))
     assert reply["ok"], reply
     # Idle says nothing yet: the daemon is idle before it takes the session up, too. The
