@@ -41,6 +41,9 @@ def run_figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
         "force_overshoot_pct": peak_overshoot_pct(f_ref, f_meas),
         "force_tracking_rms_n": m.tracking_rms_n if m else math.nan,
         "command_total_variation": m.total_variation if m else math.nan,
+        # Σ|ΔF_ref|: how much the force reference swings, which a real drive and real
+        # tissue pay for (a reference that chatters to reach the tip is not free).
+        "force_reference_tv_n": total_variation(f_ref),
         "can_rejected_frames": loop.codec.counters.rejected(),
         "fbg_bad_frames": loop.counters["fbg_bad"],
         # Frames out of order (repeated, back in sequence, a clock back or leaping ahead),
@@ -56,6 +59,12 @@ def run_figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
         # What the end effector said of itself (None: it did not, in this run).
         "end_effector": loop.status.identity.as_dict() if loop.status.identity else None,
     }
+
+
+def total_variation(x: np.ndarray) -> float:
+    """Σ|Δx| over the finite values; NaN where there are fewer than two."""
+    x = x[np.isfinite(x)]
+    return float(np.sum(np.abs(np.diff(x)))) if x.size > 1 else math.nan
 
 
 def rms(x: np.ndarray) -> float:

@@ -325,6 +325,9 @@ def test_short_insertion_completes_and_is_reproducible() -> None:
     ):
         assert a[key] == b[key]  # bit for bit
     assert a["tip_estimate_rms_error_mm"] < 0.1
+    ref = run_lockstep(SHORT, "rl-apid", 3, PLAN).loop.recorder.column("force_reference_n")
+    assert a["force_reference_tv_n"] == pytest.approx(float(np.sum(np.abs(np.diff(ref)))))
+    assert a["force_reference_tv_n"] > 0
     c = simulate(SHORT, "rl-apid", seed=4, plan=PLAN)
     assert c["tip_deflection_final_mm"] != a["tip_deflection_final_mm"]
 
@@ -344,6 +347,7 @@ def test_simulate_cli_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
         "force_overshoot_pct",
         "force_tracking_rms_n",
         "command_total_variation",
+        "force_reference_tv_n",
         "seed_errors_mm",
         "cycles",
         "faults",

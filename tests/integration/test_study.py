@@ -107,6 +107,11 @@ def test_a_small_study_on_the_local_cluster_writes_every_output(local: tuple[Pat
         "path_rms_mm_p95",
     ):
         assert key in arm
+    # How much the reference swings: per run, and its median per arm.
+    tv = [float(r["force_reference_tv_n"]) for r in rows if r["arm"] == arm["name"]]
+    assert all(t > 0 for t in tv) and arm["force_reference_tv_n_p50"] == pytest.approx(
+        float(np.median(tv))
+    )
     assert arm["runs_complete"] == 4
     assert sorted(p.name for p in (root / "patients").iterdir()) == [
         f"{i:04d}.toml" for i in range(4)

@@ -27,6 +27,7 @@ CSV_TAIL = (
     "path_rms_mm",
     "force_overshoot_pct",
     "command_tv_mm",
+    "force_reference_tv_n",
     "state",
     "stop_reason",
     "force_at_bound_pct",
@@ -61,7 +62,9 @@ def rows(study: Study, done: dict[tuple[int, str], dict[str, Any]]) -> list[dict
                     "final_tip_mm": tip,
                     "final_tip_none_mm": none,
                     "reduction_pct": red,
-                    **{k: run[k] for k in CSV_TAIL[3:]},
+                    # A run finished by an older hilctl (a resumed study) may lack a
+                    # figure added since: NaN, as a run that could not give it.
+                    **{k: run.get(k, math.nan) for k in CSV_TAIL[3:]},
                 }
             )
     return out
@@ -128,6 +131,7 @@ def _summary(
             "path_rms_mm_p95": _pct(path, 95),
             "force_overshoot_pct_p50": _pct([r["force_overshoot_pct"] for r in complete], 50),
             "command_tv_mm_p50": _pct([r["command_tv_mm"] for r in complete], 50),
+            "force_reference_tv_n_p50": _pct([r["force_reference_tv_n"] for r in complete], 50),
         }
 
     return {

@@ -48,6 +48,7 @@ def run_one(scenario: dict[str, Any], strategy: str, controller: str, seed: int)
         "path_rms_mm": out["tip_path_rms_mm"],
         "force_overshoot_pct": out["force_overshoot_pct"],
         "command_tv_mm": out["command_total_variation"],
+        "force_reference_tv_n": out["force_reference_tv_n"],
         "state": out["state"],
         "stop_reason": out["stop_reason"],
     }
@@ -217,6 +218,7 @@ def _failed(why: str) -> dict[str, Any]:
         "path_rms_mm": nan,
         "force_overshoot_pct": nan,
         "command_tv_mm": nan,
+        "force_reference_tv_n": nan,
         "state": "error",
         "stop_reason": why,
         "force_at_bound_pct": nan,
