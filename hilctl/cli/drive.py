@@ -13,7 +13,7 @@ from typing import Any
 from hilctl.cli.common import print_json
 from hilctl.cli.doctor import config_path
 from hilctl.config import load_config, read_text
-from hilctl.errors import HilctlError, RunFailed
+from hilctl.errors import RunFailed
 
 #: The session the command submits: one drive-identify run against the end effector.
 SESSION_TEXT = """\
@@ -29,7 +29,7 @@ POLL_S = 0.2
 
 
 def cmd_drive_identify(args: argparse.Namespace) -> int:
-    from hilctl.control.controllers import EXCITATION, make_controller  # lazy: when it runs
+    from hilctl.control.controllers import excitation  # lazy: loaded when the command runs
     from hilctl.control.drive_identification import KEY, override_toml  # lazy: when it runs
     from hilctl.experiments.session import Submission  # lazy: loaded when the command runs
     from hilctl.service.control_socket import request  # lazy: loaded when the command runs
@@ -46,8 +46,7 @@ def cmd_drive_identify(args: argparse.Namespace) -> int:
     root, number = Path(reply["dir"]), reply["number"]
     if not args.json:
         print(f"drive identify: running ({root})", file=sys.stderr)
-    planned_s = getattr(make_controller(cfg, EXCITATION), "planned_s", 0.0)
-    last = _wait(sock, number, planned_s + WAIT_MARGIN_S)
+    last = _wait(sock, number, excitation(cfg).planned_s + WAIT_MARGIN_S)
     ident = _result(root, KEY)
     if ident is None or not ident.get("ok"):
         why = (ident or {}).get("failure") or str(last.get("result", "no result"))
@@ -72,7 +71,10 @@ def _wait(sock: str, number: int, timeout_s: float) -> dict[str, Any]:
         if isinstance(last, dict) and last.get("number") == number:
             return last
         time.sleep(POLL_S)
-    raise HilctlError(f"drive identify: the session did not end within {timeout_s:.0f} s")
+    raise RunFailed(
+        f"drive identify: the session did not end within {timeout_s:.0f} s "
+        "(hilctl session status says where it is; no config written)"
+    )
 
 
 def _result(root: Path, key: str) -> dict[str, Any] | None:

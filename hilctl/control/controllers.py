@@ -52,6 +52,18 @@ def rl_apid_params(cfg: HilctlConfig) -> RlApidParams:
 EXCITATION = Excitation.name
 
 
+def excitation(cfg: HilctlConfig) -> Excitation:
+    """The drive identification's excitation for ``cfg`` (its probe sized at the nominal
+    drive's gain)."""
+    return Excitation(
+        ExcitationParams(**cfg.drive_identification.model_dump()),
+        nominal_drive_model(cfg).gain_n_per_mm,
+        cfg.drive.max_speed_mm_s,
+        cfg.drive.travel_mm,
+        1.0 / cfg.drive.tick_hz,
+    )
+
+
 def make_controller(cfg: HilctlConfig, name: str | None = None) -> ForceController:
     """The controller called ``name`` (default: ``[controller] name``), or the drive
     identification's excitation (:data:`EXCITATION`)."""
@@ -66,13 +78,7 @@ def make_controller(cfg: HilctlConfig, name: str | None = None) -> ForceControll
         "pid": lambda: VelocityPid(gains, limits),
         "pid-positional": lambda: PositionalPid(gains, limits),
         "rl-apid": lambda: RlApid(rl_apid_params(cfg), gains, limits),
-        EXCITATION: lambda: Excitation(
-            ExcitationParams(**cfg.drive_identification.model_dump()),
-            model.gain_n_per_mm,
-            cfg.drive.max_speed_mm_s,
-            cfg.drive.travel_mm,
-            1.0 / cfg.drive.tick_hz,
-        ),
+        EXCITATION: lambda: excitation(cfg),
     }
     if name not in builders:
         raise ConfigError(f"unknown controller '{name}' (known: {', '.join(CONTROLLER_NAMES)})")

@@ -98,3 +98,39 @@ def test_a_refused_submit_is_one_line_and_exit_1(
     assert 'kind = "drive-identify"' in asked[0]["session"]["text"]  # type: ignore[index]
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "hilctl: error: drive identify: refused: busy: a session is running"
+
+
+def test_a_session_that_never_ends_is_one_line_and_no_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The daemon takes the session and never says it ended (a stuck rig): the wait ends
+    with one line, exit 1, and nothing written."""
+    from hilctl.cli import drive
+    from hilctl.control.controllers import excitation
+
+    cfg = lab_config(tmp_path)
+    sock_path = Path(cfg.daemon.socket_path)
+    sock_path.parent.mkdir(parents=True)
+    path, out = tmp_path / "daemon.json", tmp_path / "drive.toml"
+    path.write_text(cfg.model_dump_json(), encoding="utf-8")
+    monkeypatch.setattr(drive, "WAIT_MARGIN_S", 0.3 - excitation(cfg).planned_s)
+
+    class Busy(socketserver.StreamRequestHandler):
+        def handle(self) -> None:
+            cmd = json.loads(self.rfile.readline())["cmd"]
+            reply = {"ok": True, "dir": str(tmp_path / "s"), "number": 1}
+            if cmd == "status":
+                reply = {"ok": True, "last_session": None}
+            self.wfile.write(json.dumps(reply).encode() + b"\n")
+
+    with socketserver.UnixStreamServer(str(sock_path), Busy) as server:
+        thread = threading.Thread(target=server.serve_forever, daemon=True)
+        thread.start()
+        try:
+            assert main(["drive", "identify", "--config", str(path), "--out", str(out)]) == 1
+        finally:
+            server.shutdown()
+            thread.join()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "did not end within" in err[-1] and "no config written" in err[-1]
+    assert not out.exists()

@@ -65,7 +65,7 @@ def _tables(ident: dict[str, Any], drive: dict[str, Any]) -> list[str]:
     for who, label in (("pid", "PID (SIMC)"), ("rl_apid_initial", "RL-APID initial")):
         for k in ("k_p", "k_i"):
             a, b = gains["current"][who][k], gains["identified"][who][k]
-            g_rows.append(f"| {label} {k.upper().replace('_', '_')} | {a:.4g} | {b:.4g} |")
+            g_rows.append(f"| {label} {k.upper()} | {a:.4g} | {b:.4g} |")
     return [
         "## Identified", "",
         *rows, "",
