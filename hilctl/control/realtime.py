@@ -289,8 +289,8 @@ def _catch_up(loop: ControlLoop, demod: Demodulator, deadline: float) -> None:
     and set aside: the statuses bring the end effector's view up to date, the FBG frames
     are no control input. Configuring takes seconds on the first run after an install,
     while numba compiles the kernels and caches them. Left to the run, the stale statuses
-    were read a few a cycle for tens of cycles, passed for the fresh track's, and the FBG
-    backlog (10⁴ frames) was decoded after the drive was enabled, a silence of the
+    would be read a few a cycle for tens of cycles and pass for the fresh track's, and the
+    FBG backlog (10⁴ frames) would be decoded after the drive is enabled: a silence of the
     commands longer than its watchdog."""
     taken = 0
     while time.monotonic() < deadline:

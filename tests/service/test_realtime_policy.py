@@ -40,9 +40,9 @@ def test_lateness_is_counted_and_warned_about_at_most_once_a_second() -> None:
 
 
 #: The pause tests' pauses and the FBG silence budgets they run at. A pause within the
-#: budget is 25 ms, more than the 10 cycles that used to stop a run, at a budget of 100 ms:
-#: what is left over is for the host's own stalls, and 25 ms of it was not always enough on
-#: a loaded 2-core CI machine. A pause beyond the budget is 100 ms, twice a 50 ms budget.
+#: budget is 25 ms, more than a rule of 10 cycles would allow, at a budget of 100 ms: what
+#: is left over is for the host's own stalls, which on a loaded 2-core machine can take
+#: more than 25 ms. A pause beyond the budget is 100 ms, twice a 50 ms budget.
 WITHIN_S, WITHIN_BUDGET_MS = 0.025, 100.0
 BEYOND_S, BEYOND_BUDGET_MS = 0.1, 50.0
 
@@ -225,7 +225,7 @@ def test_what_came_while_the_run_was_configured_is_read_before_the_drive_is_enab
 ) -> None:
     """A configure that takes seconds, as on the first run after an install while numba
     compiles the kernels: the FBG frames that piled up meanwhile are read before the drive
-    is enabled. Decoded after it (10⁴ frames), they kept the first cycles from commanding
+    is enabled. Decoded after it (10⁴ frames), they would keep the first cycles from commanding
     for longer than the drive's watchdog."""
     from hilctl.control.pipeline import Pipeline
     from hilctl.control.realtime import run_insertion
