@@ -155,9 +155,12 @@ def disk_full_realtime(work: Path) -> dict[str, Any]:
             _wait_depth(lab, FAULT_DEPTH_MM)
             filler = disk / "filler"
             st = os.statvfs(disk)
+            # The fill's start is the fault's time: the run's disk watch may see the space
+            # go while the allocation is still under way, so its end would come after the
+            # stop on a loaded machine (and the stop's time be taken for the next one's).
+            at, at_wall = time.monotonic(), time.time()
             with filler.open("wb") as f:
                 os.posix_fallocate(f.fileno(), 0, st.f_bavail * st.f_frsize - 2_000_000)
-            at, at_wall = time.monotonic(), time.time()
             ended = lab.wait_session_end(reply, 60.0)
             refused = lab.submit(session)
             filler.unlink()
