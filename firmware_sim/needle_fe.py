@@ -195,6 +195,35 @@ class FESolution:
         return z, e, (zc - self.z_mm[e]) / h, h
 
 
+@dataclass
+class _System:
+    """One step's assembled banded system (clamped dofs still in) and its unloaded load
+    vector."""
+
+    z: FloatArray
+    zg: FloatArray
+    kg: FloatArray
+    z_prev: float
+    l: float
+    ndof: int
+    tip_dof: int
+    i_c2: int
+    lower: int
+    upper: int
+    work: FloatArray
+    rhs: FloatArray
+
+    def solve(self, rhs: FloatArray) -> FloatArray:
+        """The nodal solution (clamped dofs included) for each column of ``rhs``; the
+        factorisation overwrites the system, so once per system."""
+        # scipy.linalg.solve_banded's own gbsv call, without its checks and copies (a large
+        # share of every solve): the same LAPACK routine on the same numbers.
+        _, _, x, info = dgbsv(self.lower, self.upper, self.work[:, 2:], rhs[2:], overwrite_ab=True)
+        if info > 0:
+            raise np.linalg.LinAlgError("singular matrix")
+        return np.concatenate([np.zeros((2, x.shape[1])), x])
+
+
 class FENeedle:
     """The needle in tissue as a finite-element beam with the cut-path memory.
 
@@ -268,6 +297,40 @@ class FENeedle:
         self, free_length_mm: float, loads: list[tuple[float, float]]
     ) -> list[FESolution]:
         """One factorisation, one solution per (corrective force, cutting force) pair."""
+        system = self._system(free_length_mm)
+        rhs_all = np.repeat(system.rhs[:, None], len(loads), axis=1)
+        for k, (force, cutting) in enumerate(loads):
+            rhs_all[2 * system.i_c2, k] += force
+            rhs_all[system.tip_dof, k] += cutting
+        x = system.solve(rhs_all)
+        return [
+            FESolution(system.z, x[0::2, k].copy(), x[1::2, k].copy()) for k in range(len(loads))
+        ]
+
+    def solve_tangent(
+        self, free_length_mm: float, rest_du: FloatArray, newest_du: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The change of the unloaded solution at ``free_length_mm`` per column of a change
+        of the tissue's rest path: ``rest_du`` (cut-path points × columns) moves each
+        cut-path point's rest position (the cut path, and a relaxed tissue's f·ε with it),
+        ``newest_du`` (columns) the newest cut point, where the newest increment starts.
+        Returns (z, Δw, Δθ), nodes × columns.
+
+        The solution is linear in the rest path for the stiffness the tissue has now: a
+        stiffening tissue's secant is held at its last settled δ (its own change with δ is
+        left out, :mod:`firmware_sim.tangent`)."""
+        system = self._system(free_length_mm)
+        cz, _ = self._cut_arrays()
+        cols = np.asarray(rest_du, dtype=np.float64)
+        ut = _interp_columns(system.zg, cz, cols)
+        rhs = np.zeros((system.ndof, cols.shape[1]))
+        newest = np.asarray(newest_du, dtype=np.float64)
+        _tangent_rhs(system.z, system.kg, system.z_prev, system.l, ut, newest, rhs)
+        x = system.solve(rhs)
+        return system.z, x[0::2], x[1::2]
+
+    def _system(self, free_length_mm: float) -> _System:
+        """The banded system of the step at ``free_length_mm`` for the tissue's state now."""
         l = free_length_mm
         if l < self.l0:
             raise ValueError("free length below the tissue surface")
@@ -297,22 +360,8 @@ class FENeedle:
         rhs = np.zeros(ndof)
         ut = np.interp(zg, cz, cu)  # the cut path at the Gauss points behind the newest step
         _assemble_banded(z, kg, self.EI, z_prev, u_prev, l, ut, upper, ab, rhs)
-
         i_c2 = int(np.argmin(np.abs(z - self.c2)))
-        rhs_all = np.repeat(rhs[:, None], len(loads), axis=1)
-        for k, (force, cutting) in enumerate(loads):
-            rhs_all[2 * i_c2, k] += force
-            rhs_all[tip_dof, k] += cutting
-        # scipy.linalg.solve_banded's own gbsv call, without its checks and copies (a large
-        # share of every solve): the same LAPACK routine on the same numbers.
-        _, _, x, info = dgbsv(lower, upper, work[:, 2:], rhs_all[2:], overwrite_ab=True)
-        if info > 0:
-            raise np.linalg.LinAlgError("singular matrix")
-        out = []
-        for k in range(len(loads)):
-            sol = np.concatenate([[0.0, 0.0], x[:, k]])
-            out.append(FESolution(z, sol[0::2].copy(), sol[1::2].copy()))
-        return out
+        return _System(z, zg, kg, z_prev, l, ndof, tip_dof, i_c2, lower, upper, work, rhs)
 
     def _cut_arrays(self) -> tuple[FloatArray, FloatArray]:
         """The cut path as arrays, made again only when it has grown (or been replaced)."""
@@ -427,3 +476,59 @@ def _assemble_banded(
                 ab[upper + a - b, 2 * e + b] += ke[a, b]
             if coupled:
                 ab[upper + row - tip_dof, tip_dof] -= couple[a]
+
+
+def _interp_columns(zg: FloatArray, cz: FloatArray, cols: FloatArray) -> FloatArray:
+    """np.interp(zg, cz, column) for every column at once: (ne, 4, columns)."""
+    flat = zg.ravel()
+    j = np.clip(np.searchsorted(cz, flat, side="right") - 1, 0, max(cz.size - 2, 0))
+    if cz.size < 2:
+        return np.broadcast_to(cols[0], (*zg.shape, cols.shape[1])).copy()
+    t = np.clip((flat - cz[j]) / (cz[j + 1] - cz[j]), 0.0, 1.0)[:, None]
+    out = (1.0 - t) * cols[j] + t * cols[j + 1]
+    return np.ascontiguousarray(out.reshape(*zg.shape, cols.shape[1]))
+
+
+@numba.njit(cache=True)
+def _tangent_rhs(
+    z: FloatArray, kg: FloatArray, z_prev: float, l: float, ut: FloatArray, u_prev: FloatArray,
+    rhs: FloatArray,
+) -> None:  # fmt: skip
+    """The load vector of :func:`_assemble_banded` for rest paths given per column (``ut``
+    at the Gauss points, ``u_prev`` the newest cut point's), without the matrix."""
+    ne = z.size - 1
+    span = l - z_prev if l - z_prev > 0.0 else 1.0
+    n = np.empty(4)
+    for e in range(ne):
+        h = z[e + 1] - z[e]
+        for g in range(_GAUSS_S.size):
+            kw = kg[e, g] * h * _GAUSS_WS[g]
+            if kw == 0.0:
+                continue
+            s = _GAUSS_S[g]
+            n[0] = 1.0 - 3.0 * s**2 + 2.0 * s**3
+            n[1] = h * (s - 2.0 * s**2 + s**3)
+            n[2] = 3.0 * s**2 - 2.0 * s**3
+            n[3] = h * (-(s**2) + s**3)
+            zg = z[e] + h * s
+            new = zg > z_prev + 1e-12
+            s_new = (zg - z_prev) / span
+            for c in range(rhs.shape[1]):
+                u = (1.0 - s_new) * u_prev[c] if new else ut[e, g, c]
+                for a in range(4):
+                    rhs[2 * e + a, c] += kw * u * n[a]
+
+
+def deflection_columns(
+    z_nodes: FloatArray, w: FloatArray, theta: FloatArray, points_mm: FloatArray
+) -> FloatArray:
+    """:meth:`FESolution.deflection` for nodal solutions given per column (nodes ×
+    columns): w at ``points_mm`` × columns."""
+    sol = FESolution(z_nodes, w[:, 0], theta[:, 0])
+    z, e, s, h = sol._locate(points_mm)
+    n = _hermite(s, h)  # points × 4
+    out = (
+        n[:, 0, None] * w[e] + n[:, 1, None] * theta[e]
+        + n[:, 2, None] * w[e + 1] + n[:, 3, None] * theta[e + 1]
+    )  # fmt: skip
+    return np.where((z < 0.0)[:, None], 0.0, out)

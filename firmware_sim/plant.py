@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
@@ -24,6 +25,9 @@ from firmware_sim.fbg_emulator import EmulatorParams, FbgEmulator, FbgErrors, Ne
 from firmware_sim.needle_fe import FENeedle, FESolution, LayeredTissue, TissueLaw
 from hilctl.core.fbg import FbgLayout
 from hilctl.core.frames import WavelengthFrame
+
+if TYPE_CHECKING:
+    from firmware_sim.tangent import PlantTangent
 
 
 @dataclass(frozen=True)
@@ -92,6 +96,9 @@ class EndEffectorPlant:
         self._force_sum = 0.0
         self._force_ticks = 0
         self._next_step_mm = params.fe_step_mm
+        #: The needle's derivative with respect to force inputs, carried along when set
+        #: (:mod:`firmware_sim.tangent`; the oracle's linearisation). None: not carried.
+        self.tangent: PlantTangent | None = None
         self._phase = self.rng.uniform(0, 2 * math.pi)
         self._base: FESolution
         self._unit: FESolution
@@ -131,16 +138,20 @@ class EndEffectorPlant:
         self._k_base = _nodal_curvature(self._kz, self._base.w_mm, self._base.theta)
         self._k_unit = _nodal_curvature(self._kz, self._unit.w_mm, self._unit.theta)
         self._tip_base, self._tip_unit = self._base.tip_mm, self._unit.tip_mm
+        if self.tangent is not None:
+            self.tangent.solved(self)
 
     def _advance_needle(self) -> None:
         law = self.p.law
         while self.depth_mm >= self._next_step_mm - 1e-12:
             mean_force = self._force_sum / max(self._force_ticks, 1)
             l = self.p.guide_to_tissue_mm + self._next_step_mm
+            if self.tangent is not None:
+                self.tangent.recorded(self)
             # The step's solution is linear in the force: no third solve.
             self.needle.record_tip(l, self._tip_base + mean_force * self._tip_unit)
             if not law.linear_elastic:
-                self._settle(mean_force)
+                self._settle(mean_force, step=True)
             self._force_sum, self._force_ticks = 0.0, 0
             self._next_step_mm += self.p.fe_step_mm
             self._solve_pair()
@@ -148,8 +159,11 @@ class EndEffectorPlant:
             self._settle(self.force_n)  # the tissue relaxes while the stage stands still
             self._solve_pair(redraw=False)
 
-    def _settle(self, force_n: float) -> None:
-        """The tissue's state with the needle as it is now (base + F·unit)."""
+    def _settle(self, force_n: float, step: bool = False) -> None:
+        """The tissue's state with the needle as it is now (base + F·unit); ``step``: at the
+        end of an FE step, with the step's mean force."""
+        if self.tangent is not None:
+            self.tangent.settled(self, self.time_s - self._settled_at, step)
         now = FESolution(
             self._base.z_mm,
             self._base.w_mm + force_n * self._unit.w_mm,
@@ -193,6 +207,15 @@ class EndEffectorPlant:
     # ------------------------------------------------------------------ tick
     def tick(self) -> list[WavelengthFrame]:
         """Advance 1 ms; returns the FBG frames the interrogator emits in this tick."""
+        self.advance()
+        _grating_curvature(
+            self.free_length_mm, self._positions, self._kz, self._k_base, self._k_unit,
+            self.force_n, self._z, self._kx,
+        )  # fmt: skip
+        return self.fbg.frames(self.time_s, self._kx, self._ky, self.axial_strain())
+
+    def advance(self) -> None:
+        """Advance 1 ms without the FBG: the stage, the drive and the needle."""
         p = self.p
         if self.stage_enabled and self.depth_mm < self.target_depth_mm:
             step = min(self.speed_mm_s * p.tick_s, self.target_depth_mm - self.depth_mm)
@@ -202,15 +225,12 @@ class EndEffectorPlant:
             self.drive_setpoint_mm, None, self._c2_unit, self._c2_base
         )
         self.force_n = self.drive.force_n
+        if self.tangent is not None:
+            self.tangent.forced(self)
         self._force_sum += self.force_n
         self._force_ticks += 1
         self._advance_needle()
         self.time_s += p.tick_s
-        _grating_curvature(
-            self.free_length_mm, self._positions, self._kz, self._k_base, self._k_unit,
-            self.force_n, self._z, self._kx,
-        )  # fmt: skip
-        return self.fbg.frames(self.time_s, self._kx, self._ky, self.axial_strain())
 
 
 @numba.njit(cache=True)

@@ -18,6 +18,7 @@ from hilctl.cli.doctor import cmd_doctor
 from hilctl.cli.drive import cmd_drive_identify
 from hilctl.cli.fbg import cmd_fbg
 from hilctl.cli.model import cmd_config_show, cmd_model_insert, cmd_plan
+from hilctl.cli.oracle import cmd_oracle
 from hilctl.cli.service import cmd_daemon, cmd_fault_reset, cmd_session_client
 from hilctl.cli.simulation import cmd_report, cmd_session_run, cmd_simulate
 from hilctl.cli.study import cmd_study_run
@@ -89,6 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     q = bench("soak", "the daemon beside firmware_sim, real-time sessions back to back")
     q.add_argument("--minutes", type=float, default=20.0, help="how long (default 20)")
+    q = bench("oracle", "wall time of the oracle against lockstep insertions, paired")
+    q.add_argument("--runs", type=int, default=3, help="pairs (default 3)")
     q = bench("controller", "per-cycle update cost of PID and RL-APID")
     q.add_argument("--cycles", type=int, default=100_000, help="timed cycles (default 100000)")
 
@@ -103,6 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strategy", choices=("replan", "paper"), help="default: [loop] strategy")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser(
+        "oracle", help="the best final tip reachable on the scenario's true plant (one seed)"
+    )
+    p.add_argument("config", metavar="CONFIG")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.set_defaults(func=cmd_oracle)
 
     p = sub.add_parser("study", help="Monte-Carlo studies over virtual patients, on Dask")
     tsub = p.add_subparsers(dest="study_command", required=True, metavar="ACTION")

@@ -13,6 +13,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from hilctl.devtools import (  # lazy: loaded when the command runs
         bench,
         lockstep_bench,
+        oracle_bench,
         realtime_bench,
         soak,
     )
@@ -33,6 +34,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             against=args.against,
             config_path=args.config,
         )
+    elif args.bench_command == "oracle":
+        out = oracle_bench.bench_oracle(cfg, runs=args.runs)
     elif args.bench_command == "soak":
         if args.minutes <= 0:
             raise HilctlError("bench soak: --minutes must be above 0")

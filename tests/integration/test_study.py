@@ -121,6 +121,40 @@ def test_a_small_study_on_the_local_cluster_writes_every_output(local: tuple[Pat
     assert (root / "cdf.png").stat().st_size > 10_000 and (root / "scatter.png").exists()
 
 
+def test_the_study_carries_each_patients_oracle(local: tuple[Path, Path]) -> None:
+    path, root = local
+    rows = _results(root)
+    summary = json.loads((root / "summary.json").read_text(encoding="utf-8"))
+    for r in rows:
+        red, best = float(r["reduction_pct"]), float(r["reduction_oracle_pct"])
+        assert float(r["efficiency_pct"]) == pytest.approx(100 * red / best)
+        gap = abs(float(r["final_tip_mm"])) - abs(float(r["final_tip_oracle_mm"]))
+        assert float(r["gap_to_oracle_mm"]) == pytest.approx(gap)
+        # The limit is a limit: no run of the loop lands closer than its patient's oracle.
+        assert gap >= -0.01
+    for arm in summary["arms"]:
+        rs = [r for r in rows if r["arm"] == arm["name"]]
+        eff = [float(r["efficiency_pct"]) for r in rs]
+        assert arm["efficiency_pct_p50"] == pytest.approx(float(np.median(eff)))
+        within = np.mean([float(r["gap_to_oracle_mm"]) <= 0.1 for r in rs])
+        assert arm["fraction_within_0p1mm_of_oracle"] == pytest.approx(within)
+        assert arm["efficiency_pct_p5"] <= arm["efficiency_pct_p50"]
+    reach = [float(r["reduction_oracle_pct"]) >= 90 for r in rows if r["arm"] == "none"]
+    assert summary["fraction_90pct_reachable"] == pytest.approx(np.mean(reach))
+    report = (root / "report.md").read_text(encoding="utf-8")
+    assert "physical limit" in report and "hilctl oracle patients/0" in report
+    assert (root / "efficiency.png").stat().st_size > 10_000
+    # A patient's oracle alone, by the report's command, is its row's.
+    seed = patient_seed(load_study(path).file.study.seed, 1)
+    out = subprocess.run(
+        [sys.executable, "-m", "hilctl", "oracle", str(root / "patients" / "0001.toml"),
+         "--seed", str(seed), "--json"],
+        capture_output=True, text=True, check=True, timeout=300,
+    )  # fmt: skip
+    alone = json.loads(out.stdout)["final_tip_oracle_mm"]
+    assert float(next(r for r in rows if r["patient"] == "1")["final_tip_oracle_mm"]) == alone
+
+
 def test_one_patient_rerun_alone_with_simulate_reproduces_its_row(
     local: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:

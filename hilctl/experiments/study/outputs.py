@@ -16,13 +16,11 @@ import numpy as np
 
 from hilctl.experiments.study.patients import draw_patient
 from hilctl.experiments.study.report import write_study_report
-from hilctl.experiments.study.schema import BASELINE, Study
+from hilctl.experiments.study.schema import BASELINE, ORACLE, Study
 from hilctl.jsonout import write_json
 
-CSV_TAIL = (
-    "final_tip_mm",
-    "final_tip_none_mm",
-    "reduction_pct",
+#: A run's figures as its worker gave them (runs.jsonl).
+RUN_KEYS = (
     "seed_error_mean_mm",
     "path_rms_mm",
     "force_overshoot_pct",
@@ -34,11 +32,27 @@ CSV_TAIL = (
     "tip_estimate_rms_error_mm",
     "final_tip_predicted_mm",
 )
+#: results.csv's columns after the patient's drawn values: the final tip, then what is
+#: made here against the baseline and the oracle, then the run's own figures.
+CSV_TAIL = (
+    "final_tip_mm",
+    "final_tip_none_mm",
+    "reduction_pct",
+    "final_tip_oracle_mm",
+    "reduction_oracle_pct",
+    "efficiency_pct",
+    "gap_to_oracle_mm",
+    "reduction_oracle_1p5x_pct",
+    "reduction_oracle_full_depth_pct",
+    *RUN_KEYS,
+)
 
 
 def rows(study: Study, done: dict[tuple[int, str], dict[str, Any]]) -> list[dict[str, Any]]:
     """results.csv's rows, patient by patient, the baseline first; reduction against the
-    patient's own baseline."""
+    patient's own baseline, and (with the oracle) the patient's limit beside each run: the
+    oracle's reduction against the same baseline, the run's efficiency (its reduction over
+    the oracle's) and its gap (|final tip| − |the oracle's final tip|, mm)."""
     arms = {BASELINE: ("replan", BASELINE)} | {
         a.name: (a.strategy, a.controller) for a in study.file.arms
     }
@@ -46,12 +60,31 @@ def rows(study: Study, done: dict[tuple[int, str], dict[str, Any]]) -> list[dict
     for patient in range(study.file.study.patients):
         drawn = draw_patient(study, patient)
         none = done.get((patient, BASELINE), {}).get("final_tip_mm", math.nan)
+        oracle = done.get((patient, ORACLE), {})
+
+        def reduction(tip: float, none: float = none) -> float:
+            if not none or not math.isfinite(none):
+                return math.nan
+            return 100.0 * (1.0 - abs(tip) / abs(none))
+
+        best = oracle.get("final_tip_oracle_mm", math.nan)
+        limit = {
+            "final_tip_oracle_mm": best,
+            "reduction_oracle_pct": reduction(best),
+            "reduction_oracle_1p5x_pct": reduction(
+                oracle.get("final_tip_oracle_1p5x_mm", math.nan)
+            ),
+            "reduction_oracle_full_depth_pct": reduction(
+                oracle.get("final_tip_oracle_full_depth_mm", math.nan)
+            ),
+        }
         for arm, (strategy, controller) in arms.items():
             run = done.get((patient, arm))
             if run is None:
                 continue
             tip = run["final_tip_mm"]
-            red = 100.0 * (1.0 - abs(tip) / abs(none)) if none and math.isfinite(none) else math.nan
+            red = reduction(tip)
+            best_red = limit["reduction_oracle_pct"]
             out.append(
                 {
                     "patient": patient,
@@ -62,9 +95,12 @@ def rows(study: Study, done: dict[tuple[int, str], dict[str, Any]]) -> list[dict
                     "final_tip_mm": tip,
                     "final_tip_none_mm": none,
                     "reduction_pct": red,
+                    **limit,
+                    "efficiency_pct": 100.0 * red / best_red if best_red > 0 else math.nan,
+                    "gap_to_oracle_mm": abs(tip) - abs(best),
                     # A run finished by an older hilctl (a resumed study) may lack a
                     # figure added since: NaN, as a run that could not give it.
-                    **{k: run.get(k, math.nan) for k in CSV_TAIL[3:]},
+                    **{k: run.get(k, math.nan) for k in RUN_KEYS},
                 }
             )
     return out
@@ -86,7 +122,7 @@ def write_outputs(
         w.writeheader()
         for r in table:
             w.writerow({k: _cell(v) for k, v in r.items()})
-    summary = _summary(study, table, workers, wall_s, runs_now)
+    summary = _summary(study, table, done, workers, wall_s, runs_now)
     write_json(root / "summary.json", summary)
     write_study_report(study, root, table, summary)
     return summary
@@ -108,7 +144,12 @@ def _fraction(values: list[float], test: Callable[[float], bool]) -> float | Non
 
 
 def _summary(
-    study: Study, table: list[dict[str, Any]], workers: int, wall_s: float, runs_now: int
+    study: Study,
+    table: list[dict[str, Any]],
+    done: dict[tuple[int, str], dict[str, Any]],
+    workers: int,
+    wall_s: float,
+    runs_now: int,
 ) -> dict[str, Any]:
     def arm_summary(name: str, strategy: str, controller: str) -> dict[str, Any]:
         rs = [r for r in table if r["arm"] == name]
@@ -116,6 +157,8 @@ def _summary(
         red = [r["reduction_pct"] for r in complete]
         seeds = [r["seed_error_mean_mm"] for r in complete]
         path = [r["path_rms_mm"] for r in complete]
+        efficiency = [r["efficiency_pct"] for r in complete]
+        gap = [r["gap_to_oracle_mm"] for r in complete]
         return {
             "name": name,
             "strategy": strategy,
@@ -132,10 +175,20 @@ def _summary(
             "force_overshoot_pct_p50": _pct([r["force_overshoot_pct"] for r in complete], 50),
             "command_tv_mm_p50": _pct([r["command_tv_mm"] for r in complete], 50),
             "force_reference_tv_n_p50": _pct([r["force_reference_tv_n"] for r in complete], 50),
+            "efficiency_pct_p5": _pct(efficiency, 5),
+            "efficiency_pct_p50": _pct(efficiency, 50),
+            "fraction_within_0p1mm_of_oracle": _fraction(gap, lambda x: x <= 0.1),
         }
 
+    oracle = {r["patient"]: r["reduction_oracle_pct"] for r in table if r["arm"] == BASELINE}
+    oracle_tv = [
+        run.get("force_reference_tv_n", math.nan) for (_, arm), run in done.items() if arm == ORACLE
+    ]
     return {
         "patients": study.file.study.patients,
+        "fraction_90pct_reachable": _fraction(list(oracle.values()), lambda x: x >= 90.0),
+        "oracle_reduction_pct_p5": _pct(list(oracle.values()), 5),
+        "oracle_force_reference_tv_n_p50": _pct(oracle_tv, 50),
         "workers": workers,
         "wall_s": wall_s,
         "patient_runs_per_min": runs_now / wall_s * 60.0 if wall_s > 0 and runs_now else None,

@@ -1,6 +1,8 @@
 """A study's report.md and its plots: per arm the CDFs of the reduction, the path RMS and
-the seed error; scatter plots of the reduction against each drawn parameter; the 10 worst
-patients per arm with the command that re-runs each one alone."""
+the seed error, and (with the oracle) of the efficiency against each patient's physical
+limit; scatter plots of the reduction against each drawn parameter; the 10 worst patients
+per arm, by the gap to their oracle where there is one, with the commands that re-run each
+one alone (``hilctl simulate`` and ``hilctl oracle``)."""
 
 from __future__ import annotations
 
@@ -49,6 +51,20 @@ def write_study_report(
     fig.suptitle(f"{study.file.study.name}: {study.file.study.patients} patients")
     fig.tight_layout()
     figs.append(_save(fig, root / "cdf.png"))
+
+    with_oracle = bool(_finite(table, "final_tip_oracle_mm").size)
+    if with_oracle:
+        fig = Figure(figsize=(6.5, 3.8))
+        ax = fig.subplots()
+        for arm in arms:
+            v = np.sort(_finite([r for r in table if r["arm"] == arm], "efficiency_pct"))
+            if v.size:
+                ax.step(v, np.arange(1, v.size + 1) / v.size, where="post", label=arm)
+        ax.set(xlabel="efficiency: reduction over the oracle's (%)", ylabel="fraction of patients")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        figs.append(_save(fig, root / "efficiency.png"))
 
     matter = parameters_that_matter(study, table, arms[0])
     if matter:
@@ -102,29 +118,11 @@ def write_study_report(
             f"{_f(a['path_rms_mm_p50'])} / {_f(a['path_rms_mm_p95'])} | "
             f"{_f(a['force_overshoot_pct_p50'], 1)} | {_f(a['command_tv_mm_p50'], 0)} |"
         )
+    if with_oracle:
+        lines += _oracle_lines(summary, table)
     lines += ["", "## Plots", "", *[f"![{f}]({f})" for f in figs], ""]
     for arm in arms:
-        rs = sorted(
-            (r for r in table if r["arm"] == arm),
-            key=lambda r: r["reduction_pct"] if math.isfinite(r["reduction_pct"]) else -1e9,
-        )[:WORST]
-        lines += [
-            f"## The {len(rs)} worst patients of {arm}",
-            "",
-            "| patient | reduction (%) | final tip (mm) | seed error (mm) | state | re-run alone |",
-            "|---|---|---|---|---|---|",
-        ]
-        for r in rs:
-            seed = patient_seed(study.file.study.seed, r["patient"])
-            cmd = (
-                f"`hilctl simulate patients/{r['patient']:04d}.toml --strategy {r['strategy']} "
-                f"--controller {r['controller']} --seed {seed}`"
-            )
-            lines.append(
-                f"| {r['patient']} | {_f(r['reduction_pct'], 1)} | {_f(r['final_tip_mm'], 3)} | "
-                f"{_f(r['seed_error_mean_mm'])} | {r['state']} | {cmd} |"
-            )
-        lines.append("")
+        lines += _worst_lines(study, table, arm, with_oracle)
     lines += [
         "Per run: `results.csv` (one row per patient × arm, the drawn values included); "
         "`patients/NNNN.toml` is each patient's resolved scenario; figures in `summary.json`.",
@@ -133,6 +131,70 @@ def write_study_report(
     report = root / "report.md"
     report.write_text("\n".join(lines), encoding="utf-8")
     return report
+
+
+def _oracle_lines(summary: dict[str, Any], table: list[dict[str, Any]]) -> list[str]:
+    """The physical limit's table: per arm the efficiency and how many land at the limit."""
+    base = [r for r in table if r["arm"] == BASELINE]
+    unreachable = [r for r in base if not r["reduction_oracle_pct"] >= 90.0]
+    lines = [
+        "",
+        "## Against each patient's physical limit (`hilctl oracle`)",
+        "",
+        f"The oracle (the best final tip on the patient's true plant within ±F_max and no "
+        f"force past d_l2) reaches a 90 % reduction for "
+        f"{_pc(summary['fraction_90pct_reachable'])} of the patients; "
+        f"{len(unreachable)} cannot reach it at all, and a miss there is not the loop's.",
+        "",
+        "| arm | efficiency p5 / p50 (%) | within 0.1 mm of the oracle | "
+        "force reference TV p50 (N) |",
+        "|---|---|---|---|",
+    ]
+    for a in summary["arms"]:
+        lines.append(
+            f"| {a['name']} | {_f(a['efficiency_pct_p5'], 1)} / {_f(a['efficiency_pct_p50'], 1)}"
+            f" | {_pc(a['fraction_within_0p1mm_of_oracle'])} | "
+            f"{_f(a['force_reference_tv_n_p50'], 1)} |"
+        )
+    lines.append(
+        f"| the oracle | 100 / 100 | 100 % | {_f(summary['oracle_force_reference_tv_n_p50'], 1)} |"
+    )
+    return lines
+
+
+def _worst_lines(
+    study: Study, table: list[dict[str, Any]], arm: str, with_oracle: bool
+) -> list[str]:
+    """The arm's worst patients: by the gap to their oracle (with one), else by reduction."""
+
+    def badness(r: dict[str, Any]) -> float:
+        v = -r["gap_to_oracle_mm"] if with_oracle else r["reduction_pct"]
+        return v if math.isfinite(v) else -1e9
+
+    rs = sorted((r for r in table if r["arm"] == arm), key=badness)[:WORST]
+    lines = [
+        f"## The {len(rs)} worst patients of {arm}",
+        "",
+        "| patient | reduction (%) | oracle's (%) | gap (mm) | final tip (mm) | seed error (mm) "
+        "| state | re-run alone |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rs:
+        seed = patient_seed(study.file.study.seed, r["patient"])
+        patient = f"patients/{r['patient']:04d}.toml"
+        cmd = (
+            f"`hilctl simulate {patient} --strategy {r['strategy']} "
+            f"--controller {r['controller']} --seed {seed}`"
+        )
+        if with_oracle:
+            cmd += f"; `hilctl oracle {patient} --seed {seed}`"
+        lines.append(
+            f"| {r['patient']} | {_f(r['reduction_pct'], 1)} | "
+            f"{_f(r['reduction_oracle_pct'], 1)} | {_f(r['gap_to_oracle_mm'], 3)} | "
+            f"{_f(r['final_tip_mm'], 3)} | {_f(r['seed_error_mean_mm'])} | {r['state']} | {cmd} |"
+        )
+    lines.append("")
+    return lines
 
 
 def parameters_that_matter(

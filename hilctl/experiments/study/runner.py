@@ -28,7 +28,7 @@ from hilctl.experiments.simulate import run_lockstep, with_overrides
 from hilctl.experiments.stopping import StopSignals
 from hilctl.experiments.study.outputs import write_outputs
 from hilctl.experiments.study.patients import patient_scenario, patient_seed
-from hilctl.experiments.study.schema import BASELINE, Study
+from hilctl.experiments.study.schema import BASELINE, ORACLE, Study
 
 
 def run_one(scenario: dict[str, Any], strategy: str, controller: str, seed: int) -> dict[str, Any]:
@@ -51,6 +51,24 @@ def run_one(scenario: dict[str, Any], strategy: str, controller: str, seed: int)
         "force_reference_tv_n": out["force_reference_tv_n"],
         "state": out["state"],
         "stop_reason": out["stop_reason"],
+    }
+
+
+def run_oracle(scenario: dict[str, Any], seed: int) -> dict[str, Any]:
+    """One patient's oracle (:mod:`hilctl.experiments.oracle`): its row. Runs on a worker."""
+    from hilctl.experiments.oracle import find_oracle  # lazy: a worker's first oracle loads it
+
+    found = find_oracle(parse_config(scenario), seed).as_dict()
+    variants = found["variants"]
+    return {
+        "final_tip_oracle_mm": found["final_tip_oracle_mm"],
+        "final_tip_none_oracle_mm": found["final_tip_none_mm"],
+        "final_tip_oracle_1p5x_mm": variants["force_limit_1p5x"]["final_tip_oracle_mm"],
+        "final_tip_oracle_full_depth_mm": variants["full_depth"]["final_tip_oracle_mm"],
+        "force_reference_tv_n": found["force_reference_tv_n"],
+        "oracle_converged": found["converged"],
+        "state": "done",
+        "stop_reason": "",
     }
 
 
@@ -117,6 +135,8 @@ def _run(
     arms = [(BASELINE, "replan", BASELINE)] + [
         (a.name, a.strategy, a.controller) for a in study.file.arms
     ]
+    if study.file.study.oracle:
+        arms.append((ORACLE, "", ""))
     todo = []
     for patient in range(study.file.study.patients):
         path = root / "patients" / f"{patient:04d}.toml"
@@ -131,17 +151,14 @@ def _run(
     n_workers = len(client.scheduler_info().get("workers", {}))
     finished = len(done)
     with StopSignals() as stop, (root / "runs.jsonl").open("a", encoding="utf-8") as log:
-        futures = {
-            client.submit(
-                run_one,
-                scenario,
-                strategy,
-                controller,
-                patient_seed(study.file.study.seed, patient),
-                pure=False,
-            ): (patient, arm)
-            for patient, arm, strategy, controller, scenario in todo
-        }
+        futures = {}
+        for patient, arm, strategy, controller, scenario in todo:
+            seed = patient_seed(study.file.study.seed, patient)
+            if arm == ORACLE:
+                future = client.submit(run_oracle, scenario, seed, pure=False)
+            else:
+                future = client.submit(run_one, scenario, strategy, controller, seed, pure=False)
+            futures[future] = (patient, arm)
         for future in as_completed(futures):
             patient, arm = futures[future]
             if stop.reason:

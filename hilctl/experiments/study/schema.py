@@ -15,6 +15,8 @@ from hilctl.config import ControllerName, Strategy
 
 #: The baseline every patient runs, for the reduction.
 BASELINE = "none"
+#: The pseudo-arm of each patient's oracle (runs.jsonl): not a run of the loop.
+ORACLE = "oracle"
 
 
 class _Model(BaseModel):
@@ -92,6 +94,8 @@ class StudySection(_Model):
     scenario: str = "../scenarios/nominal.toml"
     patients: int = Field(ge=1, le=100_000)
     seed: int = 1
+    #: Every patient's physical limit too (``hilctl oracle``): the efficiency columns.
+    oracle: bool = True
 
 
 class Arm(_Model):
