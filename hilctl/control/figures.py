@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from hilctl.control.loop import ControlLoop
-from hilctl.core.metrics import run_metrics
+from hilctl.core.metrics import jump_figures, run_metrics
 
 
 def run_figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
@@ -26,6 +26,7 @@ def run_figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
         rec.column(c) for c in ("force_reference_n", "force_measured_n", "command_mm")
     )
     m = run_metrics(t, f_ref, f_meas, cmd) if t.size > 2 else None
+    jumps = jump_figures(t, f_ref, f_meas)
     seeds = list(loop.seeds.estimate_errors_mm)
     return {
         "state": str(loop.state),
@@ -39,6 +40,13 @@ def run_figures(loop: ControlLoop, wall_s: float) -> dict[str, Any]:
         "seed_estimate_errors_mm": seeds,
         "seed_estimate_error_mean_mm": float(np.mean(seeds)) if seeds else math.nan,
         "force_overshoot_pct": peak_overshoot_pct(f_ref, f_meas),
+        # At the reference's jumps, on the force low-passed at 20 Hz (hilctl.core.metrics):
+        # the overshoot the paper speaks of, beside the raw peak's; settling and IAE.
+        "force_reference_jumps": jumps.jumps,
+        "force_overshoot_jump_pct": jumps.overshoot_pct,
+        "force_overshoot_jump_raw_pct": jumps.overshoot_raw_pct,
+        "force_settling_ms": jumps.settling_ms,
+        "force_iae_n_s": jumps.iae_n_s,
         "force_tracking_rms_n": m.tracking_rms_n if m else math.nan,
         "command_total_variation": m.total_variation if m else math.nan,
         # Σ|ΔF_ref|: how much the force reference swings, which a real drive and real

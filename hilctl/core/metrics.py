@@ -122,3 +122,88 @@ def mean_sd(values: list[float]) -> tuple[float, float]:
     if a.size == 0:
         return float("nan"), float("nan")
     return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
+# ------------------------------------------------------------------ the reference's jumps
+#: A move of the reference of at least this much (N), in one direction, is a jump.
+JUMP_MIN_N = 0.5
+#: What the reference may change per sample (N) and still count as standing.
+JUMP_STILL_N = 1e-3
+#: How long after a jump its overshoot and settling are looked for (s), at most.
+JUMP_WINDOW_S = 0.3
+#: The force's low-pass for the jump figures: 2nd-order Butterworth, zero phase, at this
+#: frequency (Hz). The drive's own bandwidth is 1/(2π·20 ms) ≈ 8 Hz, so a real overshoot
+#: passes; the load cell's noise is white to 500 Hz, and a single-sample peak of it over
+#: thousands of samples is no overshoot.
+FORCE_FILTER_HZ = 20.0
+
+
+@dataclass(frozen=True)
+class JumpFigures:
+    jumps: int
+    overshoot_pct: float  # the mean over jumps, on the filtered force
+    overshoot_raw_pct: float  # the same on the raw force
+    settling_ms: float  # the mean over jumps that settled
+    iae_n_s: float  # ∫|F_ref − F| dt over the run, raw
+
+
+def reference_jumps(reference: FloatArray, min_n: float = JUMP_MIN_N) -> list[tuple[int, int]]:
+    """(start, end) sample of each move of the reference by at least ``min_n`` in one
+    direction (a step, or a ramp at the slew limit), end being where it stops or turns."""
+    d = np.diff(reference)
+    sign = np.where(d > JUMP_STILL_N, 1, np.where(d < -JUMP_STILL_N, -1, 0))
+    out = []
+    k = 0
+    while k < sign.size:
+        if sign[k] == 0:
+            k += 1
+            continue
+        start = k
+        while k < sign.size and sign[k] == sign[start]:
+            k += 1
+        if abs(reference[k] - reference[start]) >= min_n:
+            out.append((start, k))
+    return out
+
+
+def jump_figures(t: FloatArray, reference: FloatArray, measured: FloatArray) -> JumpFigures:
+    """Overshoot, settling and IAE at the reference's jumps (:func:`reference_jumps`). The
+    overshoot is how far the force runs past the reference after the jump, in its direction,
+    in % of the jump; settling is the time from the jump's end until the force stays within
+    the larger of 2 % of the jump and 0.05 N of the reference (in the window)."""
+    from scipy.signal import butter, filtfilt  # lazy: only the figures need it
+
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    ok = np.isfinite(reference) & np.isfinite(measured)
+    r, y = reference[ok], measured[ok]
+    iae = float(np.sum(np.abs(r - y)) * dt)
+    nan = float("nan")
+    if r.size < 16 or dt <= 0:
+        return JumpFigures(0, nan, nan, nan, iae)
+    b, a = butter(2, FORCE_FILTER_HZ * 2.0 * dt)
+    yf = filtfilt(b, a, y)
+    jumps = reference_jumps(r)
+    window = max(1, round(JUMP_WINDOW_S / dt))
+    over, raw, settle = [], [], []
+    for i, (k0, k1) in enumerate(jumps):
+        size = r[k1] - r[k0]
+        end = min(k1 + window, jumps[i + 1][0] if i + 1 < len(jumps) else r.size)
+        if end <= k1:
+            continue
+        past = np.sign(size) * (yf[k1:end] - r[k1:end])
+        past_raw = np.sign(size) * (y[k1:end] - r[k1:end])
+        over.append(max(0.0, float(past.max())) / abs(size) * 100.0)
+        raw.append(max(0.0, float(past_raw.max())) / abs(size) * 100.0)
+        band = max(SETTLE_FRACTION * abs(size), SETTLE_ABS_N)
+        outside = np.flatnonzero(np.abs(yf[k1:end] - r[k1:end]) > band)
+        if outside.size == 0:
+            settle.append(0.0)
+        elif outside[-1] < end - k1 - 1:
+            settle.append(float(outside[-1] + 1) * dt * 1000.0)
+    return JumpFigures(
+        len(over),
+        float(np.mean(over)) if over else nan,
+        float(np.mean(raw)) if raw else nan,
+        float(np.mean(settle)) if settle else nan,
+        iae,
+    )
