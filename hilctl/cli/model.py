@@ -28,7 +28,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         model,
         cfg.insertion.depth_mm,
         cfg.model.step_mm,
-        cfg.plan.max_force_n,
+        cfg.plan.plan_force_limit_n,
         cfg.plan.force_stop_depth_mm,
         cfg.plan.desired_offset_mm,
     )

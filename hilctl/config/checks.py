@@ -84,6 +84,15 @@ def cross_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
         out.append(("demodulator.replay_path", 'is needed when kind = "replay"'))
     if cfg.output.reserve_mb >= cfg.output.min_free_mb:
         out.append(("output.reserve_mb", "must be below output.min_free_mb"))
+    if cfg.rl_apid.horizon_ms < cfg.drive.time_constant_ms:
+        out.append(
+            (
+                "rl_apid.horizon_ms",
+                f"{cfg.rl_apid.horizon_ms:g} ms must be at least the drive's lag "
+                f"(drive.time_constant_ms = {cfg.drive.time_constant_ms:g} ms): a shorter "
+                "horizon cannot see what a command does",
+            )
+        )
     if cfg.rl_apid.sigma_min > cfg.rl_apid.sigma_max:
         out.append(("rl_apid.sigma_min", "must not exceed sigma_max"))
     if any(b <= a for a, b in zip(cfg.seeds.depths_mm, cfg.seeds.depths_mm[1:], strict=False)):

@@ -80,6 +80,14 @@ class PlanConfig(_Section):
     force_stop_depth_mm: float = Field(60.0, gt=0)
     max_force_n: float = Field(4.0, gt=0)
     desired_offset_mm: float = 0.0
+    #: The preoperative plan's force bound as a fraction of F_max: the headroom the paper's
+    #: strategy has for the lag of the loop (the paper's own plan: 2.8 of 4 N, 0.7).
+    force_fraction: float = Field(1.0, gt=0, le=1)
+
+    @property
+    def plan_force_limit_n(self) -> float:
+        """The bound the preoperative plan's force keeps (F_max · force_fraction)."""
+        return self.max_force_n * self.force_fraction
 
 
 class ForceProfileConfig(_Section):
@@ -139,7 +147,7 @@ class RlApidConfig(_Section):
     alpha_v: float = Field(0.35, ge=0)
     alpha_mu: float = Field(0.027, ge=0)
     alpha_sigma: float = Field(0.015, ge=0)
-    gamma: float = Field(0.90, ge=0, le=1)
+    horizon_ms: float = Field(20.0, gt=0)  # the discount γ = e^(−dt/horizon)
     jacobian_sign: Literal[-1, 1] = 1
     sigma_min: float = Field(0.2, gt=0)
     sigma_max: float = Field(5.0, gt=0)

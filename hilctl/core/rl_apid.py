@@ -8,7 +8,8 @@ so Θ's components pair with (K_I, K_P, K_D) in that order. One RBF hidden layer
 φ_j = exp(−‖x − μ_j‖² / 2σ_j²) on the normalised state x = Θ / scale feeds the actor,
 K_g = Σ_j w_gj φ_j (g ∈ I, P, D), and the critic V = Σ_j v_j φ_j. The reward is a cost,
 r(t) = ½ (y_d(t+1) − y(t+1))² (Eq 34); the TD error δ = r + γ V(t+1) − V(t) (Eq 35); every
-weight descends J = ½ δ² (Eq 36).
+weight descends J = ½ δ² (Eq 36). The discount is given as a horizon, γ = e^(−dt/horizon)
+(``horizon_ms``, at least the drive's lag: the paper gives no γ).
 
 Derivation of the updates (semi-gradient: V(t+1) is the target and held fixed):
 
@@ -75,7 +76,7 @@ class RlApidParams:
     alpha_v: float = 0.35
     alpha_mu: float = 0.027
     alpha_sigma: float = 0.015
-    gamma: float = 0.90
+    horizon_ms: float = 20.0
     jacobian_sign: float = 1.0
     sigma_min: float = 0.2
     sigma_max: float = 5.0
@@ -85,6 +86,10 @@ class RlApidParams:
     accel_scale_n: float = 0.05
     gain_max_factor: float = 2.0
     gain_min_factor: float = 0.25
+
+    def gamma(self, dt_s: float) -> float:
+        """The discount per cycle of the horizon: γ = e^(−dt/horizon)."""
+        return math.exp(-dt_s / (self.horizon_ms / 1000.0))
 
 
 class RlApid:
@@ -105,11 +110,11 @@ class RlApid:
         unit = np.array([initial.k_i, initial.k_p, max(initial.k_d, 0.1 * initial.k_p)])
         self._m0 = np.array([1.0, 1.0, initial.k_d / unit[2]])
         self.cfg = np.array(
-            [params.alpha_w, params.alpha_v, params.alpha_mu, params.alpha_sigma, params.gamma,
-             params.jacobian_sign, params.sigma_min, params.sigma_max, limits.limit_mm,
-             limits.rate_mm_s * limits.dt_s, params.error_scale_n, params.rate_scale_n,
-             params.accel_scale_n, *unit, params.gain_max_factor,
-             params.gain_min_factor, params.gain_min_factor, 0.0],
+            [params.alpha_w, params.alpha_v, params.alpha_mu, params.alpha_sigma,
+             params.gamma(limits.dt_s), params.jacobian_sign, params.sigma_min,
+             params.sigma_max, limits.limit_mm, limits.rate_mm_s * limits.dt_s,
+             params.error_scale_n, params.rate_scale_n, params.accel_scale_n, *unit,
+             params.gain_max_factor, params.gain_min_factor, params.gain_min_factor, 0.0],
             dtype=np.float64,
         )  # fmt: skip
         self.gain_max = unit * params.gain_max_factor

@@ -49,7 +49,7 @@ def nominal_plan(cfg: HilctlConfig) -> Plan:
         RitzModel(cfg.needle_params()),
         cfg.insertion.depth_mm,
         cfg.model.step_mm,
-        cfg.plan.max_force_n,
+        cfg.plan.plan_force_limit_n,
         cfg.plan.force_stop_depth_mm,
         cfg.plan.desired_offset_mm,
     )

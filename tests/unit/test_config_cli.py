@@ -388,3 +388,21 @@ def test_a_study_without_a_terminal_prints_a_line_every_few_percent(
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == round(1 / PROGRESS_LINE_EVERY) + 1  # 0 %, every 5 %, 100 %
     assert lines[-1] == "[400/400] small: 100 of 100 patients, 100.0 patients/min"
+
+
+def test_a_horizon_shorter_than_the_drives_lag_is_refused() -> None:
+    from hilctl.config import parse_config
+    from hilctl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"rl_apid.horizon_ms: 10 ms must be at least"):
+        parse_config({"rl_apid": {"horizon_ms": 10.0}})
+
+
+def test_the_plan_keeps_its_force_within_the_fraction_of_f_max() -> None:
+    from hilctl.config import parse_config
+    from hilctl.experiments.simulate import nominal_plan
+
+    full = nominal_plan(parse_config({}))
+    paper = nominal_plan(parse_config({"plan": {"force_fraction": 0.7}}))
+    assert abs(full.force_n) == pytest.approx(4.0)
+    assert abs(paper.force_n) <= 2.8 + 1e-9 and paper.start_depth_mm < full.start_depth_mm

@@ -78,16 +78,23 @@ def test_every_update_rule_is_gradient_descent_on_half_delta_squared() -> None:
         # Jacobian of sign J_p, Δẽ = −J_p Σ_g Δk̃_g x_g(t).
         dk = (w - snap["w"]) @ phi0
         e_n = x1[0] - p.jacobian_sign * (dk @ xs0)
-        return 0.5 * (0.5 * e_n**2 + p.gamma * v1 - v0) ** 2
+        return 0.5 * (0.5 * e_n**2 + p.gamma(LIMITS.dt_s) * v1 - v0) ** 2
 
     def j_v(v: np.ndarray) -> float:
-        return 0.5 * (r + p.gamma * v1 - v @ phi0) ** 2
+        return 0.5 * (r + p.gamma(LIMITS.dt_s) * v1 - v @ phi0) ** 2
 
     def j_mu(mu: np.ndarray) -> float:
-        return 0.5 * (r + p.gamma * v1 - snap["v"] @ _rbf(snap["x_prev"], mu, snap["sigma"])) ** 2
+        return (
+            0.5
+            * (r + p.gamma(LIMITS.dt_s) * v1 - snap["v"] @ _rbf(snap["x_prev"], mu, snap["sigma"]))
+            ** 2
+        )
 
     def j_sigma(s: np.ndarray) -> float:
-        return 0.5 * (r + p.gamma * v1 - snap["v"] @ _rbf(snap["x_prev"], snap["mu"], s)) ** 2
+        return (
+            0.5
+            * (r + p.gamma(LIMITS.dt_s) * v1 - snap["v"] @ _rbf(snap["x_prev"], snap["mu"], s)) ** 2
+        )
 
     grads = {
         "w": _fd_grad(j_w, snap["w"]),
