@@ -52,7 +52,8 @@ def cmd_study_run(args: argparse.Namespace) -> int:
             raise HilctlError(f"{resume}: not a study directory ({err})") from None
         if started != json.loads(study.file.model_dump_json()):
             raise HilctlError(f"{resume}: was started from another study file than {args.study}")
-    arms = len(study.file.arms) + 1
+    # The runs a patient takes: each arm, its baseline and (with it) its oracle.
+    arms = len(study.file.arms) + 1 + int(study.file.study.oracle)
 
     def run(progress: object = None) -> Path:
         return run_study(

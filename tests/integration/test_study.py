@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from hilctl.cli import main
+from hilctl.errors import ConfigError
 from hilctl.experiments.study import draw_patient, load_study, patient_seed
 
 pytestmark = pytest.mark.slow
@@ -41,6 +42,12 @@ controller = "rl-apid"
 name = "paper, PID"
 strategy = "paper"
 controller = "pid"
+
+[[arms]]
+name = "paper, PID, headroom"
+strategy = "paper"
+controller = "pid"
+overrides = {{ "plan.force_fraction" = 0.7 }}
 
 [distributions]
 "plant.stiffness_n_per_mm2" = {{ kind = "uniform", low = 0.025, high = 0.075 }}
@@ -75,8 +82,13 @@ def local(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 def test_a_small_study_on_the_local_cluster_writes_every_output(local: tuple[Path, Path]) -> None:
     path, root = local
     rows = _results(root)
-    assert len(rows) == 4 * 3  # patients × (none + 2 arms)
-    assert [r["arm"] for r in rows[:3]] == ["none", "replan, RL-APID", "paper, PID"]
+    assert len(rows) == 4 * 4  # patients × (none + 3 arms)
+    assert [r["arm"] for r in rows[:4]] == [
+        "none",
+        "replan, RL-APID",
+        "paper, PID",
+        "paper, PID, headroom",
+    ]
     assert {"plant.stiffness_n_per_mm2", "reduction_pct", "final_tip_none_mm"} <= rows[0].keys()
     study = load_study(path)
     for r in rows:
@@ -119,6 +131,28 @@ def test_a_small_study_on_the_local_cluster_writes_every_output(local: tuple[Pat
     report = (root / "report.md").read_text(encoding="utf-8")
     assert "worst patients" in report and "hilctl simulate patients/0" in report
     assert (root / "cdf.png").stat().st_size > 10_000 and (root / "scatter.png").exists()
+
+
+def test_an_arm_sets_its_own_keys_for_every_patient(local: tuple[Path, Path]) -> None:
+    _, root = local
+    rows = _results(root)
+    plain = {r["patient"]: r["final_tip_mm"] for r in rows if r["arm"] == "paper, PID"}
+    headroom = {r["patient"]: r["final_tip_mm"] for r in rows if r["arm"] == "paper, PID, headroom"}
+    assert plain.keys() == headroom.keys() and plain != headroom  # the plan at 0.7 F_max
+    summary = json.loads((root / "summary.json").read_text(encoding="utf-8"))
+    assert summary["arms"][2]["overrides"] == {"plan.force_fraction": 0.7}
+    report = (root / "report.md").read_text(encoding="utf-8")
+    assert "with plan.force_fraction = 0.7 in the file" in report
+
+
+def test_an_override_of_no_key_is_one_line(tmp_path: Path) -> None:
+    path = _study(tmp_path)
+    text = path.read_text(encoding="utf-8").replace(
+        '"plan.force_fraction" = 0.7', '"plan.force_fractoin" = 0.7'
+    )
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(ConfigError, match=r'overrides."plan.force_fractoin": not a key'):
+        load_study(path)
 
 
 def test_the_study_carries_each_patients_oracle(local: tuple[Path, Path]) -> None:

@@ -24,6 +24,9 @@ RUN_KEYS = (
     "seed_error_mean_mm",
     "path_rms_mm",
     "force_overshoot_pct",
+    "force_overshoot_jump_pct",
+    "force_settling_ms",
+    "force_iae_n_s",
     "command_tv_mm",
     "force_reference_tv_n",
     "state",
@@ -173,6 +176,11 @@ def _summary(
             "path_rms_mm_p50": _pct(path, 50),
             "path_rms_mm_p95": _pct(path, 95),
             "force_overshoot_pct_p50": _pct([r["force_overshoot_pct"] for r in complete], 50),
+            "force_overshoot_jump_pct_p50": _pct(
+                [r["force_overshoot_jump_pct"] for r in complete], 50
+            ),
+            "force_settling_ms_p50": _pct([r["force_settling_ms"] for r in complete], 50),
+            "force_iae_n_s_p50": _pct([r["force_iae_n_s"] for r in complete], 50),
             "command_tv_mm_p50": _pct([r["command_tv_mm"] for r in complete], 50),
             "force_reference_tv_n_p50": _pct([r["force_reference_tv_n"] for r in complete], 50),
             "efficiency_pct_p5": _pct(efficiency, 5),
@@ -192,6 +200,9 @@ def _summary(
         "workers": workers,
         "wall_s": wall_s,
         "patient_runs_per_min": runs_now / wall_s * 60.0 if wall_s > 0 and runs_now else None,
-        "arms": [arm_summary(a.name, a.strategy, a.controller) for a in study.file.arms],
+        "arms": [
+            {**arm_summary(a.name, a.strategy, a.controller), "overrides": dict(a.overrides)}
+            for a in study.file.arms
+        ],
         "baseline": arm_summary(BASELINE, "replan", BASELINE),
     }

@@ -52,6 +52,19 @@ def load_study(path: str | Path) -> Study:
                 f'{p}: distributions."{key}": not a key of the scenario (section.key, '
                 "e.g. plant.stiffness_n_per_mm2)"
             )
+    for arm in file.arms:
+        for key in arm.overrides:
+            section, _, name = key.partition(".")
+            known = study.scenario.get(section)
+            if not isinstance(known, dict) or name not in known or "." in name:
+                raise ConfigError(
+                    f'{p}: arms "{arm.name}": overrides."{key}": not a key of the scenario'
+                )
+        try:
+            _patient_config(study, dict(arm.overrides))
+        except ConfigError as err:
+            why = str(err).split(": ", 2)[-1]
+            raise ConfigError(f'{p}: arms "{arm.name}": overrides give: {why}') from None
     for key, dist in file.distributions.items():  # each value a scenario can take
         for value in _extremes(dist):
             try:

@@ -106,8 +106,8 @@ def write_study_report(
         "",
         "| arm | strategy | controller | complete | reduction p5 / p50 (%) | ≥ 90 % reduction | "
         "seed error p50 / p95 (mm) | seeds ≤ 1 mm | path RMS p50 / p95 (mm) | overshoot p50 (%) "
-        "| command TV p50 (mm) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| overshoot at jumps p50 (%) | command TV p50 (mm) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for a in [*summary["arms"], summary["baseline"]]:
         lines.append(
@@ -116,7 +116,8 @@ def write_study_report(
             f"{_pc(a['fraction_reduction_ge_90'])} | {_f(a['seed_error_mean_mm_p50'])} / "
             f"{_f(a['seed_error_mean_mm_p95'])} | {_pc(a['fraction_seed_error_le_1'])} | "
             f"{_f(a['path_rms_mm_p50'])} / {_f(a['path_rms_mm_p95'])} | "
-            f"{_f(a['force_overshoot_pct_p50'], 1)} | {_f(a['command_tv_mm_p50'], 0)} |"
+            f"{_f(a['force_overshoot_pct_p50'], 1)} | "
+            f"{_f(a['force_overshoot_jump_pct_p50'], 1)} | {_f(a['command_tv_mm_p50'], 0)} |"
         )
     if with_oracle:
         lines += _oracle_lines(summary, table)
@@ -172,6 +173,7 @@ def _worst_lines(
         return v if math.isfinite(v) else -1e9
 
     rs = sorted((r for r in table if r["arm"] == arm), key=badness)[:WORST]
+    overrides = next(a for a in study.file.arms if a.name == arm).described()
     lines = [
         f"## The {len(rs)} worst patients of {arm}",
         "",
@@ -186,6 +188,8 @@ def _worst_lines(
             f"`hilctl simulate {patient} --strategy {r['strategy']} "
             f"--controller {r['controller']} --seed {seed}`"
         )
+        if overrides:
+            cmd += f" with {overrides} in the file"
         if with_oracle:
             cmd += f"; `hilctl oracle {patient} --seed {seed}`"
         lines.append(

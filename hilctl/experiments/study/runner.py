@@ -28,7 +28,7 @@ from hilctl.experiments.simulate import run_lockstep, with_overrides
 from hilctl.experiments.stopping import StopSignals
 from hilctl.experiments.study.outputs import write_outputs
 from hilctl.experiments.study.patients import patient_scenario, patient_seed
-from hilctl.experiments.study.schema import BASELINE, ORACLE, Study
+from hilctl.experiments.study.schema import BASELINE, ORACLE, Arm, Study
 
 
 def run_one(scenario: dict[str, Any], strategy: str, controller: str, seed: int) -> dict[str, Any]:
@@ -47,6 +47,9 @@ def run_one(scenario: dict[str, Any], strategy: str, controller: str, seed: int)
         "seed_error_mean_mm": float(np.mean(seeds)) if seeds else math.nan,
         "path_rms_mm": out["tip_path_rms_mm"],
         "force_overshoot_pct": out["force_overshoot_pct"],
+        "force_overshoot_jump_pct": out["force_overshoot_jump_pct"],
+        "force_settling_ms": out["force_settling_ms"],
+        "force_iae_n_s": out["force_iae_n_s"],
         "command_tv_mm": out["command_total_variation"],
         "force_reference_tv_n": out["force_reference_tv_n"],
         "state": out["state"],
@@ -132,46 +135,52 @@ def _run(
         (root / "patients").mkdir(parents=True)
         (root / "study.json").write_text(study.file.model_dump_json(indent=1), encoding="utf-8")
     done = _read_runs(root / "runs.jsonl")
-    arms = [(BASELINE, "replan", BASELINE)] + [
-        (a.name, a.strategy, a.controller) for a in study.file.arms
-    ]
+    none = Arm(name=BASELINE, strategy="replan", controller=BASELINE)
+    arms = [none, *study.file.arms]
     if study.file.study.oracle:
-        arms.append((ORACLE, "", ""))
+        arms.append(Arm(name=ORACLE))
     todo = []
     for patient in range(study.file.study.patients):
         path = root / "patients" / f"{patient:04d}.toml"
         scenario = patient_scenario(study, patient)
         if not path.exists():
             _write_toml(path, scenario)
-        for arm, strategy, controller in arms:
-            if (patient, arm) not in done:
-                todo.append((patient, arm, strategy, controller, scenario))
+        for arm in arms:
+            if (patient, arm.name) not in done:
+                todo.append((patient, arm, scenario))
     total = study.file.study.patients * len(arms)
     t0 = time.perf_counter()
     n_workers = len(client.scheduler_info().get("workers", {}))
     finished = len(done)
     with StopSignals() as stop, (root / "runs.jsonl").open("a", encoding="utf-8") as log:
         futures = {}
-        for patient, arm, strategy, controller, scenario in todo:
+        for patient, arm, scenario in todo:
             seed = patient_seed(study.file.study.seed, patient)
-            if arm == ORACLE:
+            if arm.name == ORACLE:
                 future = client.submit(run_oracle, scenario, seed, pure=False)
             else:
-                future = client.submit(run_one, scenario, strategy, controller, seed, pure=False)
-            futures[future] = (patient, arm)
+                future = client.submit(
+                    run_one,
+                    arm.with_overrides(scenario),
+                    arm.strategy,
+                    arm.controller,
+                    seed,
+                    pure=False,
+                )
+            futures[future] = (patient, arm.name)
         for future in as_completed(futures):
-            patient, arm = futures[future]
+            patient, name = futures[future]
             if stop.reason:
                 break
             try:
                 result = future.result()
             except Exception as err:  # a worker lost, a bug: counted, the study goes on
                 result = _failed(f"{type(err).__name__}: {err}")
-            row = {"patient": patient, "arm": arm, **result}
+            row = {"patient": patient, "arm": name, **result}
             if row["state"] != "error":  # a lost run is not kept: --resume runs it again
                 log.write(json.dumps(row) + "\n")
                 log.flush()
-            done[(patient, arm)] = row
+            done[(patient, name)] = row
             finished += 1
             if progress is not None:
                 progress(finished, total, time.perf_counter() - t0)
@@ -234,6 +243,9 @@ def _failed(why: str) -> dict[str, Any]:
         "seed_error_mean_mm": nan,
         "path_rms_mm": nan,
         "force_overshoot_pct": nan,
+        "force_overshoot_jump_pct": nan,
+        "force_settling_ms": nan,
+        "force_iae_n_s": nan,
         "command_tv_mm": nan,
         "force_reference_tv_n": nan,
         "state": "error",

@@ -102,6 +102,21 @@ class Arm(_Model):
     name: str = Field(min_length=1)
     strategy: Strategy = "replan"
     controller: ControllerName = "rl-apid"
+    #: Scenario keys this arm sets for every patient (dotted, as the distributions'), e.g.
+    #: ``{ "plan.force_fraction" = 0.7 }``: the loop's own settings, not the patient's.
+    overrides: dict[str, float | int | bool | str] = Field(default_factory=dict)
+
+    def with_overrides(self, scenario: dict[str, Any]) -> dict[str, Any]:
+        """``scenario`` (a resolved patient) with this arm's keys set."""
+        out = {k: dict(v) if isinstance(v, dict) else v for k, v in scenario.items()}
+        for key, value in self.overrides.items():
+            section, _, name = key.partition(".")
+            out[section][name] = value
+        return out
+
+    def described(self) -> str:
+        """The overrides as a reader sets them in the patient's file ("" without)."""
+        return ", ".join(f"{k} = {v!r}" for k, v in self.overrides.items())
 
 
 class StudyFile(_Model):
