@@ -105,35 +105,43 @@ def main() -> int:
         "The identified contact stiffness carries the load cell's 3 % gain error: it is the "
         "gain the controller sees.",
         "",
-        f"Force overshoot (%, mean over steps, mean ± s.d. over {args.seeds} seeds), the "
-        "replan strategy:",
+        f"Force overshoot (%, mean ± s.d. over {args.seeds} seeds), the replan strategy: the "
+        "raw peak over the reference's peak, and at the reference's jumps on the force "
+        "low-passed at 20 Hz (the paper's sense, docs/design.md):",
         "",
-        "| drive | " + " | ".join(CONTROLLERS) + " |",
-        "|---|" + "---|" * len(CONTROLLERS),
+        "| drive | " + " | ".join(f"{c}: peak | {c}: at jumps" for c in CONTROLLERS) + " |",
+        "|---|" + "---|---|" * len(CONTROLLERS),
     ]
-    means: dict[tuple[str, str], float] = {}
+    means: dict[tuple[str, str, str], float] = {}
+    figures = ("force_overshoot_pct", "force_overshoot_jump_pct")
     for case in CASES:
         cells = []
         for c in CONTROLLERS:
-            v = np.array([r["force_overshoot_pct"] for r in results
-                          if r["case"] == case and r["controller"] == c], dtype=float)  # fmt: skip
-            means[case, c] = float(v.mean())
-            cells.append(f"{v.mean():.1f} ± {v.std(ddof=1) if v.size > 1 else 0.0:.1f}")
+            for key in figures:
+                v = np.array(
+                    [r[key] for r in results if r["case"] == case and r["controller"] == c],
+                    dtype=float,
+                )
+                means[case, c, key] = float(v.mean())
+                cells.append(f"{v.mean():.1f} ± {v.std(ddof=1) if v.size > 1 else 0.0:.1f}")
         lines.append(f"| {case} | " + " | ".join(cells) + " |")
-    back = [c for c in CONTROLLERS if means[CASES[2], c] - means[CASES[0], c] <= 1.0]
-    not_back = [c for c in CONTROLLERS if c not in back]
+    lines.append("")
+    for key, what in zip(figures, ("the peak", "at the jumps"), strict=True):
+        back = [c for c in CONTROLLERS if means[CASES[2], c, key] - means[CASES[0], c, key] <= 1.0]
+        not_back = [c for c in CONTROLLERS if c not in back]
+        lines.append(
+            f"Back within 1 point of the drive the config says with the identified `[drive]`, "
+            f"{what}: "
+            + (", ".join(back) or "none")
+            + (f"; not: {', '.join(not_back)}." if not_back else ".")
+        )
     lines += [
         "",
-        "Back within 1 point of the drive the config says with the identified `[drive]`: "
-        + (", ".join(back) or "none")
-        + (f"; not: {', '.join(not_back)}." if not_back else "."),
+        "RL-APID's overshoot is not a matter of the model: its gains start at the identified "
+        "SIMC ones, and its adaptation moves them off (K_P down, K_I up), further on a slower "
+        "drive whatever the config says of it (docs/design.md, RL-APID as the paper derives "
+        "it).",
     ]
-    if "rl-apid" in not_back:
-        lines.append(
-            "RL-APID's overshoot is not a matter of the model: its gains start at the "
-            "identified SIMC ones, and its adaptation moves them off (K_P down, K_I up), "
-            "further on a slower drive whatever the config says of it."
-        )
     text = "\n".join(lines) + "\n"
     replace_section(args.doc, "drive-identification", text, "# Closed-loop results")
     print(text)

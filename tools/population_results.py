@@ -166,6 +166,74 @@ def _more_force(
     return {"arm": best["name"], "factor": factor, "before": before, "after": after}
 
 
+def _limit_lines(summary: dict[str, Any], rows: list[dict[str, Any]]) -> list[str]:
+    """Against each patient's physical limit (``hilctl oracle``): what can be reached, how
+    much of it each arm reaches, and the goals of the replan at the limit."""
+    if summary.get("fraction_90pct_reachable") is None:
+        return []
+    base = [r for r in rows if r["arm"] == "none"]
+    unreachable = [r for r in base if not r["reduction_oracle_pct"] >= 90.0]
+    wider = sum(r["reduction_oracle_1p5x_pct"] >= 90.0 for r in unreachable)
+    deeper = sum(r["reduction_oracle_full_depth_pct"] >= 90.0 for r in unreachable)
+    lines = [
+        "",
+        "### Against each patient's physical limit",
+        "",
+        "Each patient's oracle (`hilctl oracle patients/NNNN.toml --seed S`, docs/design.md) is "
+        "the best final tip its true plant allows within ±F_max and no force past d_l2. It "
+        f"reaches a 90 % reduction for {100 * summary['fraction_90pct_reachable']:.1f} % of the "
+        f"patients (its p5: {summary['oracle_reduction_pct_p5']:.1f} %). Of the "
+        f"{len(unreachable)} it cannot bring there, {wider} could with 1.5 × F_max and "
+        f"{deeper} with force to the full depth: the force limit binds them, and their miss "
+        "is not the loop's. The oracle's force reference TV p50: "
+        f"{summary['oracle_force_reference_tv_n_p50']:.1f} N.",
+        "",
+        "| arm | efficiency p5 / p50 (%) | within 0.1 mm of the oracle | seed mean p95 (mm) "
+        "| worst seed mean (mm) |",
+        "|---|---|---|---|---|",
+    ]
+    for a in summary["arms"]:
+        seeds = [r["seed_error_mean_mm"] for r in rows if r["arm"] == a["name"]]
+        lines.append(
+            f"| {a['name']} | {a['efficiency_pct_p5']:.1f} / {a['efficiency_pct_p50']:.1f} | "
+            f"{100 * a['fraction_within_0p1mm_of_oracle']:.1f} % | "
+            f"{a['seed_error_mean_mm_p95']:.2f} | {max(seeds):.2f} |"
+        )
+    lines += ["", "Goals of the replan at the limit (within 0.1 mm of the oracle for ≥ 95 %, "
+              "every seed mean ≤ 1 mm, the seed mean's p95 ≤ 0.5 mm):", ""]  # fmt: skip
+    for a in summary["arms"]:
+        if a["strategy"] != "replan" or a["overrides"]:
+            continue
+        seeds = [r["seed_error_mean_mm"] for r in rows if r["arm"] == a["name"]]
+        checks = [
+            (a["fraction_within_0p1mm_of_oracle"] >= 0.95, "within 0.1 mm"),
+            (max(seeds) <= 1.0, "every seed mean ≤ 1 mm"),
+            (a["seed_error_mean_mm_p95"] <= 0.5, "p95 ≤ 0.5 mm"),
+        ]
+        said = ", ".join(f"{what} {'met' if ok else 'not met'}" for ok, what in checks)
+        lines.append(f"- {a['name']}: {said}.")
+    paper = [
+        a for a in summary["arms"] if a["strategy"] == "paper" and a["controller"] == "rl-apid"
+    ]
+    if len(paper) > 1:
+        lines += [
+            "",
+            "The paper's strategy with and without the paper's headroom (RL-APID):",
+            "",
+            "| arm | plan's bound | reduction p50 (%) | ≥ 90 % | efficiency p50 (%) | "
+            "seed error p50 (mm) | path RMS p50 (mm) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for a in paper:
+            frac = a["overrides"].get("plan.force_fraction", 1.0)
+            lines.append(
+                f"| {a['name']} | {frac:g} × F_max | {a['reduction_pct_p50']:.1f} | "
+                f"{100 * a['fraction_reduction_ge_90']:.1f} % | {a['efficiency_pct_p50']:.1f} | "
+                f"{a['seed_error_mean_mm_p50']:.2f} | {a['path_rms_mm_p50']:.2f} |"
+            )
+    return lines
+
+
 def _pct(v: list[float], q: float) -> float:
     a = np.asarray([x for x in v if isinstance(x, float) and np.isfinite(x)])
     return float(np.percentile(a, q)) if a.size else float("nan")
@@ -207,8 +275,9 @@ def main() -> int:
         "needle and a drive off its tuning; the controller's model stays nominal.",
         "",
         "| arm | complete | reduction p5 / p50 | ≥ 90 % reduction | seed error p50 / p95 (mm) "
-        "| seeds ≤ 1 mm | path RMS p50 / p95 (mm) | overshoot p50 (%) | command TV p50 (mm) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| seeds ≤ 1 mm | path RMS p50 / p95 (mm) | overshoot peak / at jumps p50 (%) "
+        "| command TV p50 (mm) | reference TV p50 (N) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for a in [*summary["arms"], base]:
 
@@ -223,9 +292,11 @@ def main() -> int:
             f"{f(a['reduction_pct_p50'], 1)} % | {pc(a['fraction_reduction_ge_90'])} | "
             f"{f(a['seed_error_mean_mm_p50'])} / {f(a['seed_error_mean_mm_p95'])} | "
             f"{pc(a['fraction_seed_error_le_1'])} | {f(a['path_rms_mm_p50'])} / "
-            f"{f(a['path_rms_mm_p95'])} | {f(a['force_overshoot_pct_p50'], 1)} | "
-            f"{f(a['command_tv_mm_p50'], 0)} |"
+            f"{f(a['path_rms_mm_p95'])} | {f(a['force_overshoot_pct_p50'], 1)} / "
+            f"{f(a.get('force_overshoot_jump_pct_p50'), 1)} | {f(a['command_tv_mm_p50'], 0)} | "
+            f"{f(a.get('force_reference_tv_n_p50'), 1)} |"
         )
+    lines += _limit_lines(summary, rows)
     best = max(summary["arms"], key=lambda a: a["fraction_reduction_ge_90"] or 0.0)
     goals = [
         ("≥ 95 % of patients reach ≥ 90 % reduction", best["fraction_reduction_ge_90"], 0.95),
@@ -286,17 +357,33 @@ def main() -> int:
         None,
     )
     if pid and rl:
+        off = next((a for a in summary["arms"] if a["overrides"].get("rl_apid.alpha_w") == 0), None)
+        met = (
+            rl["force_overshoot_jump_pct_p50"] <= pid["force_overshoot_jump_pct_p50"]
+            and rl["command_tv_mm_p50"] < pid["command_tv_mm_p50"]
+        )
         lines += [
             "",
-            "RL-APID against PID (replan, the population's medians): force overshoot "
-            f"{rl['force_overshoot_pct_p50']:.1f} % against "
-            f"{pid['force_overshoot_pct_p50']:.1f} %, command TV "
-            f"{rl['command_tv_mm_p50']:.0f} mm against {pid['command_tv_mm_p50']:.0f} mm "
-            "(spec §8 asks RL-APID for less of both).",
+            "RL-APID against PID (replan, the population's medians): overshoot at the jumps "
+            f"{rl['force_overshoot_jump_pct_p50']:.1f} % against "
+            f"{pid['force_overshoot_jump_pct_p50']:.1f} % (raw peak "
+            f"{rl['force_overshoot_pct_p50']:.1f} against {pid['force_overshoot_pct_p50']:.1f} "
+            f"%), command TV {rl['command_tv_mm_p50']:.0f} mm against "
+            f"{pid['command_tv_mm_p50']:.0f} mm: the paper's claim (less of both) is "
+            + ("met." if met else "not met."),
         ]
+        if off:
+            lines[-1] += (
+                f" With the learner off (α_w = 0, {off['name']}): "
+                f"{off['force_overshoot_jump_pct_p50']:.1f} % at the jumps, TV "
+                f"{off['command_tv_mm_p50']:.0f} mm. What the learner does to the overshoot "
+                "is in docs/design.md (RL-APID as the paper derives it)."
+            )
     lines += [
         "",
-        f"Throughput ({args.throughput_patients} patients × {len(summary['arms']) + 1} runs, "
+        f"Throughput ({args.throughput_patients} patients × "
+        f"{len(summary['arms']) + 1 + int(summary.get('fraction_90pct_reachable') is not None)}"
+        " runs, "
         "one after the other on this 2-core VM):",
         "",
         "| cluster | patient runs per minute |",
