@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Regenerate every figure file in docs/ and config/, each by the tool that owns it, in turn:
-the closed-loop results, the paper's strategy, the population study, the drive's
-identification (docs/results.md, docs/paper-strategy.md), the faults on the bus and on the
+the closed-loop results, the paper's strategy, the population study and the replan's
+candidates against its oracles, the drive's identification (docs/results.md,
+docs/paper-strategy.md), the faults on the bus and on the
 lab PC with the soak (docs/faults.md, faults.json, faults-lab.json), the control socket under abuse
 (docs/control-socket.md), the speed figures (docs/performance.md) and the Foxglove layout
 (config/foxglove/hilctl-layout.json).
@@ -27,6 +28,7 @@ TOOLS = {
     "results": ["tools/closed_loop_results.py"],
     "paper": ["tools/paper_strategy.py"],
     "population": ["tools/population_results.py"],
+    "candidates": ["tools/replan_candidates.py"],
     "drive": ["tools/drive_identification.py"],
     "faults": ["tools/fault_table.py"],
     "lab": ["tools/lab_faults.py"],
