@@ -45,18 +45,14 @@ def load_study(path: str | Path) -> Study:
     cfg, _ = load_scenario((p.parent / file.study.scenario).resolve())
     study = Study(p, file, resolved_dump(cfg))
     for key in study.keys:
-        section, _, name = key.partition(".")
-        known = study.scenario.get(section)
-        if not isinstance(known, dict) or name not in known or "." in name:
+        if not _is_scenario_key(study, key):
             raise ConfigError(
                 f'{p}: distributions."{key}": not a key of the scenario (section.key, '
                 "e.g. plant.stiffness_n_per_mm2)"
             )
     for arm in file.arms:
         for key in arm.overrides:
-            section, _, name = key.partition(".")
-            known = study.scenario.get(section)
-            if not isinstance(known, dict) or name not in known or "." in name:
+            if not _is_scenario_key(study, key):
                 raise ConfigError(
                     f'{p}: arms "{arm.name}": overrides."{key}": not a key of the scenario'
                 )
@@ -73,6 +69,13 @@ def load_study(path: str | Path) -> Study:
                 why = str(err).split(": ", 2)[-1]
                 raise ConfigError(f'{p}: distributions."{key}": {value!r} gives: {why}') from None
     return study
+
+
+def _is_scenario_key(study: Study, key: str) -> bool:
+    """``key`` ("section.key") names a key of the study's resolved scenario."""
+    section, _, name = key.partition(".")
+    known = study.scenario.get(section)
+    return isinstance(known, dict) and name in known and "." not in name
 
 
 def _extremes(dist: Uniform | Normal | LogNormal | Choice) -> list[Any]:
