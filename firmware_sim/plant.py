@@ -187,6 +187,12 @@ class EndEffectorPlant:
     def free_length_mm(self) -> float:
         return self.p.guide_to_tissue_mm + self.depth_mm
 
+    @property
+    def needle_at_c2_mm(self) -> tuple[float, float]:
+        """The needle at c2 now as the drive's contact sees it, affine in the force:
+        (w(c2) without force, mm; its compliance there, mm/N)."""
+        return self._c2_base, self._c2_unit
+
     def true_tip_mm(self) -> float:
         """The needle tip now (base + force · unit at the current step's end)."""
         return self._tip_base + self.force_n * self._tip_unit

@@ -152,8 +152,8 @@ class OpenLoop:
             elif k < n_ins:
                 if knots is not None:
                     # The contact inverted for the needle as it is: F = k_c(x − w(c2)).
-                    c = plant._c2_unit
-                    sp = wanted[k] * (1.0 + kc * c) / kc + plant._c2_base
+                    at, c = plant.needle_at_c2_mm
+                    sp = wanted[k] * (1.0 + kc * c) / kc + at
                     sp = round(sp / SETPOINT_RESOLUTION_MM) * SETPOINT_RESOLUTION_MM
                     if tan is not None:
                         tan.command(plant, asked[k])
