@@ -180,8 +180,9 @@ def jump_figures(t: FloatArray, reference: FloatArray, measured: FloatArray) -> 
     nan = float("nan")
     if r.size < 16 or dt <= 0:
         return JumpFigures(0, nan, nan, nan, iae)
-    b, a = butter(2, FORCE_FILTER_HZ * 2.0 * dt)
-    yf = filtfilt(b, a, y)
+    cutoff = FORCE_FILTER_HZ * 2.0 * dt  # of the Nyquist frequency
+    # Sampled at 40 Hz or slower there is nothing above the cut-off to take away.
+    yf = filtfilt(*butter(2, cutoff), y) if cutoff < 1.0 else y
     jumps = reference_jumps(r)
     window = max(1, round(JUMP_WINDOW_S / dt))
     over, raw, settle = [], [], []

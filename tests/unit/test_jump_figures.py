@@ -54,3 +54,13 @@ def test_the_load_cells_noise_is_no_overshoot_on_the_filtered_force() -> None:
     assert got.overshoot_raw_pct > 4.0  # a single sample of noise past the reference
     assert got.overshoot_pct < 1.5
     assert got.iae_n_s == pytest.approx(np.sum(np.abs(ref - y)) * DT)
+
+
+def test_a_slow_cycle_rate_leaves_the_force_unfiltered_instead_of_failing() -> None:
+    # A 25 Hz cycle ([drive] tick_hz = 25): a 20 Hz low-pass is past its Nyquist frequency.
+    t = np.arange(200) * 0.04
+    ref = np.where(t >= 2.0, -1.0, 0.0)
+    y = np.where(t >= 2.04, -1.1, 0.0)  # 10 % past the reference, then held there
+    got = jump_figures(t, ref, y)
+    assert got.jumps == 1
+    assert got.overshoot_pct == pytest.approx(10.0) == got.overshoot_raw_pct
