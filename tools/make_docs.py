@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Regenerate every figure file in docs/ and config/, each by the tool that owns it, in turn:
 the closed-loop results, the paper's strategy, the population study and the replan's
-candidates against its oracles, the drive's identification (docs/results.md,
-docs/paper-strategy.md), the faults on the bus and on the
+candidates against its oracles, the drive's identification, RL-APID's variants
+(docs/results.md, docs/paper-strategy.md), the faults on the bus and on the
 lab PC with the soak (docs/faults.md, faults.json, faults-lab.json), the control socket under abuse
 (docs/control-socket.md), the speed figures (docs/performance.md) and the Foxglove layout
 (config/foxglove/hilctl-layout.json).
@@ -30,6 +30,7 @@ TOOLS = {
     "population": ["tools/population_results.py"],
     "candidates": ["tools/replan_candidates.py"],
     "drive": ["tools/drive_identification.py"],
+    "rl-apid": ["tools/rl_apid_variants.py"],
     "faults": ["tools/fault_table.py"],
     "lab": ["tools/lab_faults.py"],
     "socket": ["tools/control_socket_load.py"],

@@ -153,10 +153,15 @@ class RlApidConfig(_Section):
     sigma_max: float = Field(5.0, gt=0)
     sigma_init: float = Field(1.0, gt=0)
     error_scale_n: float = Field(1.0, gt=0)
-    rate_scale_n: float = Field(0.05, gt=0)
-    accel_scale_n: float = Field(0.05, gt=0)
+    # Δy and Δ²y: 5 × Δ²y's load-cell noise (√6 × 0.02 N), so noise alone moves the RBF
+    # activations by ~2 % and does not schedule the gains (docs/design.md).
+    rate_scale_n: float = Field(0.25, gt=0)
+    accel_scale_n: float = Field(0.25, gt=0)
     gain_max_factor: float = Field(2.0, ge=1)
     gain_min_factor: float = Field(0.25, ge=0, le=1)
+    # "semi": ∂δ/∂y(t+1) from the reward alone; "paper": Eq 38–40's whole chain rule,
+    # γ ∂V(t+1)/∂y(t+1) included (docs/design.md).
+    actor_gradient: Literal["paper", "semi"] = "paper"
 
 
 class FbgConfig(_Section):

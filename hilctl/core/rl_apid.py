@@ -11,16 +11,18 @@ r(t) = ½ (y_d(t+1) − y(t+1))² (Eq 34); the TD error δ = r + γ V(t+1) − V
 weight descends J = ½ δ² (Eq 36). The discount is given as a horizon, γ = e^(−dt/horizon)
 (``horizon_ms``, at least the drive's lag: the paper gives no γ).
 
-Derivation of the updates (semi-gradient: V(t+1) is the target and held fixed):
+Derivation of the updates (the critic's is a semi-gradient: V(t+1) is its target, held fixed):
 
 * Critic (Eq 46): ∂J/∂v_j = δ · ∂δ/∂v_j = −δ φ_j(t), so v_j += α_v δ φ_j(t).
-* Actor (Eq 37–40): δ depends on w through y(t+1) = y(u(t)):
-  ∂J/∂w_gj = δ · ∂r/∂y(t+1) · ∂y(t+1)/∂u(t) · ∂u(t)/∂K_g · ∂K_g/∂w_gj
-           = δ · (−e(t+1)) · J_p · Θ_g(t) · φ_j(t),
+* Actor (Eq 37–40): δ depends on w through y(t+1) = y(u(t)), in the reward and in V(t+1):
+  ∂J/∂w_gj = δ · ∂δ/∂y(t+1) · ∂y(t+1)/∂u(t) · ∂u(t)/∂K_g · ∂K_g/∂w_gj,
+  ∂δ/∂y(t+1) = −e(t+1) + γ ∂V(t+1)/∂y(t+1),
   where ∂u/∂K_g = Θ_g(t), the gain's *own* component of Θ (the paper's Eq 38–40 mix the
-  components' signs, and drop the e(t+1) factor), and J_p = ∂y(t+1)/∂u(t) =
-  |J_p| sign(J_p) with |J_p| absorbed into α_w (Eq 41–43).
-  Hence w_gj += α_w δ e(t+1) sign(J_p) Θ_g(t) φ_j(t).
+  components' signs), J_p = ∂y(t+1)/∂u(t) = |J_p| sign(J_p) with |J_p| absorbed into α_w
+  (Eq 41–43), and V(t+1) = Σ v_j φ_j(x(t+1)) sees y(t+1) in all three components of
+  x(t+1): ∂x_i/∂y(t+1) = −1/scale_i. Hence
+  w_gj += α_w δ (e(t+1) + γ Σ_i ∂V/∂x_i · scale_e/scale_i) sign(J_p) Θ_g(t) φ_j(t).
+  ``actor_gradient = "semi"`` drops the V(t+1) term (a semi-gradient in the actor too).
 * Centres and widths (Eq 44–45) enter J through V(t): ∂φ_j/∂μ_ij = φ_j (x_i − μ_ij)/σ_j² and
   ∂φ_j/∂σ_j = φ_j ‖x − μ_j‖²/σ_j³, so μ_ij += α_μ δ v_j φ_j (x_i − μ_ij)/σ_j² and
   σ_j += α_σ δ v_j φ_j ‖x − μ_j‖²/σ_j³ (v_j before its own update).
@@ -31,6 +33,9 @@ r = ½ ẽ(t+1)² with ẽ = x₀ = e / error_scale, and the actor's outputs are
 multipliers, K_g = unit_g · k̃_g with unit = (K_I⁰, K_P⁰, K_P⁰/10) from the PID baseline.
 The rules above then hold with Θ_g → x_g and e → ẽ, and J_p is the sign of the plant in
 these coordinates. With raw units, α_w = 0.13 moved K_I (0.055 mm/N) by ~1 per cycle.
+The scales of Δy and Δ²y are set against the load cell's noise, not the signal: at a scale
+near the noise, noise alone moves Σφ(x)/Σφ(0) by tens of per cent every cycle and the gains
+follow the noise; at 5 × the noise of Δ²y they move by ~2 %.
 
 Guard rails (not in the paper): multipliers clipped to [gain_min_factor, gain_max_factor] for
 K_I and K_P and [0, gain_max_factor] for K_D, and the update of a gain that is at a bound and
@@ -63,13 +68,15 @@ _SCALE = slice(10, 13)
 _UNIT = slice(13, 16)
 _FACTOR = 16
 _FLOOR = slice(17, 20)
+_PAPER_GRADIENT = 20
 # Packed memory: has_prev, y(t−1), y(t−2), u(t−1), V(t−1), last δ.
 _HAS, _Y1, _Y2, _U, _VPREV, _DELTA = range(6)
 
 
 @dataclass(frozen=True)
 class RlApidParams:
-    """RL-APID settings ([rl_apid]); defaults are the issue's α, γ and the paper's h = 5."""
+    """RL-APID settings ([rl_apid]); defaults are the issue's α, the paper's h = 5 and its
+    chain rule."""
 
     nodes: int = 5
     alpha_w: float = 0.13
@@ -82,10 +89,11 @@ class RlApidParams:
     sigma_max: float = 5.0
     sigma_init: float = 1.0
     error_scale_n: float = 1.0
-    rate_scale_n: float = 0.05
-    accel_scale_n: float = 0.05
+    rate_scale_n: float = 0.25
+    accel_scale_n: float = 0.25
     gain_max_factor: float = 2.0
     gain_min_factor: float = 0.25
+    actor_gradient: str = "paper"
 
     def gamma(self, dt_s: float) -> float:
         """The discount per cycle of the horizon: γ = e^(−dt/horizon)."""
@@ -100,6 +108,8 @@ class RlApid:
     def __init__(self, params: RlApidParams, initial: PidGains, limits: CommandLimits) -> None:
         if params.jacobian_sign not in (-1.0, 1.0):
             raise ValueError("jacobian_sign must be +1 or -1")
+        if params.actor_gradient not in ("semi", "paper"):
+            raise ValueError("actor_gradient must be 'semi' or 'paper'")
         self.params = params
         self.initial = initial
         self.limits = limits
@@ -114,7 +124,8 @@ class RlApid:
              params.gamma(limits.dt_s), params.jacobian_sign, params.sigma_min,
              params.sigma_max, limits.limit_mm, limits.rate_mm_s * limits.dt_s,
              params.error_scale_n, params.rate_scale_n, params.accel_scale_n, *unit,
-             params.gain_max_factor, params.gain_min_factor, params.gain_min_factor, 0.0],
+             params.gain_max_factor, params.gain_min_factor, params.gain_min_factor, 0.0,
+             1.0 if params.actor_gradient == "paper" else 0.0],
             dtype=np.float64,
         )  # fmt: skip
         self.gain_max = unit * params.gain_max_factor
@@ -217,12 +228,23 @@ def _step(
             v_now += v[j] * phi[j]
         delta = 0.5 * x[0] * x[0] + cfg[_GAMMA] * v_now - mem[_VPREV]
         mem[_DELTA] = delta
+        # ∂δ/∂y(t+1) in the error's units, up to the factor −1/error_scale that α_w absorbs:
+        # ẽ(t+1) from the reward, and with the paper's chain rule also γ ∂V(t+1)/∂y(t+1),
+        # V(t+1) through all three components of x(t+1) (each −1/scale_i in y(t+1)).
+        dd = x[0]
+        if cfg[_PAPER_GRADIENT] > 0.5:
+            dv = 0.0
+            for j in range(h):
+                s2 = sigma[j] * sigma[j]
+                for i in range(3):
+                    dv -= v[j] * phi[j] * (x[i] - mu[i, j]) / s2 * (cfg[10] / cfg[10 + i])
+            dd += cfg[_GAMMA] * dv
         # Actor, with projection onto [0, gain_max_factor].
         for g in range(3):
             k_prev = 0.0
             for j in range(h):
                 k_prev += w[g, j] * phi_prev[j]
-            step = cfg[_ALPHA_W] * delta * x[0] * cfg[_SIGN] * x_prev[g]
+            step = cfg[_ALPHA_W] * delta * dd * cfg[_SIGN] * x_prev[g]
             if (k_prev >= cfg[_FACTOR] and step > 0.0) or (k_prev <= cfg[17 + g] and step < 0.0):
                 continue
             for j in range(h):

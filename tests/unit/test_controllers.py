@@ -25,9 +25,9 @@ LIMITS = command_limits(CFG)
 GAINS = simc_gains(nominal_drive_model(CFG), 0.001)
 
 
-def _warm_controller(seed: int = 0) -> RlApid:
+def _warm_controller(seed: int = 0, params: RlApidParams | None = None) -> RlApid:
     """An RL-APID after a few hundred cycles on the drive, gains strictly inside the box."""
-    ctl = RlApid(RlApidParams(), GAINS, LIMITS)
+    ctl = RlApid(params or RlApidParams(), GAINS, LIMITS)
     drive = LinearDrive(DriveParams(), seed=seed)
     c = needle_compliance_at_c2_mm_per_n(CFG)
     y = 0.0
@@ -50,8 +50,13 @@ def _fd_grad(f, x: np.ndarray, h: float = 1e-6) -> np.ndarray:  # type: ignore[n
     return g
 
 
-def test_every_update_rule_is_gradient_descent_on_half_delta_squared() -> None:
-    ctl = _warm_controller()
+# A warm-up seed each whose multipliers end strictly inside the box: at its edges the
+# projection drops the step, and the gradient is not the update's.
+@pytest.mark.parametrize(("gradient", "seed"), [("paper", 1), ("semi", 0)])
+def test_every_update_rule_is_gradient_descent_on_half_delta_squared(
+    gradient: str, seed: int
+) -> None:
+    ctl = _warm_controller(seed, RlApidParams(actor_gradient=gradient))
     p = ctl.params
     snap = {
         k: getattr(ctl, k).copy()
@@ -62,7 +67,8 @@ def test_every_update_rule_is_gradient_descent_on_half_delta_squared() -> None:
     y1, y2 = snap["mem"][1], snap["mem"][2]
     e1 = ref - y_next
     theta1 = np.array([e1, -(y_next - y1), -(y_next - 2 * y1 + y2)])
-    x1 = theta1 / np.array([p.error_scale_n, p.rate_scale_n, p.accel_scale_n])
+    scales = np.array([p.error_scale_n, p.rate_scale_n, p.accel_scale_n])
+    x1 = theta1 / scales
     v1 = snap["v"] @ _rbf(x1, snap["mu"], snap["sigma"])
     phi0 = snap["phi_prev"]
     v0 = snap["v"] @ phi0
@@ -75,10 +81,13 @@ def test_every_update_rule_is_gradient_descent_on_half_delta_squared() -> None:
 
     def j_w(w: np.ndarray) -> float:
         # In normalised coordinates: ẽ(t+1) moves with the multipliers through a unit
-        # Jacobian of sign J_p, Δẽ = −J_p Σ_g Δk̃_g x_g(t).
+        # Jacobian of sign J_p, Δẽ = −J_p Σ_g Δk̃_g x_g(t). With the paper's chain rule
+        # V(t+1) moves too: y(t+1) shifts by −Δẽ·scale_e, each x_i(t+1) by Δẽ·scale_e/scale_i.
         dk = (w - snap["w"]) @ phi0
-        e_n = x1[0] - p.jacobian_sign * (dk @ xs0)
-        return 0.5 * (0.5 * e_n**2 + p.gamma(LIMITS.dt_s) * v1 - v0) ** 2
+        de = -p.jacobian_sign * (dk @ xs0)
+        x_next = x1 + de * scales[0] / scales
+        v_next = snap["v"] @ _rbf(x_next, snap["mu"], snap["sigma"]) if gradient == "paper" else v1
+        return 0.5 * (0.5 * x_next[0] ** 2 + p.gamma(LIMITS.dt_s) * v_next - v0) ** 2
 
     def j_v(v: np.ndarray) -> float:
         return 0.5 * (r + p.gamma(LIMITS.dt_s) * v1 - v @ phi0) ** 2
