@@ -93,6 +93,8 @@ def cross_checks(cfg: HilctlConfig) -> list[tuple[str, str]]:
                 "horizon cannot see what a command does",
             )
         )
+    if cfg.loop.replan_force_fraction_min > cfg.loop.replan_force_fraction:
+        out.append(("loop.replan_force_fraction_min", "must not exceed replan_force_fraction"))
     if cfg.rl_apid.sigma_min > cfg.rl_apid.sigma_max:
         out.append(("rl_apid.sigma_min", "must not exceed sigma_max"))
     if any(b <= a for a, b in zip(cfg.seeds.depths_mm, cfg.seeds.depths_mm[1:], strict=False)):

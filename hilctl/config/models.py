@@ -267,10 +267,16 @@ class LoopConfig(_Section):
     lookahead_mm: float = Field(0.5, gt=0)
     replan_mm: float = Field(2.0, gt=0)
     replan_step_mm: float = Field(1.0, gt=0)
-    replan_force_fraction: float = Field(0.95, gt=0, le=1)
+    replan_force_fraction: float = Field(1.0, gt=0, le=1)
+    # "overshoot": the bound less the force's measured run past its reference (Replanner);
+    # "fixed": replan_force_fraction × F_max as it is (0.95 was the old fixed margin)
+    replan_bound: Literal["overshoot", "fixed"] = "overshoot"
+    replan_force_fraction_min: float = Field(0.9, gt=0, le=1)
+    overshoot_filter_hz: float = Field(20.0, gt=0)
+    overshoot_window_ms: float = Field(100.0, ge=0)  # |reference| not fallen for this long
     replan_regularization_mm2_per_n2: float = Field(1e-3, ge=0)
     replan_segment_mm: float = Field(5.0, gt=0)
-    replan_smoothing_mm2_per_n2: float = Field(3e-3, ge=0)
+    replan_smoothing_mm2_per_n2: float = Field(7.5e-3, ge=0)
     force_reference_slew_n_per_s: float = Field(50.0, gt=0)
     final_tip_weight: float = Field(100.0, ge=0)
     seed_weight: float = Field(1.0, ge=0)

@@ -6,9 +6,12 @@ here; the optimiser that picks the forces is pure numerics (:mod:`hilctl.core.re
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Iterator
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from scipy.signal import lfilter
 
 from hilctl.config import HilctlConfig
 from hilctl.control.recorder import Recorder
@@ -38,6 +41,55 @@ class Replanner:
         self.failed = 0
         self.predicted_final_mm = float("nan")  # by the last replan that ran to its end
         self.predicted_at_mm = float("nan")  # the depth it ran at
+        #: (depth, predicted final tip) of every replan that ran to its end: the model's
+        #: error over the insertion, against the run's final tip.
+        self.predictions: list[tuple[float, float]] = []
+        self.bound_n = cfg.loop.replan_force_fraction * cfg.plan.max_force_n
+        # The force bound's memory: rows of the recorder seen, the low-pass's state, the
+        # reference's last |values| (the steadiness window), and the most the filtered force
+        # has run past its reference so far (N).
+        self._seen = 0
+        self._lowpass: np.ndarray | None = None
+        window = cfg.loop.overshoot_window_ms * cfg.drive.tick_hz / 1000.0
+        self._ref_tail = np.zeros(max(0, round(window) - 1))
+        self.overshoot_n = 0.0
+
+    def force_bound(self, recorder: Recorder) -> float:
+        """The bound of the next replan's forces: ±``replan_force_fraction`` F_max, less
+        (``replan_bound = "overshoot"``) the most the force has run past its reference so
+        far, on the force low-passed at ``overshoot_filter_hz``; never under
+        ``replan_force_fraction_min`` F_max. The margin is what the controller is measured
+        to need, so that the measured force, not only the reference, stays at F_max.
+
+        Only samples count where the reference is above half the bound and has not fallen
+        in magnitude for ``overshoot_window_ms``: while it falls, the force lags behind it
+        (at the reference's slew, ~1 N), which is not an overshoot. Each call filters only
+        the rows recorded since the last."""
+        lp, f_max = self.cfg.loop, self.cfg.plan.max_force_n
+        cap = lp.replan_force_fraction * f_max
+        if lp.replan_bound == "fixed":
+            return cap
+        ref = recorder.column("force_reference_n")[self._seen :]
+        force = recorder.column("force_measured_n")[self._seen :]
+        if ref.size:
+            self._seen += ref.size
+            ok = np.isfinite(ref) & np.isfinite(force)
+            ref = np.where(ok, ref, 0.0)
+            force = np.where(ok, force, ref)  # a lost sample: no excess, the filter held
+            tick_hz = self.cfg.drive.tick_hz
+            a = 1.0 - math.exp(-2.0 * math.pi * lp.overshoot_filter_hz / tick_hz)
+            if self._lowpass is None:
+                self._lowpass = np.array([(1.0 - a) * force[0]])  # starts at the first sample
+            force, self._lowpass = lfilter([a], [1.0, a - 1.0], force, zi=self._lowpass)
+            # |ref| over the window before each new sample (zeros before the run).
+            mag = np.concatenate([self._ref_tail, np.abs(ref)])
+            held = sliding_window_view(mag, self._ref_tail.size + 1).max(axis=1)
+            self._ref_tail = mag[mag.size - self._ref_tail.size :]
+            steady = np.abs(ref) >= held  # not below any |ref| of the last window
+            past = np.sign(ref) * (force - ref)  # > 0: further out than asked
+            count = ok & steady & (np.abs(ref) >= 0.5 * cap)
+            self.overshoot_n = max(self.overshoot_n, float(past[count].max(initial=0.0)))
+        return max(cap - self.overshoot_n, lp.replan_force_fraction_min * f_max)
 
     def job(
         self, d: float, cut_now: CutPath, recorder: Recorder, steps_per_part: int = 0
@@ -112,7 +164,7 @@ class Replanner:
                 smoothing_mm2_per_n2=lp.replan_smoothing_mm2_per_n2,
                 force_now_n=self.force_n,
             )
-            limit = lp.replan_force_fraction * cfg.plan.max_force_n
+            limit = self.bound_n = self.force_bound(recorder)
             forces = yield from in_cycles(segment_forces(base, slopes, objective, limit), spread)
         except ValueError:
             # A model that has failed (a singular system): no force, as the removal rule
@@ -120,7 +172,10 @@ class Replanner:
             self.failed += 1
             self.force_n = 0.0
             return
-        self.force_n = float(forces[0])
+        # Within ±limit exactly: a least-squares answer a rounding error past F_max would be
+        # removed (zeroed) by the rules of the cycle.
+        self.force_n = float(np.clip(forces[0], -limit, limit))
         # What this replan expects the final tip to be (the model's error, once it is over).
         self.predicted_final_mm = float(base[-1] + slopes[-1] @ forces)
         self.predicted_at_mm = d
+        self.predictions.append((d, self.predicted_final_mm))

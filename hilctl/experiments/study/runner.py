@@ -84,11 +84,12 @@ def _limits(cfg: Any, loop: ControlLoop) -> dict[str, float]:
     depth, ref = rec.column("depth_mm"), rec.column("force_reference_n")
     est, true = rec.column("tip_estimate_mm"), rec.column("tip_true_mm")
     before = depth < cfg.plan.force_stop_depth_mm
-    bound = cfg.loop.replan_force_fraction * cfg.plan.max_force_n
+    pipe = loop.pipeline
+    fixed = cfg.loop.replan_force_fraction * cfg.plan.max_force_n
+    bound = pipe.replanner.bound_n if pipe else fixed  # the last replan's
     at_bound = np.abs(ref[before]) >= 0.98 * bound
     err = est - true
     err = err[np.isfinite(err)]
-    pipe = loop.pipeline
     return {
         "force_at_bound_pct": float(100.0 * at_bound.mean()) if at_bound.size else math.nan,
         "tip_estimate_rms_error_mm": float(np.sqrt(np.mean(err**2))) if err.size else math.nan,
