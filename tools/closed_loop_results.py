@@ -67,6 +67,12 @@ def _run(job: Job) -> dict[str, Any]:
     return out
 
 
+def _nanmean(x: np.ndarray) -> float:
+    """The mean of the finite values (a run without a reference jump has none), or NaN."""
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else float("nan")
+
+
 def _row(label: str, rs: list[dict[str, Any]], base: dict[tuple[str, int], float]) -> str:
     tip = np.array([r["tip_deflection_final_mm"] for r in rs])
     red = np.array(
@@ -79,13 +85,15 @@ def _row(label: str, rs: list[dict[str, Any]], base: dict[tuple[str, int], float
     seed_err = np.array([np.mean(r["seed_errors_mm"]) for r in rs])
     removed = np.mean([r["force_removals"] for r in rs])
     over = np.array([r["force_overshoot_pct"] for r in rs], dtype=float)
+    jump = np.array([r["force_overshoot_jump_pct"] for r in rs], dtype=float)
     tv = np.array([r["command_total_variation"] for r in rs], dtype=float)
     done = sum(r["state"] == "done" for r in rs)
     return (
         f"| {label} | {tip.mean():+.3f} ± {tip.std(ddof=1):.3f} | "
         f"{red.mean():.1f} % (min {red.min():.1f}) | {path.mean():.2f} ± {path.std(ddof=1):.2f} "
         f"| {seed_err.mean():.2f} ± {seed_err.std(ddof=1):.2f} | {removed:.0f} | "
-        f"{np.nanmean(over):.1f} | {np.nanmean(tv):.0f} | {done}/{len(rs)} |"
+        f"{np.nanmean(over):.1f} | {_nanmean(jump):.1f} | {np.nanmean(tv):.0f} | "
+        f"{done}/{len(rs)} |"
     )
 
 
@@ -123,8 +131,8 @@ def main() -> int:
     }
     header = (
         "| run | final true tip (mm) | reduction vs none | path RMS (mm) | mean seed error (mm) "
-        "| F* removed (cycles) | force overshoot % | command TV (mm) | completed |\n"
-        "|---|---|---|---|---|---|---|---|---|"
+        "| F* removed (cycles) | force overshoot % | at jumps % | command TV (mm) | completed |\n"
+        "|---|---|---|---|---|---|---|---|---|---|"
     )
     lines = [
         "# Closed-loop results",
@@ -139,7 +147,9 @@ def main() -> int:
         "- *path RMS*: the true tip's distance from the desired line over the whole insertion, "
         "which the final tip hides;",
         "- *F\\* removed*: cycles whose F\\* a removal rule zeroed before d_l2 (over F_max, or "
-        "not finite).",
+        "not finite);",
+        "- *at jumps*: the overshoot at the reference's jumps on the force low-passed at "
+        "20 Hz (docs/design.md).",
         "",
         "The strategies (docs/design.md): *replan* is the default, a shrinking-horizon MPC "
         "every 2 mm on the online bevel-force estimate; *paper* is the paper's loop (Eq 18–19), "

@@ -8,7 +8,7 @@ the stage still against firmware_sim, then the fit. The three cases keep the sam
 only the controller's ``[drive]`` differs (firmware_sim.scenario.with_model_drive). Seeds
 0…N−1. Writes its section of docs/results.md.
 
-Usage: python tools/drive_identification.py [--seeds 5] [--jobs 2] [--doc docs/results.md]
+Usage: python tools/drive_identification.py [--seeds 10] [--jobs 2] [--doc docs/results.md]
                                             [CONFIG]   (default: physics-moderate)
 """
 
@@ -62,7 +62,7 @@ def _run(job: tuple[str, str, dict[str, float], str, int]) -> dict[str, Any]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config", nargs="?", default=DEFAULT)
-    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "results.md")
     args = ap.parse_args()
@@ -135,12 +135,25 @@ def main() -> int:
             + (", ".join(back) or "none")
             + (f"; not: {', '.join(not_back)}." if not_back else ".")
         )
+    # Seed by seed (the same bevel forces and noise in both cases): the difference and its
+    # standard error, so that a reader sees whether 1 point is resolved at all.
+    lines += ["", "Identified minus as the config says, paired by seed (mean ± s.e.):", ""]
+    for c in CONTROLLERS:
+        cells = []
+        for key, what in zip(figures, ("peak", "at the jumps"), strict=True):
+            a, b = ({r["seed"]: r[key] for r in results if r["case"] == k and r["controller"] == c}
+                    for k in (CASES[2], CASES[0]))  # fmt: skip
+            d = np.array([a[s] - b[s] for s in sorted(a)], dtype=float)
+            se = d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else float("nan")
+            cells.append(f"{what} {d.mean():+.1f} ± {se:.1f}")
+        lines.append(f"- {c}: " + ", ".join(cells) + " points")
     lines += [
         "",
-        "RL-APID's overshoot is not a matter of the model: its gains start at the identified "
-        "SIMC ones, and its adaptation moves them off (K_P down, K_I up), further on a slower "
-        "drive whatever the config says of it (docs/design.md, RL-APID as the paper derives "
-        "it).",
+        "Without the identification (the drive off the config, the config's `[drive]`) "
+        "the overshoot at the jumps is "
+        + ", ".join(f"{c} {means[CASES[1], c, figures[1]]:.1f} %" for c in CONTROLLERS)
+        + "; RL-APID's state is scaled to the load cell's noise, not to the drive, and only "
+        "its initial gains come from the `[drive]` (docs/design.md).",
     ]
     text = "\n".join(lines) + "\n"
     replace_section(args.doc, "drive-identification", text, "# Closed-loop results")

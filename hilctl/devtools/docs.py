@@ -27,7 +27,8 @@ def replace_section(path: Path, name: str, text: str, title: str = "") -> None:
     if begin in old and end in old:
         head, rest = old.split(begin, 1)
         _, tail = rest.split(end, 1)
-        new = head + block + tail.lstrip("\n")
+        tail = tail.lstrip("\n")
+        new = head + block + ("\n" + tail if tail else "")
     else:
         new = old.rstrip("\n") + ("\n\n" if old.strip() else "") + block
     path.write_text(new, encoding="utf-8")
