@@ -320,7 +320,7 @@ def main() -> int:
         "",
         f"What limits the {len(miss)} patients of {best['name']} under 90 % (median, against "
         f"the {len(hit)} that reach it): *force at bound*, the share of the insertion before "
-        "d_l2 with the force reference at the replan's ±3.8 N; *estimate error*, the tip "
+        "d_l2 with the force reference at the replan's bound; *estimate error*, the tip "
         "estimate's RMS error against the truth (what the loop can observe); *model error*, "
         "|true final tip − the last replan's prediction|; and the drawn values that differ most.",
         "",
